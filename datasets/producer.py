@@ -235,6 +235,8 @@ def catalog_table(catalog) -> dict[str, np.ndarray]:
         "a_m": catalog.a_m,
         "b_m": catalog.b_m,
         "angle_rad": catalog.angle_rad,
+        "crest_diameter_m": catalog.crest_diameter_m,
+        "visible": np.asarray(catalog.visible, dtype=np.int64),
     }
 
 

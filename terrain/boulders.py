@@ -52,7 +52,7 @@ def add_boulders(world, h: NDArray, site, x: NDArray, y: NDArray, res: float, xy
             pts.append(np.column_stack([X, Y, _sample_d(u[:, 3], lo, hi, k)])[ok])
         # ejecta boulders of young craters in the patch
         if world.sfd is not None and cfg.ejecta_enhancement > 0:
-            pop = world.population(box, max(cfg.min_host_crater_m, world.config.craters.d_min_m))
+            pop = world.population(box, max(cfg.min_host_crater_m, world.config.craters.d_min_m), margin=2.0)
             young = pop.age_gyr * 1000.0 < 5 * cfg.lifetime_myr
             yid = pop.id[young]
             keys = np.stack([np.ones_like(yid), np.full_like(yid, b + 16), yid >> 31, yid & 0x7FFFFFFF], axis=-1)

@@ -12,10 +12,11 @@ from numpy.typing import ArrayLike, NDArray
 from lunarsim.errors import InputError, OutputError
 from lunarsim.frames import MOON, latlon_to_pf
 
-_SCALAR = ("id", "lat_rad", "lon_rad", "diameter_m", "depth_m", "rim_height_m", "age_gyr",
-           "degradation", "a_m", "b_m", "angle_rad")
 _CSV_COLUMNS = ("id", "lat_rad", "lon_rad", "x_pf_m", "y_pf_m", "z_pf_m", "diameter_m", "depth_m",
-                "rim_height_m", "age_gyr", "degradation", "a_m", "b_m", "angle_rad")
+                "rim_height_m", "age_gyr", "degradation", "a_m", "b_m", "angle_rad", "crest_diameter_m",
+                "visible")
+#: Columns a catalog CSV may omit (older files): filled from the others.
+_OPTIONAL = ("crest_diameter_m", "visible")
 
 
 @dataclass(frozen=True)
@@ -32,9 +33,10 @@ class CraterCatalog:
         Planet-fixed centre on the rim plane [m]: the plane through the rim crest,
         perpendicular to the local radial (up) direction.
     diameter_m : (N,) float64
-        Rim-crest diameter 2 sqrt(a b) [m].
+        Fresh rim-crest diameter 2 sqrt(a b) [m] (the crater's size class).
     depth_m, rim_height_m : (N,) float64
-        Current (degraded) rim-crest-to-floor depth and rim height above the pre-impact surface [m].
+        Current (degraded) rim-crest-to-floor depth and rim height above the pre-impact
+        surface [m], measured on the radial profile like a DEM profile.
     age_gyr : (N,) float64
         Formation age [Gyr before present].
     degradation : (N,) float64
@@ -43,6 +45,12 @@ class CraterCatalog:
         Rim ellipse semi-axes [m], a >= b (circle: a = b = D/2).
     angle_rad : (N,) float64
         Major-axis direction in the local ENU tangent plane, from east towards north [rad].
+    crest_diameter_m : (N,) float64
+        Diameter of the current rim crest [m]: diffusion moves the crest of a degraded crater
+        outward (up to ~1.4 D); default: diameter_m.
+    visible : (N,) bool
+        Recognisable crater: its d/D at least the terrain's visibility threshold and not
+        obliterated by a younger crater (else 'ghost' relief); default: True.
     """
 
     id: NDArray[np.int64]
@@ -57,11 +65,18 @@ class CraterCatalog:
     a_m: NDArray[np.float64]
     b_m: NDArray[np.float64]
     angle_rad: NDArray[np.float64]
+    crest_diameter_m: NDArray[np.float64] | None = None
+    visible: NDArray[np.bool_] | None = None
 
     def __post_init__(self):
         n = len(np.asarray(self.id))
+        if self.crest_diameter_m is None:
+            object.__setattr__(self, "crest_diameter_m", np.asarray(self.diameter_m, dtype=np.float64))
+        if self.visible is None:
+            object.__setattr__(self, "visible", np.ones(n, dtype=bool))
         for f in fields(self):
-            v = np.asarray(getattr(self, f.name), dtype=np.int64 if f.name == "id" else np.float64)
+            dtype = {"id": np.int64, "visible": np.bool_}.get(f.name, np.float64)
+            v = np.asarray(getattr(self, f.name), dtype=dtype)
             want = (n, 3) if f.name == "center_pf" else (n,)
             if v.shape != want:
                 raise InputError(f"CraterCatalog.{f.name} has shape {v.shape}: expected {want}")
@@ -129,9 +144,10 @@ class CraterCatalog:
                 w.writerow(_CSV_COLUMNS)
                 cols = [self.id, self.lat_rad, self.lon_rad, self.center_pf[:, 0], self.center_pf[:, 1],
                         self.center_pf[:, 2], self.diameter_m, self.depth_m, self.rim_height_m,
-                        self.age_gyr, self.degradation, self.a_m, self.b_m, self.angle_rad]
+                        self.age_gyr, self.degradation, self.a_m, self.b_m, self.angle_rad,
+                        self.crest_diameter_m, self.visible.astype(np.int64)]
                 for row in zip(*(c.tolist() for c in cols), strict=True):
-                    w.writerow([str(row[0])] + [repr(float(v)) for v in row[1:]])
+                    w.writerow([str(row[0])] + [repr(float(v)) for v in row[1:-1]] + [str(int(row[-1]))])
             tmp.replace(p)
         except OSError as e:
             raise OutputError(f"{p}: cannot write crater catalog ({e})") from None
@@ -148,7 +164,9 @@ class CraterCatalog:
                 rows = list(r)
         except OSError as e:
             raise InputError(f"{p}: cannot read crater catalog ({e})") from None
-        if header is None or tuple(header) != _CSV_COLUMNS:
+        names = tuple(header or ())
+        required = tuple(c for c in _CSV_COLUMNS if c not in _OPTIONAL)
+        if names not in (_CSV_COLUMNS, required):
             raise InputError(f"{p}: header = {header!r}: expected {list(_CSV_COLUMNS)}")
         if not rows:
             return cls.empty()
@@ -156,14 +174,17 @@ class CraterCatalog:
             ids = np.array([int(x[0]) for x in rows], dtype=np.int64)
             vals = np.array([[float(v) for v in x[1:]] for x in rows], dtype=np.float64)
         except (ValueError, IndexError):
-            raise InputError(f"{p}: malformed row; expected {len(_CSV_COLUMNS)} numeric columns") from None
-        col = {name: vals[:, i - 1] for i, name in enumerate(_CSV_COLUMNS) if i > 0}
+            raise InputError(f"{p}: malformed row; expected {len(names)} numeric columns") from None
+        if vals.shape[1] != len(names) - 1:
+            raise InputError(f"{p}: malformed row; expected {len(names)} numeric columns")
+        col = {name: vals[:, i - 1] for i, name in enumerate(names) if i > 0}
         return cls(id=ids, lat_rad=col["lat_rad"], lon_rad=col["lon_rad"],
                    center_pf=np.column_stack([col["x_pf_m"], col["y_pf_m"], col["z_pf_m"]]),
                    diameter_m=col["diameter_m"], depth_m=col["depth_m"],
                    rim_height_m=col["rim_height_m"], age_gyr=col["age_gyr"],
                    degradation=col["degradation"], a_m=col["a_m"], b_m=col["b_m"],
-                   angle_rad=col["angle_rad"])
+                   angle_rad=col["angle_rad"], crest_diameter_m=col.get("crest_diameter_m"),
+                   visible=None if "visible" not in col else col["visible"] != 0)
 
 
 def center_pf_from(lat_rad, lon_rad, rim_plane_height_m, radius_m: float = MOON.radius_m):

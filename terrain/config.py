@@ -66,13 +66,18 @@ class ReliefConfig(Section):
 
 
 class CraterConfig(Section):
-    """Crater population (size-frequency distribution), morphology switches and LOD."""
+    """Crater population (size-frequency distribution), degradation and level of detail."""
 
     enabled: bool = True
     sfd: Literal["neukum", "power_law", "table"] = "neukum"
+    """neukum: Neukum production function and chronology for ``surface_age_gyr``; power_law:
+    N(>=D) = C D^K; table: a CSV of N(>=D). Without the equilibrium cap, power_law and table
+    are the *visible* population (PANGU's convention)."""
     surface_age_gyr: float = Field(3.5, gt=0.0, le=4.5)
     d_min_m: float = Field(2.0, gt=0.0)
-    d_max_m: float = Field(20_000.0, gt=0.0)
+    d_max_m: float = Field(100_000.0, gt=0.0)
+    """Largest crater [m]: 100 km covers the complex craters with central peaks (peak-ring
+    basins, above ~150 km, are not modelled)."""
     power_law_c: float = Field(0.1, gt=0.0)
     """C of N(>=D) = C D^K per m^2, D in m (PANGU's form)."""
     power_law_k: float = Field(-2.0, lt=0.0)
@@ -83,15 +88,28 @@ class CraterConfig(Section):
     max_axis_ratio: float = Field(1.1, ge=1.0, le=1.3)
     """Largest rim-ellipse axis ratio a/b (mild ellipticity)."""
     degradation: bool = True
-    """Diffuse each crater by k*t (Fassett & Thomson); False: every crater fresh."""
+    """Diffuse each crater by k t (Fassett & Thomson 2014); False: every crater fresh."""
+    diffusivity: Literal["equilibrium", "fassett"] = "equilibrium"
+    """k(D) of the impact-driven diffusion. equilibrium: the k at which a crater's d/D reaches
+    ``visible_depth_to_diameter`` at the end of its visible lifetime N_eq / (dN/dt), so that
+    the recognisable population is in equilibrium (Minton et al. 2019); fassett: the measured
+    values (Fassett's small-crater fits below 125 m, Fassett & Thomson 2014 above)."""
     diffusivity_m2_myr: float = Field(5.5, ge=0.0)
-    """k at D = 1 km [m^2/Myr], scaling as D^0.9."""
+    """fassett: k at D = 1 km [m^2/Myr], scaling as D^0.9 above 125 m."""
+    visible_depth_to_diameter: float = Field(0.05, gt=0.0, lt=0.2)
+    """d/D below which a crater is no longer recognisable (catalog ``visible``; sets the
+    visible lifetime)."""
+    ghost_depth_to_diameter: float = Field(0.02, gt=0.0, lt=0.2)
+    """Older craters stay in the terrain as subtle 'ghost' relief until their d/D falls to
+    this; still older ones are left to the base relief."""
     lod_min_cells: float = Field(2.0, gt=0.0)
     """Craters smaller than this many grid cells are not stamped into a patch."""
 
     @model_validator(mode="after")
     def _range(self):
         require_smaller("d_min_m", self.d_min_m, "d_max_m", self.d_max_m)
+        require_smaller("ghost_depth_to_diameter", self.ghost_depth_to_diameter,
+                        "visible_depth_to_diameter", self.visible_depth_to_diameter)
         if self.d_min_m < 0.125:
             raise ValueError(f"d_min_m = {self.d_min_m!r}: expected >= 0.125 m")
         if self.d_max_m > 1.0e6:

@@ -76,6 +76,8 @@ class HeightPatch:
     lod : dict
         Level of detail: ``min_crater_diameter_m``, ``min_relief_wavelength_m``,
         ``min_boulder_diameter_m``, ``smoothing_sigma_m``, counts.
+    catalog : CraterCatalog, optional
+        The stamped craters as the patch shows them (``World.patch_catalog``).
     """
 
     heights: NDArray[np.float32]
@@ -85,6 +87,7 @@ class HeightPatch:
     site: SiteFrame
     crater_ids: NDArray[np.int64]
     lod: dict[str, Any] = field(default_factory=dict)
+    catalog: Any = field(default=None, repr=False, compare=False)
 
     @property
     def shape(self) -> tuple[int, int]:

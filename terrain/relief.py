@@ -12,17 +12,18 @@ keyed by absolute position and never by patch. Its structure function is known i
 (the top octave carries the dx^2 share of the octaves above the outer scale), which fixes A_0 so that the RMS slope nu(baseline)/baseline equals the configured value
 (median |slope| = 0.6745 RMS slope for Gaussian increments); the octave sum makes nu ~ dx^H.
 
-Level of detail: octaves with L_o <= 2 cells are dropped and those up to 4 cells are faded
-(weight log2(L_o / res) - 1). On a patch grid, each octave is evaluated exactly on a sub-grid
-of step 2^m res <= L_o / 2 and the sub-grids are merged coarse-to-fine by 2x cubic (Keys)
-upsampling, so the cost is about one third of a full-resolution evaluation.
+Level of detail: a grid of cell size dx holds the cell average of the relief. Each octave is
+weighted by the RMS transfer of that average, w(dx / L_o) = sqrt(<|box|^2>) over the octave's
+spectrum (:func:`cell_average_weight`; 0.99 at L = 4 dx, 0.72 at L = dx), and octaves with
+w < 0.05 (L < dx / 2) are dropped. Every node is evaluated exactly from its own world-map
+position (:func:`lunarsim.terrain.kernels.relief_points`), so a planet-fixed point gets the
+same height from any patch or point query of the same resolution.
 """
 
 from __future__ import annotations
 
 import functools
 import math
-from collections.abc import Callable
 
 import numpy as np
 from numpy.typing import NDArray
@@ -31,6 +32,7 @@ from scipy.interpolate import BSpline
 
 from lunarsim.rng import rng_for, zigzag
 
+from . import kernels
 from .config import ReliefConfig
 
 #: Beyond this many lattice cells (and 64 per point) octave() evaluates points sparsely.
@@ -55,9 +57,40 @@ def rho_bar(t: NDArray) -> NDArray:
     return v.mean(axis=1) / _b7(np.zeros(1))[0] ** 2
 
 
-def lod_weight(wavelength_m: NDArray, res_m: float) -> NDArray:
-    """Octave weight at a grid resolution: 0 for L <= 2 res, 1 for L >= 4 res, log-linear between."""
-    return np.clip(np.log2(np.asarray(wavelength_m) / res_m) - 1.0, 0.0, 1.0)
+@functools.lru_cache(maxsize=1)
+def _transfer_table() -> tuple[NDArray, NDArray]:
+    """(r = dx / L, w(r)) of :func:`cell_average_weight` on a log grid."""
+    # spectrum of unit B-spline noise on the lattice: sinc^8 per axis (cubic B-spline FT ^2),
+    # on [-2 pi, 2 pi]^2 (the rest holds < 1e-5 of the variance)
+    def sinc(x):
+        x = np.pi * x
+        return np.sin(x) / np.where(x == 0, 1.0, x) + (x == 0)
+
+    k = np.linspace(-1.0, 1.0, 65)
+    ku, kv = np.meshgrid(k, k, indexing="ij")
+    spec = (sinc(ku) * sinc(kv)) ** 8
+    r = np.concatenate([[0.0], np.geomspace(1e-3, 8.0, 64)])
+    phis = (np.arange(4) + 0.5) * (np.pi / 2 / 4)
+    w2 = np.zeros(r.size)
+    for ph in phis:  # box axes at angle ph to the lattice, averaged
+        kx = (ku * np.cos(ph) - kv * np.sin(ph)).ravel()
+        ky = (ku * np.sin(ph) + kv * np.cos(ph)).ravel()
+        t = (sinc(np.outer(r, kx)) * sinc(np.outer(r, ky))) ** 2
+        w2 += t @ spec.ravel()
+    return r, np.sqrt(w2 / phis.size / spec.sum())
+
+
+def cell_average_weight(wavelength_m: NDArray, res_m: float | NDArray) -> NDArray:
+    """RMS transfer of a cell average of size res for an octave of lattice spacing L (0 where
+    it is below 0.05: the octave is dropped)."""
+    r, w = _transfer_table()
+    x = np.asarray(res_m, dtype=np.float64) / np.asarray(wavelength_m, dtype=np.float64)
+    out = np.interp(x, r, w)
+    return np.where(out < MIN_WEIGHT, 0.0, out)
+
+
+#: Octaves whose cell-average weight is below this are dropped.
+MIN_WEIGHT = 0.05
 
 
 class Relief:
@@ -102,11 +135,37 @@ class Relief:
         return np.sqrt(terms.sum(axis=1))
 
     def weights(self, res_m: float | None, dem_res_m: float | None = None) -> NDArray:
-        """LOD weight of every octave for a grid resolution (and above a DEM's resolution)."""
-        w = np.ones(self.wavelengths.size) if res_m is None else lod_weight(self.wavelengths, res_m)
+        """LOD weight of every octave for a grid resolution (and above a DEM's resolution).
+
+        Octaves with a lattice spacing below the cell size are not evaluated; their
+        cell-averaged variance is folded into the finest evaluated octave (L >= res), so the
+        grid keeps the relief's variance at the cell scale.
+        """
+        if res_m is None:
+            w = np.ones(self.wavelengths.size)
+            if dem_res_m is not None:
+                w = w * np.clip(1.0 - np.log2(self.wavelengths / dem_res_m), 0.0, 1.0)
+            return np.where(self.amplitudes > 0, w, 0.0)
+        return self.weight_matrix(np.array([float(res_m)]), dem_res_m)[:, 0]
+
+    def weight_matrix(self, res_m: NDArray, dem_res_m: float | None = None) -> NDArray:
+        """:meth:`weights` for many resolutions at once -> (n_octaves, len(res_m))."""
+        res = np.asarray(res_m, dtype=np.float64).ravel()
+        L = self.wavelengths[:, None]
+        A = self.amplitudes[:, None]
+        w = cell_average_weight(L, res[None, :])
+        below = L < res[None, :] * (1 - 1e-9)
+        kept = ~below & (A > 0)
+        # finest kept octave per resolution (octaves are ordered coarse to fine)
+        f = np.where(kept.any(axis=0), kept.shape[0] - 1 - np.argmax(kept[::-1], axis=0), -1)
+        extra = np.sum(np.where(below, (w * A) ** 2, 0.0), axis=0)
+        cols = np.nonzero(f >= 0)[0]
+        wf = w[f[cols], cols]
+        w[f[cols], cols] = np.sqrt(wf**2 + extra[cols] / self.amplitudes[f[cols]] ** 2)
+        w = np.where(below, 0.0, w)
         if dem_res_m is not None:
-            w = w * np.clip(1.0 - np.log2(self.wavelengths / dem_res_m), 0.0, 1.0)
-        return np.where(self.amplitudes > 0, w, 0.0)
+            w = w * np.clip(1.0 - np.log2(L / dem_res_m), 0.0, 1.0)
+        return np.where(A > 0, w, 0.0)
 
     # ------------------------------------------------------------------ lattice
     def _tile(self, o: int, ti: int, tj: int) -> NDArray:
@@ -180,106 +239,59 @@ class Relief:
 
     # ------------------------------------------------------------------ evaluation
     def at_points(self, X: NDArray, Y: NDArray, res_m: NDArray | float, dem_res_m: float | None = None) -> NDArray:
-        """Relief [m] at world-map points, each band-limited at its own resolution ``res_m``."""
+        """Relief [m] at world-map points, each band-limited at its own resolution ``res_m``
+        (the same values as :meth:`on_grid` at equal resolution)."""
         X = np.asarray(X, dtype=np.float64)
         Y = np.asarray(Y, dtype=np.float64)
-        res = np.broadcast_to(np.asarray(res_m, dtype=np.float64), X.shape)
         out = np.zeros(X.shape)
         if X.size == 0:
             return out
-        for o, L in enumerate(self.wavelengths):
-            if self.amplitudes[o] == 0:
-                continue
-            w = lod_weight(L, res)
-            if dem_res_m is not None:
-                w = w * np.clip(1.0 - np.log2(L / dem_res_m), 0.0, 1.0)
-            sel = w > 0
-            if np.any(sel):
-                out[sel] += self.amplitudes[o] * w[sel] * self.octave(o, X[sel], Y[sel])
+        res = np.broadcast_to(np.asarray(res_m, dtype=np.float64), X.shape).ravel()
+        uniq, inv = np.unique(res, return_inverse=True)
+        W = self.weight_matrix(uniq, dem_res_m)[:, inv.ravel()]  # (n_oct, n)
+        flat = out.reshape(-1)
+        Xf, Yf = X.ravel(), Y.ravel()
+        for o in range(self.wavelengths.size):
+            sel = np.nonzero(W[o] > 0)[0]
+            if sel.size:
+                flat[sel] += self.amplitudes[o] * W[o, sel] * self.octave(o, Xf[sel], Yf[sel])
         return out
 
-    def on_grid(
-        self,
-        xy_of: Callable[[NDArray, NDArray], tuple[NDArray, NDArray]],
-        x: NDArray,
-        y: NDArray,
-        res_m: float,
-        dem_res_m: float | None = None,
-    ) -> NDArray[np.float64]:
-        """Relief on a regular patch grid (ny, nx) [m].
-
-        Parameters
-        ----------
-        xy_of : callable
-            ``xy_of(xs, ys) -> (X, Y)`` world-map coordinates (len(ys), len(xs)) of patch-frame
-            nodes (xs[None, :], ys[:, None]).
-        x, y : (nx,), (ny,) float64
-            Patch node coordinates, spacing ``res_m``.
-        """
-        nx, ny = x.size, y.size
-        w = self.weights(res_m, dem_res_m)
-        active = np.nonzero(w > 0)[0]
-        if active.size == 0:
-            return np.zeros((ny, nx))
-        level = np.maximum(np.floor(np.log2(self.wavelengths / (2 * res_m))), 0).astype(int)
-        top = int(level[active].max())
-        acc = None
-        for m in range(top, -1, -1):
-            f = 2**m
-            jx = np.arange(-2, -(-(nx - 1) // f) + 3)
-            jy = np.arange(-2, -(-(ny - 1) // f) + 3)
-            here = active[level[active] == m]
-            cur = np.zeros((jy.size, jx.size))
-            if here.size:
-                X, Y = xy_of(x[0] + jx * f * res_m, y[0] + jy * f * res_m)
-                for o in here:
-                    cur += (self.amplitudes[o] * w[o]) * self.octave(int(o), X, Y)
-            if acc is not None:
-                up = _upsample2(acc)[2:2 + jy.size, 2:2 + jx.size]
-                cur += up
-            acc = cur
-        return acc[2:2 + ny, 2:2 + nx]
-
-
-#: Half-sample interpolation taps (8-tap windowed-sinc, Dubuc-Deslauriers order 8).
-_HALF_TAPS = np.array([-5.0, 49.0, -245.0, 1225.0]) / 2048.0
-
-
-def _up1(a: NDArray, axis: int) -> NDArray:
-    """2x upsampling along one axis (slices along that axis, no transposed copies)."""
-    n = a.shape[axis]
-
-    def s(i0, i1, step=1):
-        idx = [slice(None)] * a.ndim
-        idx[axis] = slice(i0, i1, step)
-        return tuple(idx)
-
-    shape = list(a.shape)
-    shape[axis] = 2 * n - 1
-    out = np.empty(shape)
-    out[s(0, None, 2)] = a
-    mid = out[s(1, None, 2)]  # view: midpoints written in place
-    np.add(a[s(0, n - 1)], a[s(1, n)], out=mid)
-    mid *= 0.5
-    if n >= 8:
-        t = _HALF_TAPS
-        k = n - 1  # number of midpoints; interior ones j = 3 .. k-4 use a[j-3 .. j+4]
-        m = np.add(a[s(3, n - 4)], a[s(4, n - 3)])
-        m *= t[3]
-        tmp = np.empty_like(m)
-        for tap, lo, hi in ((t[2], (2, n - 5), (5, n - 2)), (t[1], (1, n - 6), (6, n - 1)),
-                            (t[0], (0, n - 7), (7, n))):
-            np.add(a[s(*lo)], a[s(*hi)], out=tmp)
-            tmp *= tap
-            m += tmp
-        mid[s(3, k - 3)] = m
-    if n >= 4:
-        for j in (1, 2, k - 3, k - 2) if n >= 8 else range(1, n - 2):
-            if 1 <= j <= n - 3:
-                mid[s(j, j + 1)] = (9.0 * (a[s(j, j + 1)] + a[s(j + 1, j + 2)]) - (a[s(j - 1, j)] + a[s(j + 2, j + 3)])) / 16.0
-    return out
-
-
-def _upsample2(a: NDArray) -> NDArray:
-    """2x upsampling of a grid (nodes kept, midpoints by 4-tap Keys cubic)."""
-    return _up1(_up1(a, 1), 0)
+    def on_grid(self, X: NDArray, Y: NDArray, res_m: float, dem_res_m: float | None = None) -> NDArray[np.float64]:
+        """Relief [m] at world-map points (X, Y) (equal shapes, e.g. a patch grid's nodes), all
+        band-limited at one resolution ``res_m``, evaluated exactly per point by the
+        compiled kernel (the same values as :meth:`at_points`)."""
+        X = np.ascontiguousarray(X, dtype=np.float64)
+        Y = np.ascontiguousarray(Y, dtype=np.float64)
+        amp = self.amplitudes * self.weights(res_m, dem_res_m)
+        if X.size == 0 or not np.any(amp > 0):
+            return np.zeros(X.shape)
+        active = np.nonzero(amp > 0)[0]
+        xs = np.array([X.min(), X.max()])
+        ys = np.array([Y.min(), Y.max()])
+        cu, su = np.cos(self.theta), np.sin(self.theta)
+        parts, off, i0s, j0s, ncol = [], [0], [], [], []
+        for o in range(amp.size):
+            if o not in active:
+                parts.append(np.zeros(0))
+                i0s.append(0)
+                j0s.append(0)
+                ncol.append(1)
+                off.append(off[-1])
+                continue
+            U = (cu[o] * xs[:, None] + su[o] * ys[None, :]) / self.wavelengths[o] + self.shift[o, 0]
+            V = (cu[o] * ys[None, :] - su[o] * xs[:, None]) / self.wavelengths[o] + self.shift[o, 1]
+            a0, a1 = int(np.floor(V.min())) - 2, int(np.floor(V.max())) + 4
+            b0, b1 = int(np.floor(U.min())) - 2, int(np.floor(U.max())) + 4
+            lat = self.lattice(o, a0, a1, b0, b1)
+            parts.append(lat.ravel())
+            i0s.append(a0)
+            j0s.append(b0)
+            ncol.append(b1 - b0)
+            off.append(off[-1] + lat.size)
+        flat = np.concatenate(parts)
+        out = kernels.relief_points(
+            X.ravel(), Y.ravel(), amp, cu, su, 1.0 / self.wavelengths, self.shift[:, 0], self.shift[:, 1],
+            flat, np.asarray(off, np.int64), np.asarray(i0s, np.int64), np.asarray(j0s, np.int64),
+            np.asarray(ncol, np.int64))
+        return out.reshape(X.shape)

@@ -11,10 +11,7 @@ All cumulative densities here are N(>=D) per m^2 with D in metres, for the whole
 * A user table (CSV, columns D_m, N_cum_per_m2), interpolated log-log.
 * Trask (1966) equilibrium N_eq = 10^-1.1 D^-2; the visible density is min(production, N_eq).
 
-Ages: craters form at the chronology's rate dN1/dt. When the visible density of a size is
-capped by equilibrium, the visible craters of that size are the youngest ones: those formed
-during the last tau_eq(D), where production(D, tau_eq) = N_eq(D). Ages are therefore drawn
-from the chronology rate over [0, min(T, tau_eq(D))].
+Ages and degradation are in :mod:`lunarsim.terrain.degradation`.
 """
 
 from __future__ import annotations
@@ -94,8 +91,18 @@ def read_table(path: str | Path) -> tuple[NDArray, NDArray]:
     return d, n
 
 
+#: Present-day rate of the chronology, dN(>=1 km)/dt at t = 0 [per km^2 per Gyr].
+RATE_N1_NOW = 5.44e-14 * 6.93 + 8.38e-4
+
+
 class CraterSFD:
-    """The crater population a config asks for: visible N(>=D), ages, inverse-CDF sampling.
+    """The production side of a crater population: N(>=D), its rate, the surface's history.
+
+    Time is counted in *rate time*: Gyr at the present-day impact rate. For the Neukum
+    chronology a crater of (clock) age t formed N1(t) / N1'(0) rate-Gyr ago, so the early
+    bombardment counts for more (a 3.9 Gyr surface is ~40 rate-Gyr old). The power-law and
+    table SFDs have a constant rate: rate time = clock time. Degradation (impact-driven
+    diffusion, Minton et al. 2019) advances with rate time.
 
     Parameters
     ----------
@@ -113,15 +120,16 @@ class CraterSFD:
                     f"terrain.craters: d_min_m..d_max_m = {self.d_min!r}..{self.d_max!r} m lies outside "
                     f"the table range {self._td[0]!r}..{self._td[-1]!r} m of {cfg.table_path!r}"
                 )
-        # Chronology table for ages (t in Gyr -> N1(t)), monotonic.
-        self._t = np.linspace(0.0, 4.6, 4601)
+        # Chronology table (clock age t [Gyr] -> N1(t)), monotonic.
+        self._t = np.linspace(0.0, 4.6, 46001)
         self._n1 = chronology_n1(self._t)
-        # Inverse-CDF grid of the visible cumulative density, 64 nodes per factor 2 in D.
-        nodes = max(int(np.ceil(np.log2(self.d_max / self.d_min) * 64)), 2) + 1
-        self._grid_d = np.geomspace(self.d_min, self.d_max, nodes)
-        self._grid_logn = np.log(self.visible(self._grid_d))
-        if np.any(np.diff(self._grid_logn) > 1e-12):
+        grid = np.geomspace(self.d_min, self.d_max, max(int(np.ceil(np.log2(self.d_max / self.d_min) * 64)), 2) + 1)
+        if np.any(np.diff(np.log(self.visible(grid))) > 1e-12):
             raise ConfigError("terrain.craters: the cumulative SFD increases with D somewhere; expected non-increasing")
+
+    @property
+    def neukum(self) -> bool:
+        return self.cfg.sfd == "neukum"
 
     def production(self, d_m: ArrayLike) -> NDArray[np.float64]:
         """Produced (uncapped) N(>=D) per m^2 on a surface of the configured age."""
@@ -130,7 +138,7 @@ class CraterSFD:
         if c.sfd == "neukum":
             return neukum_production_1gyr(d) * (chronology_n1(self.age_gyr) / chronology_n1(1.0))
         if c.sfd == "power_law":
-            return c.power_law_c * d ** c.power_law_k
+            return c.power_law_c * d**c.power_law_k
         return np.exp(np.interp(np.log(d), np.log(self._td), np.log(self._tn)))
 
     def visible(self, d_m: ArrayLike) -> NDArray[np.float64]:
@@ -138,43 +146,56 @@ class CraterSFD:
         p = self.production(d_m)
         return np.minimum(p, equilibrium(d_m)) if self.cfg.cap_equilibrium else p
 
-    def _visible_at(self, d: float) -> float:
-        """visible(d) of one diameter, memoised (cells of a band ask for the same bounds)."""
-        cache = self.__dict__.setdefault("_vis_cache", {})
-        v = cache.get(d)
-        if v is None:
-            v = cache[d] = float(self.visible(d))
-        return v
+    @property
+    def surface_rate_age_gyr(self) -> float:
+        """The surface age in rate time [rate-Gyr]."""
+        return float(self.rate_age_gyr(self.age_gyr))
 
-    def band_density(self, d_lo: float, d_hi: float) -> float:
-        """Visible craters per m^2 with d_lo <= D < d_hi (clipped to the configured range)."""
-        lo, hi = max(d_lo, self.d_min), min(d_hi, self.d_max)
-        if lo >= hi:
-            return 0.0
-        return self._visible_at(lo) - self._visible_at(hi)
+    def rate_age_gyr(self, age_gyr: ArrayLike) -> NDArray[np.float64]:
+        """Clock age [Gyr] -> rate time [rate-Gyr] (identity without the Neukum chronology)."""
+        t = np.asarray(age_gyr, dtype=np.float64)
+        return chronology_n1(t) / RATE_N1_NOW if self.neukum else t
 
-    def sample_diameters(self, u: NDArray, d_lo: float, d_hi: float) -> NDArray[np.float64]:
-        """Inverse CDF: uniforms u in [0, 1) -> diameters in [d_lo, d_hi) [m]."""
-        lo, hi = max(d_lo, self.d_min), min(d_hi, self.d_max)
-        n_lo, n_hi = self._visible_at(lo), self._visible_at(hi)
-        logn = np.log(n_hi + (1.0 - u) * (n_lo - n_hi))
-        d = np.exp(np.interp(-logn, -self._grid_logn, np.log(self._grid_d)))
-        return np.clip(d, lo, hi * (1 - 1e-12))
+    def clock_age_gyr(self, rate_gyr: ArrayLike) -> NDArray[np.float64]:
+        """Rate time [rate-Gyr] -> clock age [Gyr] (inverse of :meth:`rate_age_gyr`)."""
+        tau = np.asarray(rate_gyr, dtype=np.float64)
+        if not self.neukum:
+            return tau
+        return np.interp(tau * RATE_N1_NOW, self._n1, self._t)
 
-    def tau_max_gyr(self, d_m: ArrayLike) -> NDArray[np.float64]:
-        """Oldest age of a visible crater of diameter D: min(T, tau_eq(D)) [Gyr]."""
+    def production_rate(self, d_m: ArrayLike) -> NDArray[np.float64]:
+        """Produced N(>=D) per m^2 per rate-Gyr."""
+        return self.production(d_m) / self.surface_rate_age_gyr
+
+    def production_slope(self, d_m: ArrayLike) -> NDArray[np.float64]:
+        """Local slope dlog N(>=D) / dlog D of the production function (< 0)."""
         d = np.asarray(d_m, dtype=np.float64)
-        t = np.full(d.shape, self.age_gyr)
-        if self.cfg.cap_equilibrium:
-            ratio = np.minimum(equilibrium(d) / self.production(d), 1.0)
-            n1 = ratio * chronology_n1(self.age_gyr)
-            t = np.minimum(t, np.interp(n1, self._n1, self._t))
-        return t
+        c = self.cfg
+        if c.sfd == "neukum":
+            logd = np.log10(d / 1000.0)
+            lo, hi = np.log10(NEUKUM_VALID_KM[0]), np.log10(NEUKUM_VALID_KM[1])
+            deriv = np.polynomial.polynomial.polyder(NEUKUM_A)
+            return np.polynomial.polynomial.polyval(np.clip(logd, lo, hi), deriv)
+        if c.sfd == "power_law":
+            return np.full(d.shape, float(c.power_law_k))
+        ld, ln = np.log(self._td), np.log(self._tn)
+        return np.interp(np.log(d), 0.5 * (ld[1:] + ld[:-1]), np.diff(ln) / np.diff(ld))
 
-    def sample_ages(self, u: NDArray, d_m: NDArray) -> NDArray[np.float64]:
-        """Ages [Gyr] from the chronology rate over [0, tau_max(D)]: N1(age) = u N1(tau_max)."""
-        n1 = np.asarray(u) * chronology_n1(self.tau_max_gyr(d_m))
-        return np.interp(n1, self._n1, self._t)
+    def equilibrium_lifetime_gyr(self, d_m: ArrayLike) -> NDArray[np.float64]:
+        """Visible lifetime tau_eq(D) [rate-Gyr]: the rate time over which the production of
+        craters of diameter D (differential density) builds up the Trask equilibrium's.
+
+        tau_eq = (dN_eq/dD) / (d^2 N_prod / dD dt), so that craters younger than tau_eq(D)
+        make up exactly N_eq(>=D) where the production exceeds it (REFERENCE.md writes the
+        ratio of the cumulative densities; that ratio is larger by |slope_prod| / 2 and would
+        put ~1.6x the equilibrium density on the surface for the Neukum slope of ~-3.2).
+        Without the equilibrium cap the requested SFD is the visible population and tau_eq
+        is the surface's rate age."""
+        d = np.asarray(d_m, dtype=np.float64)
+        if not self.cfg.cap_equilibrium:
+            return np.full(d.shape, self.surface_rate_age_gyr)
+        slope = np.minimum(self.production_slope(d), -1e-3)
+        return equilibrium(d) / self.production_rate(d) * (2.0 / -slope)
 
 
 def check_diameters(d_m: ArrayLike, name: str = "diameter_m") -> NDArray[np.float64]:

@@ -1,0 +1,317 @@
+"""Compiled terrain kernels (numba): crater stamping on grids and points, fBm relief.
+
+Every kernel is deterministic: a grid node or a point is written by exactly one thread, and
+its contributions are applied in a fixed order (craters in stamping order, octaves in
+order), so results do not depend on the thread count. Kernels are compiled on first use and
+cached on disk (numba's ``cache=True``).
+
+Geometry is intrinsic to the sphere, so that a planet-fixed point gets the same value from
+any patch: nodes are given in a site frame (origin o, axes E, N, U) as (x, y, z), the point
+on the reference sphere being p = o + x E + y N + z U; a crater's normalised ellipse
+coordinates are u = p . e_major / a, v = p . e_minor / b (its own tangent axes at its
+centre), i.e. ``u = A0 + Ax x + Ay y + Az z`` (and v likewise), and rho^2 = u^2 + v^2.
+
+Crater parameters (one row per crater, in stamping order, oldest first) are packed by
+:func:`pack_craters` into a float64 array ``P`` (columns ``C_*``) and an int32 array ``I``
+(columns ``I_*``). A crater changes a node where rho < rw:
+``h <- h + W(rho) (cref - h) + cd C(rho) + cr A(rho) (+ its complex row)``
+with C, A, W the degraded bases of its width bin (:func:`lunarsim.terrain.craters.basis_tables`).
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+from numpy.typing import NDArray
+
+from .craters import NRHO, RHO_STEP
+
+(C_A0, C_AX, C_AY, C_AZ, C_B0, C_BX, C_BY, C_BZ, C_RW, C_CX, C_CY, C_HW, C_CD, C_CR, C_CREF, C_D,
+ C_UA, C_UB, C_UC, C_VA, C_VB, C_VC, NCOLS) = range(23)
+I_SB, I_ROW, I_RANK, NICOLS = range(4)
+
+_JIT = dict(nogil=True, cache=True, fastmath=False, error_model="numpy")
+
+
+def pack_craters(A: NDArray, B: NDArray, rw: NDArray, cx: NDArray, cy: NDArray, hw: NDArray,
+                 cd: NDArray, cr: NDArray, cref: NDArray, d: NDArray, sbin: NDArray, row: NDArray,
+                 rank: NDArray, radius_m: float) -> tuple[NDArray, NDArray]:
+    """Pack per-crater arrays into the kernels' (P (n, NCOLS) float64, I (n, NICOLS) int32).
+
+    A, B : (n, 4) coefficients (A0, Ax, Ay, Az) of u and v; rw : window radius (rho units);
+    cx, cy : site-frame position of the centre [m]; hw : half-width of the window's bounding
+    square [m]; cd, cr : basis coefficients [m]; cref : reference level [m]; d : diameter;
+    sbin, row, rank : width bin, complex row (-1: none), stamping rank.
+    Also stores u, v linearised about the centre (z ~ z_c + dz/dx dx + dz/dy dy) for the row
+    spans of :func:`stamp_grid`.
+    """
+    n = len(cx)
+    P = np.empty((n, NCOLS))
+    P[:, C_A0:C_AZ + 1] = A
+    P[:, C_B0:C_BZ + 1] = B
+    for c, v in ((C_RW, rw), (C_CX, cx), (C_CY, cy), (C_HW, hw), (C_CD, cd), (C_CR, cr), (C_CREF, cref), (C_D, d)):
+        P[:, c] = v
+    R = float(radius_m)
+    zc = np.sqrt(np.maximum(R * R - cx * cx - cy * cy, 0.0)) - R
+    zx, zy = -cx / (R + zc), -cy / (R + zc)
+    for (ca, cb, cc), K in (((C_UA, C_UB, C_UC), A), ((C_VA, C_VB, C_VC), B)):
+        P[:, ca] = K[:, 0] + K[:, 3] * (zc - zx * cx - zy * cy)
+        P[:, cb] = K[:, 1] + K[:, 3] * zx
+        P[:, cc] = K[:, 2] + K[:, 3] * zy
+    I = np.empty((n, NICOLS), dtype=np.int32)
+    I[:, I_SB], I[:, I_ROW], I[:, I_RANK] = sbin, row, rank
+    return P, I
+
+
+@numba.njit(**_JIT)
+def _rho2(P, k, x, y, z):
+    u = P[k, C_A0] + P[k, C_AX] * x + P[k, C_AY] * y + P[k, C_AZ] * z
+    v = P[k, C_B0] + P[k, C_BX] * x + P[k, C_BY] * y + P[k, C_BZ] * z
+    return u * u + v * v
+
+
+@numba.njit(**_JIT, inline="always")
+def _lookup(h, rho, sb, cd, cr, cref, r, tabs, crows):
+    """One crater's update of the value h at normalised radius rho (width bin sb, basis
+    coefficients cd, cr, reference level cref, complex row r or -1)."""
+    f = rho * (1.0 / RHO_STEP)
+    i = int(f)
+    if i > NRHO - 2:
+        i = NRHO - 2
+    t = f - i
+    c0 = tabs[sb, 0, i]
+    a0 = tabs[sb, 1, i]
+    w0 = tabs[sb, 2, i]
+    c = c0 + t * (tabs[sb, 0, i + 1] - c0)
+    a = a0 + t * (tabs[sb, 1, i + 1] - a0)
+    w = w0 + t * (tabs[sb, 2, i + 1] - w0)
+    p = cd * c + cr * a
+    if r >= 0:
+        v0 = crows[r, i]
+        p += v0 + t * (crows[r, i + 1] - v0)
+    return h + w * (cref - h) + p
+
+
+@numba.njit(**_JIT, inline="always")
+def _apply(h, rho, P, I, k, tabs, crows):
+    """One crater's (row k of P, I) update of the value h at normalised radius rho."""
+    return _lookup(h, rho, I[k, I_SB], P[k, C_CD], P[k, C_CR], P[k, C_CREF], I[k, I_ROW], tabs, crows)
+
+
+@numba.njit(**_JIT)
+def tile_lists(P, y0, res, ny, tile_rows):
+    """CSR (ptr, idx) of the craters whose window rows meet each row tile, in crater order."""
+    n = P.shape[0]
+    ntiles = (ny + tile_rows - 1) // tile_rows
+    cnt = np.zeros(ntiles + 1, dtype=np.int64)
+    t0s = np.empty(n, dtype=np.int64)
+    t1s = np.empty(n, dtype=np.int64)
+    for k in range(n):
+        lo = int(np.ceil((P[k, C_CY] - P[k, C_HW] - y0) / res))
+        hi = int(np.floor((P[k, C_CY] + P[k, C_HW] - y0) / res))
+        if lo < 0:
+            lo = 0
+        if hi > ny - 1:
+            hi = ny - 1
+        if hi < lo:
+            t0s[k], t1s[k] = 0, -1
+            continue
+        t0s[k], t1s[k] = lo // tile_rows, hi // tile_rows
+        for t in range(t0s[k], t1s[k] + 1):
+            cnt[t + 1] += 1
+    ptr = np.cumsum(cnt)
+    fill = ptr[:-1].copy()
+    idx = np.empty(ptr[-1], dtype=np.int64)
+    for k in range(n):
+        for t in range(t0s[k], t1s[k] + 1):
+            idx[fill[t]] = k
+            fill[t] += 1
+    return ptr, idx
+
+
+@numba.njit(parallel=True, **_JIT)
+def stamp_grid(h, z, x0, y0, res, P, I, tabs, crows, ptr, idx, tile_rows):
+    """Stamp craters onto the grid h (ny, nx) float64 in place (nodes x0 + j res, y0 + i res
+    with sphere drops z (ny, nx)), row tiles in parallel, each applying its craters in order.
+
+    The columns of a row are found from the linearised ellipse, inflated by 1 % and two
+    cells (more than the linearisation error), and every node is then tested exactly."""
+    ny, nx = h.shape
+    ntiles = ptr.size - 1
+    for t in numba.prange(ntiles):
+        r0 = t * tile_rows
+        r1 = min(ny, r0 + tile_rows)
+        for e in range(ptr[t], ptr[t + 1]):
+            k = idx[e]
+            rw = P[k, C_RW]
+            rw2 = rw * rw
+            cy, hw = P[k, C_CY], P[k, C_HW]
+            ub, vb = P[k, C_UB], P[k, C_VB]
+            qa = ub * ub + vb * vb
+            wide = rw * 1.01 + 2.0 * res * np.sqrt(qa)
+            a0, ax, ay, az = P[k, C_A0], P[k, C_AX], P[k, C_AY], P[k, C_AZ]
+            b0, bx, by, bz = P[k, C_B0], P[k, C_BX], P[k, C_BY], P[k, C_BZ]
+            sb, cd, cr, cref, row = I[k, I_SB], P[k, C_CD], P[k, C_CR], P[k, C_CREF], I[k, I_ROW]
+            lo = max(r0, int(np.ceil((cy - hw - y0) / res)))
+            hi = min(r1 - 1, int(np.floor((cy + hw - y0) / res)))
+            for i in range(lo, hi + 1):
+                y = y0 + i * res
+                pu = P[k, C_UA] + P[k, C_UC] * y
+                pv = P[k, C_VA] + P[k, C_VC] * y
+                qb = 2.0 * (ub * pu + vb * pv)
+                qc = pu * pu + pv * pv - wide * wide
+                disc = qb * qb - 4.0 * qa * qc
+                if disc <= 0.0:
+                    continue
+                sq = np.sqrt(disc)
+                j0 = max(0, int(np.ceil(((-qb - sq) / (2.0 * qa) - x0) / res)))
+                j1 = min(nx - 1, int(np.floor(((-qb + sq) / (2.0 * qa) - x0) / res)))
+                ur = a0 + ay * y
+                vr = b0 + by * y
+                for j in range(j0, j1 + 1):
+                    x = x0 + j * res
+                    zz = z[i, j]
+                    u = ur + ax * x + az * zz
+                    v = vr + bx * x + bz * zz
+                    q = u * u + v * v
+                    if q < rw2:
+                        h[i, j] = _lookup(h[i, j], np.sqrt(q), sb, cd, cr, cref, row, tabs, crows)
+
+
+@numba.njit(**_JIT)
+def cell_lists(P, gx0, gy0, g, ncx, ncy):
+    """CSR (ptr, idx) of the craters whose window bounding boxes meet each cell of a grid of
+    ncx x ncy square cells of side g from (gx0, gy0), in crater order."""
+    n = P.shape[0]
+    cnt = np.zeros(ncx * ncy + 1, dtype=np.int64)
+    box = np.empty((n, 4), dtype=np.int64)
+    for k in range(n):
+        i0 = max(0, int(np.floor((P[k, C_CY] - P[k, C_HW] - gy0) / g)))
+        i1 = min(ncy - 1, int(np.floor((P[k, C_CY] + P[k, C_HW] - gy0) / g)))
+        j0 = max(0, int(np.floor((P[k, C_CX] - P[k, C_HW] - gx0) / g)))
+        j1 = min(ncx - 1, int(np.floor((P[k, C_CX] + P[k, C_HW] - gx0) / g)))
+        box[k, 0], box[k, 1], box[k, 2], box[k, 3] = i0, i1, j0, j1
+        for i in range(i0, i1 + 1):
+            for j in range(j0, j1 + 1):
+                cnt[i * ncx + j + 1] += 1
+    ptr = np.cumsum(cnt)
+    fill = ptr[:-1].copy()
+    idx = np.empty(ptr[-1], dtype=np.int64)
+    for k in range(n):
+        for i in range(box[k, 0], box[k, 1] + 1):
+            for j in range(box[k, 2], box[k, 3] + 1):
+                c = i * ncx + j
+                idx[fill[c]] = k
+                fill[c] += 1
+    return ptr, idx
+
+
+@numba.njit(parallel=True, **_JIT)
+def stamp_points(px, py, pz, cell, P, I, tabs, crows, ptr, idx):
+    """Crater layer at site-frame points (px, py, pz) [m] (their cells ``cell`` of the grid
+    of :func:`cell_lists`): the same sequence of updates :func:`stamp_grid` applies to a node
+    at that position."""
+    n = px.size
+    out = np.zeros(n)
+    for p in numba.prange(n):
+        c = cell[p]
+        v = 0.0
+        for e in range(ptr[c], ptr[c + 1]):
+            k = idx[e]
+            q = _rho2(P, k, px[p], py[p], pz[p])
+            rw = P[k, C_RW]
+            if q < rw * rw:
+                v = _apply(v, np.sqrt(q), P, I, k, tabs, crows)
+        out[p] = v
+    return out
+
+
+@numba.njit(parallel=True, **_JIT)
+def resolve_guests(guests, gx, gy, gz, cell, P, I, tabs, crows, ptr, idx, cref, lift, obliterated,
+                   obliteration_rho):
+    """Reference level, lift and obliteration of guest craters from their hosts.
+
+    Guest ``guests[e]`` (an index into P) has its centre at site-frame (gx, gy, gz)[e] in
+    cell ``cell[e]``. Its hosts are the craters at least twice its diameter whose window
+    contains that centre. ``cref[G]`` = the layer the hosts older than G build there (each
+    with its own, already resolved, cref); ``lift[G]`` = how much the younger hosts change
+    that point afterwards; ``obliterated[G]`` when the centre lies inside the cavity
+    (rho < obliteration_rho) of a younger host. Writes cref[G] (read by smaller guests later).
+    """
+    for e0 in numba.prange(guests.size):
+        gk = guests[e0]
+        gd, grank = P[gk, C_D], I[gk, I_RANK]
+        c = cell[e0]
+        v = 0.0
+        before = 0.0
+        done = False
+        obl = False
+        for e in range(ptr[c], ptr[c + 1]):
+            k = idx[e]
+            if P[k, C_D] < 2.0 * gd:
+                continue
+            q = _rho2(P, k, gx[e0], gy[e0], gz[e0])
+            rw = P[k, C_RW]
+            if q >= rw * rw:
+                continue
+            if I[k, I_RANK] > grank and not done:
+                before = v
+                done = True
+            if done and q < obliteration_rho * obliteration_rho:
+                obl = True
+            v = _apply(v, np.sqrt(q), P, I, k, tabs, crows)
+        if not done:
+            before = v
+        cref[gk] = before
+        lift[gk] = v - before
+        obliterated[gk] = obl
+
+
+@numba.njit(**_JIT)
+def _bspline_weights(f):
+    """Uniform cubic B-spline weights of the 4 lattice nodes around fractional offset f."""
+    f2 = f * f
+    f3 = f2 * f
+    return ((1.0 - f) ** 3 / 6.0, (3.0 * f3 - 6.0 * f2 + 4.0) / 6.0,
+            (-3.0 * f3 + 3.0 * f2 + 3.0 * f + 1.0) / 6.0, f3 / 6.0)  # fmt: skip
+
+
+@numba.njit(parallel=True, **_JIT)
+def relief_points(X, Y, amp, cos_t, sin_t, inv_l, shift_u, shift_v, lat, off, i0, j0, ncol):
+    """fBm relief sum_o amp[o] f_o(X, Y) at world-map points (flat arrays) [m].
+
+    Octave o is cubic B-spline value noise with lattice coordinates
+    U = (cos X + sin Y) / L + shift_u, V = (cos Y - sin X) / L + shift_v; its coefficients are
+    the flat ``lat[off[o]:off[o+1]]`` (rows i0[o].., columns j0[o].., ncol[o] per row).
+    """
+    n = X.size
+    out = np.zeros(n)
+    for p in numba.prange(n):
+        x = X[p]
+        y = Y[p]
+        acc = 0.0
+        for o in range(amp.size):
+            if amp[o] == 0.0:
+                continue
+            u = (cos_t[o] * x + sin_t[o] * y) * inv_l[o] + shift_u[o]
+            v = (cos_t[o] * y - sin_t[o] * x) * inv_l[o] + shift_v[o]
+            iu = int(np.floor(u))
+            iv = int(np.floor(v))
+            wu0, wu1, wu2, wu3 = _bspline_weights(u - iu)
+            wv0, wv1, wv2, wv3 = _bspline_weights(v - iv)
+            base = off[o] + (iv - 1 - i0[o]) * ncol[o] + (iu - 1 - j0[o])
+            nc = ncol[o]
+            s = 0.0
+            for a in range(4):
+                wv = wv0 if a == 0 else (wv1 if a == 1 else (wv2 if a == 2 else wv3))
+                r = base + a * nc
+                s += wv * (wu0 * lat[r] + wu1 * lat[r + 1] + wu2 * lat[r + 2] + wu3 * lat[r + 3])
+            acc += amp[o] * s
+        out[p] = acc
+    return out
+
+
+def set_threads(n: int | None) -> None:
+    """Use ``n`` threads in the kernels (default: numba's, i.e. all cores)."""
+    if n is not None:
+        numba.set_num_threads(max(1, min(int(n), numba.config.NUMBA_NUM_THREADS)))
