@@ -1,11 +1,11 @@
-"""``lunarsim terrain CONFIG -o DIR``: DEM (EXR) + shaded relief (PNG) + catalog (CSV) + SFD plot."""
+"""``lunarsim terrain CONFIG -o DIR``: DEM (EXR) + shaded relief (PNG) + catalog (CSV) + SFD plot;
+``--plots`` adds the DEM measurement report (lunarsim.terrain.analysis.terrain_report)."""
 
 from __future__ import annotations
 
 import argparse
 import json
 import logging
-import math
 from pathlib import Path
 
 import numpy as np
@@ -24,16 +24,6 @@ def write_exr(path: Path, heights: np.ndarray) -> None:
     with OpenEXR.File(hdr, {"Y": np.ascontiguousarray(heights[::-1], dtype=np.float32)}) as f:
         f.write(str(tmp))
     tmp.replace(path)
-
-
-def hillshade(heights: np.ndarray, res: float, sun_az_deg: float = 315.0, sun_el_deg: float = 30.0) -> np.ndarray:
-    """Lambertian shaded relief in [0, 1], rows from north (top) to south."""
-    gy, gx = np.gradient(heights.astype(np.float64), res)
-    n = np.stack([-gx, -gy, np.ones_like(gx)], -1)
-    n /= np.linalg.norm(n, axis=-1, keepdims=True)
-    az, el = math.radians(sun_az_deg), math.radians(sun_el_deg)
-    s = np.array([math.cos(el) * math.sin(az), math.cos(el) * math.cos(az), math.sin(el)])
-    return np.clip(n @ s, 0, 1)[::-1]
 
 
 def sfd_plot(path: Path, world, catalog, area_m2: float) -> None:
@@ -75,6 +65,7 @@ def _run(args: argparse.Namespace) -> int:
     from lunarsim.cli import print_json
     from lunarsim.config import load_scenario
 
+    from .analysis import count_in_patch, hillshade, terrain_report
     from .world import World
 
     sc = load_scenario(args.config, args.sets)
@@ -95,16 +86,21 @@ def _run(args: argparse.Namespace) -> int:
     if world.sfd:
         # The catalog also lists craters centred outside the patch that reach into it; the
         # SFD is the density of the craters centred inside it.
-        xy = patch.site.from_pf(np.asarray(cat.center_pf, dtype=np.float64).reshape(-1, 3))
-        inside = (np.abs(xy[:, 0]) <= 0.5 * np.ptp(patch.x_m)) & (np.abs(xy[:, 1]) <= 0.5 * np.ptp(patch.y_m))
-        sfd_plot(out / "sfd.png", world, cat.subset(inside), float(np.ptp(patch.x_m) * np.ptp(patch.y_m)))
+        sfd_plot(out / "sfd.png", world, cat.subset(count_in_patch(patch, cat)),
+                 float(np.ptp(patch.x_m) * np.ptp(patch.y_m)))
     meta = dict(origin_pf=patch.site.origin_pf.tolist(), pf_from_site_quat_xyzw=patch.site.pf_from_site.as_quat().tolist(),
                 x0_m=float(patch.x_m[0]), y0_m=float(patch.y_m[0]), resolution_m=patch.resolution_m,
                 shape=list(patch.shape), exr_row0="north", lod=patch.lod, seed=sc.seed)
     (out / "patch.json").write_text(json.dumps(meta, indent=2))
     if args.view:
         view(out / "view.png", patch)
-    print_json({"output": str(out), "shape": list(patch.shape), "craters": len(cat)})
+    summary = {"output": str(out), "shape": list(patch.shape), "craters": len(cat)}
+    if args.plots:
+        stats = terrain_report(world, patch, cat, out)
+        summary["report"] = {"stats": str(out / "terrain_stats.json"),
+                             "median_slope_deg": stats["slopes"]["median_deg"], "hurst": stats["hurst"]["H"],
+                             "median_depth_to_diameter": stats["depth_to_diameter"]["median_measured"]}
+    print_json(summary)
     return 0
 
 
@@ -117,4 +113,7 @@ def add_parsers(sub) -> None:
     p.add_argument("--extent-m", type=float, default=2000.0, help="patch side [m] (default 2000)")
     p.add_argument("--resolution-m", type=float, default=2.0, help="node spacing [m] (default 2)")
     p.add_argument("--view", action="store_true", help="also write an offscreen pyvista view (view.png)")
+    p.add_argument("--plots", action="store_true",
+                   help="also measure the DEM (crater d/D, SFD and R plot, slopes, deviogram) and write the "
+                        "figures and terrain_stats.json")
     p.set_defaults(func=_run)
