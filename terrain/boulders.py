@@ -1,12 +1,21 @@
-"""Boulders: SFD-driven rocks as small height bumps, clustered on young craters' ejecta.
+"""Boulders: rock fields on young craters' ejecta, and a sparse background.
 
-Background boulders follow N(>=D) = C D^K per m^2 (NASA synthterrain / VIPER: nominal
-3.0e-4 D^-2.482, low 1.0e-4 D^-1.75457, high 2.0e-3 D^-2.6607), sampled per world-map cell
-and size band from (streams identical to) ``rng_for(seed, "terrain.boulders", 0, band, zigzag(i), zigzag(j))``.
-Each crater with D >= ``min_host_crater_m`` adds boulders on its ejecta ring (1-2 R) at
-``ejecta_enhancement x exp(-age / lifetime)`` times the background density (stream
-``(1, band, id_hi, id_lo)``), since boulders survive only ~40-300 Myr. A boulder is a cosine
-bump of height 0.5 D and base diameter D. Only boulders >= ``lod_min_cells`` cells are added.
+* Ejecta fields: a crater at least ``min_host_crater_m`` across (deep enough to excavate
+  blocks from below the regolith) scatters boulders over its walls and continuous ejecta,
+  rho in [0.6, 2] R, at ``ejecta_enhancement x exp(-age / lifetime)`` times the size-frequency
+  distribution N(>=D) = C D^K per m^2 (NASA synthterrain / VIPER: nominal 3.0e-4 D^-2.482,
+  low 1.0e-4 D^-1.75457, high 2.0e-3 D^-2.6607): boulders are broken down in ~40-300 Myr,
+  so only young craters keep rocky ejecta. The largest block of a crater of diameter D is
+  0.29 D^0.66 m (Bart & Melosh 2010).
+* Background: ``background_fraction`` of that SFD anywhere (isolated blocks).
+
+Both are sampled per world-map cell of 256 x 2^b m and size band b from the stream
+``rng_for(seed, "terrain.boulders", 0, b + 16, zigzag(i), zigzag(j))``
+(:func:`boulder_population`).
+
+A boulder of diameter d is a half-spheroid bump of height ``height_ratio x d``; only boulders
+of at least ``lod_min_cells`` cells are added (:func:`lunarsim.terrain.kernels.stamp_bumps`:
+rows in parallel, each node summing its boulders in a fixed order).
 """
 
 from __future__ import annotations
@@ -18,83 +27,102 @@ from numpy.typing import NDArray
 
 from lunarsim.rng import generators_for, zigzag
 
+from . import kernels
+
 SFD = {"nominal": (3.0e-4, -2.482), "low": (1.0e-4, -1.75457), "high": (2.0e-3, -2.6607)}
 CELL_DIAMETERS = 256.0
+RING_IN, RING_OUT = 0.6, 2.0
 
 
 def _sample_d(u, lo, hi, k):
     return (lo**k + u * (hi**k - lo**k)) ** (1.0 / k)
 
 
-def add_boulders(world, h: NDArray, site, x: NDArray, y: NDArray, res: float, xy_of) -> int:
-    """Add boulders to heights ``h`` (ny, nx) in place; returns the number added."""
+def largest_block_m(crater_d_m: NDArray) -> NDArray[np.float64]:
+    """Largest boulder of a crater of diameter D [m]: 0.29 D^0.66 (Bart & Melosh 2010)."""
+    return 0.29 * np.asarray(crater_d_m, dtype=np.float64) ** 0.66
+
+
+def boulder_population(world, box: tuple[float, float, float, float], d_lo: float) -> NDArray[np.float64]:
+    """Boulders (X, Y, d) (n, 3) [m, world map] with d >= d_lo that may lie in the map box.
+
+    Per size band b and world-map cell of 256 x 2^b m, a Poisson number of candidates at the
+    highest density in the cell (background + every young host ring that overlaps it) is
+    thinned to the local density; each kept boulder belongs to the background or to one
+    host (in proportion to their densities) and is dropped if larger than that host's
+    largest block. Everything comes from the cell's stream, so the boulders do not depend on
+    the query box."""
     cfg = world.config.boulders
     c, k = SFD[cfg.model]
-    d_lo = max(cfg.d_min_m, cfg.lod_min_cells * res)
-    if d_lo >= cfg.d_max_m:
-        return 0
-    box = world._patch_box(xy_of, x, y)
+    hi_all = cfg.d_max_m
+    if d_lo >= hi_all:
+        return np.zeros((0, 3))
+    hx = hy = hr = henh = hcap = np.zeros(0)
+    if world.sfd is not None and cfg.ejecta_enhancement > 0:
+        pop = world.population(box, max(cfg.min_host_crater_m, world.config.craters.d_min_m), margin=RING_OUT)
+        young = np.nonzero(pop.age_gyr * 1000.0 < 5 * cfg.lifetime_myr)[0]
+        hx, hy, hr = pop.X[young], pop.Y[young], pop.d[young] / 2
+        henh = cfg.ejecta_enhancement * np.exp(-pop.age_gyr[young] * 1000.0 / cfg.lifetime_myr)
+        hcap = largest_block_m(pop.d[young])
     pts = []
-    for b in range(int(math.floor(math.log2(d_lo))), int(math.floor(math.log2(cfg.d_max_m))) + 1):
-        lo, hi = max(2.0**b, d_lo), min(2.0 ** (b + 1), cfg.d_max_m)
+    for b in range(int(math.floor(math.log2(d_lo))), int(math.floor(math.log2(hi_all))) + 1):
+        lo, hi = max(2.0**b, d_lo), min(2.0 ** (b + 1), hi_all)
         if lo >= hi:
             continue
         dens = c * (lo**k - hi**k)
         L = CELL_DIAMETERS * 2.0**b
-        cells = [(i, j) for i in range(int(math.floor(box[0] / L)) - 1, int(math.floor(box[1] / L)) + 2)
-                 for j in range(int(math.floor(box[2] / L)) - 1, int(math.floor(box[3] / L)) + 2)]
+        able = np.nonzero(hcap > lo)[0]
+        cells = [(i, j) for i in range(int(math.floor(box[0] / L)), int(math.floor(box[1] / L)) + 1)
+                 for j in range(int(math.floor(box[2] / L)), int(math.floor(box[3] / L)) + 1)]
         keys = np.array([(0, b + 16, zigzag(i), zigzag(j)) for i, j in cells], dtype=np.int64).reshape(-1, 4)
         for (i, j), r in zip(cells, generators_for(world.seed, "terrain.boulders", keys), strict=True):
-            n = int(r.poisson(dens * L * L))
-            u = r.random((n, 4))
-            X, Y = (i + u[:, 0]) * L, (j + u[:, 1]) * L
-            ok = u[:, 2] < world.map.area_factor(X, Y)
-            pts.append(np.column_stack([X, Y, _sample_d(u[:, 3], lo, hi, k)])[ok])
-        # ejecta boulders of young craters in the patch
-        if world.sfd is not None and cfg.ejecta_enhancement > 0:
-            pop = world.population(box, max(cfg.min_host_crater_m, world.config.craters.d_min_m), margin=2.0)
-            young = pop.age_gyr * 1000.0 < 5 * cfg.lifetime_myr
-            yid = pop.id[young]
-            keys = np.stack([np.ones_like(yid), np.full_like(yid, b + 16), yid >> 31, yid & 0x7FFFFFFF], axis=-1)
-            gens = generators_for(world.seed, "terrain.boulders", keys)
-            for r, cxm, cym, dc, age in zip(gens, pop.X[young], pop.Y[young], pop.d[young],
-                                            pop.age_gyr[young], strict=True):
-                rc = dc / 2
-                lam = cfg.ejecta_enhancement * math.exp(-age * 1000.0 / cfg.lifetime_myr) * dens * 3 * math.pi * rc * rc
-                n = int(r.poisson(lam))
-                if n == 0:
-                    continue
-                u = r.random((n, 3))
-                rr = rc * np.sqrt(1 + 3 * u[:, 0])  # uniform in area over 1-2 R
-                ph = 2 * np.pi * u[:, 1]
-                pts.append(np.column_stack([cxm + rr * np.cos(ph), cym + rr * np.sin(ph), _sample_d(u[:, 2], lo, hi, k)]))
-    if not pts:
-        return 0
-    p = np.concatenate(pts)
-    # only boulders that may reach the box (margin: the box is sampled on the patch edges)
-    pad = 0.01 * max(box[1] - box[0], box[3] - box[2]) + 1.0
-    r_b = 0.5 * p[:, 2] + pad
-    p = p[(p[:, 0] + r_b >= box[0]) & (p[:, 0] - r_b <= box[1]) & (p[:, 1] + r_b >= box[2]) & (p[:, 1] - r_b <= box[3])]
+            x0, y0 = i * L, j * L
+            reach = RING_OUT * hr[able]
+            near = able[(hx[able] + reach >= x0) & (hx[able] - reach <= x0 + L)
+                        & (hy[able] + reach >= y0) & (hy[able] - reach <= y0 + L)]
+            peak = cfg.background_fraction + float(henh[near].sum())
+            if peak <= 0:
+                continue
+            n = int(r.poisson(peak * dens * L * L))
+            if n == 0:
+                continue
+            u = r.random((n, 5))
+            X, Y = x0 + u[:, 0] * L, y0 + u[:, 1] * L
+            d = _sample_d(u[:, 2], lo, hi, k)
+            # density of each source at each candidate: background, then the near hosts
+            rho = np.hypot(X[:, None] - hx[near], Y[:, None] - hy[near]) / hr[near]
+            src = np.where((rho >= RING_IN) & (rho <= RING_OUT), henh[near], 0.0)
+            dens_src = np.concatenate([np.full((n, 1), cfg.background_fraction), src], axis=1)
+            cum = np.cumsum(dens_src, axis=1)
+            local = cum[:, -1]
+            keep = u[:, 3] * peak < local * world.map.area_factor(X, Y)
+            pick = np.argmax(cum > (u[:, 4] * local)[:, None], axis=1)  # which source
+            cap = np.concatenate([[np.inf], hcap[near]])[pick]
+            keep &= d <= cap
+            pts.append(np.column_stack([X, Y, d])[keep])
+    return np.concatenate(pts) if pts else np.zeros((0, 3))
+
+
+def add_boulders(world, h: NDArray, site, x: NDArray, y: NDArray, res: float, xy_of) -> int:
+    """Add boulders to heights ``h`` (ny, nx) in place; returns the number added."""
+    cfg = world.config.boulders
+    d_lo = max(cfg.d_min_m, cfg.lod_min_cells * res)
+    box = world._patch_box(xy_of, x, y)
+    p = boulder_population(world, box, d_lo)
     if p.size == 0:
         return 0
     local = site.from_pf(world.map.unit_from_xy(p[:, 0], p[:, 1]) * world.radius_m)
     bx, by, bd = local[:, 0], local[:, 1], p[:, 2]
     rad = bd / 2
     ok = (bx + rad >= x[0]) & (bx - rad <= x[-1]) & (by + rad >= y[0]) & (by - rad <= y[-1])
-    bx, by, bd, rad = bx[ok], by[ok], bd[ok], rad[ok]
-    ny, nx = h.shape
-    flat = h.reshape(-1)
-    half = np.ceil(rad / res).astype(int)
-    for hw in np.unique(half):
-        g = half == hw
-        off = np.arange(-hw, hw + 1)
-        ic = np.rint((by[g] - y[0]) / res).astype(np.int64)
-        jc = np.rint((bx[g] - x[0]) / res).astype(np.int64)
-        ii = ic[:, None, None] + off[None, :, None]
-        jj = jc[:, None, None] + off[None, None, :]
-        dist = np.hypot(x[0] + jj * res - bx[g][:, None, None], y[0] + ii * res - by[g][:, None, None])
-        t = dist / rad[g][:, None, None]
-        m = (t < 1) & (ii >= 0) & (ii < ny) & (jj >= 0) & (jj < nx)
-        kk = np.nonzero(m)[0]
-        np.add.at(flat, (ii * nx + jj)[m], 0.5 * bd[g][kk] * np.cos(0.5 * np.pi * t[m]) ** 2)
+    if not np.any(ok):
+        return 0
+    order = np.lexsort((bd[ok], by[ok], bx[ok]))  # a fixed order of summation
+    bx, by, rad = bx[ok][order], by[ok][order], rad[ok][order]
+    height = cfg.height_ratio * 2 * rad
+    ptr, idx = kernels.tile_rows_of(by, rad, float(y[0]), res, h.shape[0], _TILE)
+    kernels.stamp_bumps(h, float(x[0]), float(y[0]), res, bx, by, rad, height, ptr, idx, _TILE)
     return int(bx.size)
+
+
+_TILE = 16

@@ -38,6 +38,10 @@ class ReliefConfig(Section):
     """Largest octave wavelength (lattice spacing); the relief is self-affine below it."""
     min_scale_m: float = Field(0.01, gt=0.0)
     """Smallest octave lattice spacing ever generated (detail floor)."""
+    roughness_target: Literal["total", "relief"] = "total"
+    """total: relief + craters together have the preset's median slope and Hurst exponent
+    (the relief completes the world's own crater roughness, lunarsim.terrain.roughness);
+    relief: the relief alone has them."""
 
     @model_validator(mode="after")
     def _custom(self):
@@ -125,19 +129,24 @@ class CraterConfig(Section):
 
 
 class BoulderConfig(Section):
-    """Boulders: SFD-driven rocks, clustered on young craters' ejecta (small height bumps)."""
+    """Boulders: rock fields on young craters' walls and ejecta, a sparse background."""
 
     enabled: bool = True
     model: Literal["nominal", "low", "high"] = "nominal"
-    """Background SFD N(>=D) per m^2 (synthterrain / VIPER): 3.0e-4 D^-2.482 (nominal),
+    """SFD N(>=D) per m^2 (synthterrain / VIPER): 3.0e-4 D^-2.482 (nominal),
     1.0e-4 D^-1.75457 (low), 2.0e-3 D^-2.6607 (high)."""
     d_min_m: float = Field(0.1, gt=0.0)
     d_max_m: float = Field(10.0, gt=0.0)
     ejecta_enhancement: float = Field(20.0, ge=0.0)
-    """Density on a fresh crater's ejecta (ring 1-2 R) relative to the background."""
+    """Density on a fresh crater's walls and ejecta (rho 0.6-2 R), in units of the SFD."""
     lifetime_myr: float = Field(300.0, gt=0.0)
-    """Rocky ejecta survive about 40-300 Myr; enhancement decays as exp(-age/lifetime)."""
+    """Rocky ejecta survive about 40-300 Myr; the density decays as exp(-age/lifetime)."""
+    background_fraction: float = Field(0.02, ge=0.0)
+    """Density of isolated boulders away from young craters, in units of the SFD."""
+    height_ratio: float = Field(0.5, gt=0.0, le=1.0)
+    """Boulder height / diameter (half-spheroid)."""
     min_host_crater_m: float = Field(20.0, gt=0.0)
+    """Smallest crater that excavates blocks (several regolith thicknesses deep)."""
     lod_min_cells: float = Field(2.0, gt=0.0)
 
     @model_validator(mode="after")

@@ -398,6 +398,14 @@ def _envelopes() -> NDArray[np.float64]:
     return np.maximum.accumulate(a[:, :, ::-1], axis=2)[:, :, ::-1].copy()
 
 
+@functools.lru_cache(maxsize=1)
+def erase_radius_table() -> NDArray[np.float64]:
+    """Per width bin, the rho beyond which the degraded erase weight is below ERASE_TAIL."""
+    env = _envelopes()[:, BASIS_ERASE]
+    idx = np.argmax(env < ERASE_TAIL, axis=1)
+    return RHO[np.minimum(idx, NRHO - 1)] + RHO_STEP
+
+
 def volume_balance() -> tuple[float, float]:
     """(cavity volume, rim + ejecta volume) of the fresh simple profile of unit depth and
     radius (volumes in units of R^2 x depth), integrated on the fine grid."""

@@ -77,3 +77,22 @@ class WorldMap:
     def max_radius_m(self) -> float:
         """Map radius of the antipode (pi R); points beyond it are not on the map."""
         return np.pi * self.radius_m
+
+
+class SiteGridMap:
+    """World-map coordinates of a site frame's grid nodes: ``grid_map(xs, ys) -> (X, Y)``
+    (:meth:`WorldMap.xy_from_site_grid`), plus the constants the compiled kernels use to
+    compute them per node (:attr:`geometry`)."""
+
+    def __init__(self, world_map: WorldMap, origin_pf: NDArray, pf_from_site: NDArray):
+        self.world_map = world_map
+        self.origin_pf = np.asarray(origin_pf, dtype=np.float64)
+        self.pf_from_site = np.asarray(pf_from_site, dtype=np.float64)
+        R = world_map.radius_m
+        m = world_map.map_from_pf
+        cols = [m @ (self.origin_pf / R)] + [m @ self.pf_from_site[:, k] / R for k in range(3)]
+        #: (R, origin/R, E/R, N/R, U/R) in the map's (east, north, up) axes: 13 numbers.
+        self.geometry = np.concatenate([[R], *cols])
+
+    def __call__(self, xs: NDArray, ys: NDArray) -> tuple[NDArray, NDArray]:
+        return self.world_map.xy_from_site_grid(self.origin_pf, self.pf_from_site, xs, ys)

@@ -27,21 +27,22 @@ from numpy.typing import NDArray
 from .craters import NRHO, RHO_STEP
 
 (C_A0, C_AX, C_AY, C_AZ, C_B0, C_BX, C_BY, C_BZ, C_RW, C_CX, C_CY, C_HW, C_CD, C_CR, C_CREF, C_D,
- C_UA, C_UB, C_UC, C_VA, C_VB, C_VC, NCOLS) = range(23)
-I_SB, I_ROW, I_RANK, NICOLS = range(4)
+ C_UA, C_UB, C_UC, C_VA, C_VB, C_VC, C_RE, NCOLS) = range(24)
+I_SB, I_ROW, I_RANK, I_PROF, NICOLS = range(5)
 
 _JIT = dict(nogil=True, cache=True, fastmath=False, error_model="numpy")
 
 
 def pack_craters(A: NDArray, B: NDArray, rw: NDArray, cx: NDArray, cy: NDArray, hw: NDArray,
                  cd: NDArray, cr: NDArray, cref: NDArray, d: NDArray, sbin: NDArray, row: NDArray,
-                 rank: NDArray, radius_m: float) -> tuple[NDArray, NDArray]:
+                 rank: NDArray, radius_m: float, erase_rho: NDArray | None = None) -> tuple[NDArray, NDArray]:
     """Pack per-crater arrays into the kernels' (P (n, NCOLS) float64, I (n, NICOLS) int32).
 
     A, B : (n, 4) coefficients (A0, Ax, Ay, Az) of u and v; rw : window radius (rho units);
     cx, cy : site-frame position of the centre [m]; hw : half-width of the window's bounding
     square [m]; cd, cr : basis coefficients [m]; cref : reference level [m]; d : diameter;
-    sbin, row, rank : width bin, complex row (-1: none), stamping rank.
+    sbin, row, rank : width bin, complex row (-1: none), stamping rank;
+    erase_rho : radius (rho units) beyond which the erase weight is zero (default: rw).
     Also stores u, v linearised about the centre (z ~ z_c + dz/dx dx + dz/dy dy) for the row
     spans of :func:`stamp_grid`.
     """
@@ -49,7 +50,8 @@ def pack_craters(A: NDArray, B: NDArray, rw: NDArray, cx: NDArray, cy: NDArray, 
     P = np.empty((n, NCOLS))
     P[:, C_A0:C_AZ + 1] = A
     P[:, C_B0:C_BZ + 1] = B
-    for c, v in ((C_RW, rw), (C_CX, cx), (C_CY, cy), (C_HW, hw), (C_CD, cd), (C_CR, cr), (C_CREF, cref), (C_D, d)):
+    for c, v in ((C_RW, rw), (C_CX, cx), (C_CY, cy), (C_HW, hw), (C_CD, cd), (C_CR, cr), (C_CREF, cref), (C_D, d),
+                 (C_RE, rw if erase_rho is None else np.minimum(erase_rho, rw))):
         P[:, c] = v
     R = float(radius_m)
     zc = np.sqrt(np.maximum(R * R - cx * cx - cy * cy, 0.0)) - R
@@ -59,7 +61,7 @@ def pack_craters(A: NDArray, B: NDArray, rw: NDArray, cx: NDArray, cy: NDArray, 
         P[:, cb] = K[:, 1] + K[:, 3] * zx
         P[:, cc] = K[:, 2] + K[:, 3] * zy
     I = np.empty((n, NICOLS), dtype=np.int32)
-    I[:, I_SB], I[:, I_ROW], I[:, I_RANK] = sbin, row, rank
+    I[:, I_SB], I[:, I_ROW], I[:, I_RANK], I[:, I_PROF] = sbin, row, rank, -1
     return P, I
 
 
@@ -99,16 +101,17 @@ def _apply(h, rho, P, I, k, tabs, crows):
 
 
 @numba.njit(**_JIT)
-def tile_lists(P, y0, res, ny, tile_rows):
-    """CSR (ptr, idx) of the craters whose window rows meet each row tile, in crater order."""
-    n = P.shape[0]
+def tile_rows_of(cy, hw, y0, res, ny, tile_rows):
+    """CSR (ptr, idx) of the items (centre row coordinate cy, half-height hw [m]) whose rows
+    meet each tile of ``tile_rows`` grid rows, in item order."""
+    n = cy.size
     ntiles = (ny + tile_rows - 1) // tile_rows
     cnt = np.zeros(ntiles + 1, dtype=np.int64)
     t0s = np.empty(n, dtype=np.int64)
     t1s = np.empty(n, dtype=np.int64)
     for k in range(n):
-        lo = int(np.ceil((P[k, C_CY] - P[k, C_HW] - y0) / res))
-        hi = int(np.floor((P[k, C_CY] + P[k, C_HW] - y0) / res))
+        lo = int(np.ceil((cy[k] - hw[k] - y0) / res))
+        hi = int(np.floor((cy[k] + hw[k] - y0) / res))
         if lo < 0:
             lo = 0
         if hi > ny - 1:
@@ -129,13 +132,48 @@ def tile_lists(P, y0, res, ny, tile_rows):
     return ptr, idx
 
 
+def tile_lists(P, y0, res, ny, tile_rows):
+    """CSR (ptr, idx) of the craters whose window rows meet each row tile, in crater order."""
+    return tile_rows_of(np.ascontiguousarray(P[:, C_CY]), np.ascontiguousarray(P[:, C_HW]), y0, res, ny, tile_rows)
+
+
 @numba.njit(parallel=True, **_JIT)
-def stamp_grid(h, z, x0, y0, res, P, I, tabs, crows, ptr, idx, tile_rows):
+def stamp_bumps(h, x0, y0, res, bx, by, br, bh, ptr, idx, tile_rows):
+    """Add half-spheroid bumps (centres bx, by, radii br, heights bh [m]) to the grid h
+    (nodes x0 + j res, y0 + i res), row tiles in parallel, bumps in order."""
+    ny, nx = h.shape
+    for t in numba.prange(ptr.size - 1):
+        r0 = t * tile_rows
+        r1 = min(ny, r0 + tile_rows)
+        for e in range(ptr[t], ptr[t + 1]):
+            k = idx[e]
+            r = br[k]
+            lo = max(r0, int(np.ceil((by[k] - r - y0) / res)))
+            hi = min(r1 - 1, int(np.floor((by[k] + r - y0) / res)))
+            for i in range(lo, hi + 1):
+                dy = y0 + i * res - by[k]
+                w2 = r * r - dy * dy
+                if w2 <= 0.0:
+                    continue
+                w = np.sqrt(w2)
+                j0 = max(0, int(np.ceil((bx[k] - w - x0) / res)))
+                j1 = min(nx - 1, int(np.floor((bx[k] + w - x0) / res)))
+                for j in range(j0, j1 + 1):
+                    dx = x0 + j * res - bx[k]
+                    q = 1.0 - (dx * dx + dy * dy) / (r * r)
+                    if q > 0.0:
+                        h[i, j] += bh[k] * np.sqrt(q)
+
+
+@numba.njit(parallel=True, **_JIT)
+def stamp_grid(h, z, x0, y0, res, P, I, tabs, crows, prof, ptr, idx, tile_rows):
     """Stamp craters onto the grid h (ny, nx) float64 in place (nodes x0 + j res, y0 + i res
     with sphere drops z (ny, nx)), row tiles in parallel, each applying its craters in order.
 
     The columns of a row are found from the linearised ellipse, inflated by 1 % and two
-    cells (more than the linearisation error), and every node is then tested exactly."""
+    cells (more than the linearisation error), and every node is then tested exactly.
+    Beyond its erase radius a crater only adds its profile; craters with I_PROF >= 0 read
+    it from their precomputed row ``prof[I_PROF]`` (float64, including any complex part)."""
     ny, nx = h.shape
     ntiles = ptr.size - 1
     for t in numba.prange(ntiles):
@@ -152,6 +190,8 @@ def stamp_grid(h, z, x0, y0, res, P, I, tabs, crows, ptr, idx, tile_rows):
             a0, ax, ay, az = P[k, C_A0], P[k, C_AX], P[k, C_AY], P[k, C_AZ]
             b0, bx, by, bz = P[k, C_B0], P[k, C_BX], P[k, C_BY], P[k, C_BZ]
             sb, cd, cr, cref, row = I[k, I_SB], P[k, C_CD], P[k, C_CR], P[k, C_CREF], I[k, I_ROW]
+            re2 = P[k, C_RE] * P[k, C_RE]
+            pk = I[k, I_PROF]
             lo = max(r0, int(np.ceil((cy - hw - y0) / res)))
             hi = min(r1 - 1, int(np.floor((cy + hw - y0) / res)))
             for i in range(lo, hi + 1):
@@ -174,8 +214,21 @@ def stamp_grid(h, z, x0, y0, res, P, I, tabs, crows, ptr, idx, tile_rows):
                     u = ur + ax * x + az * zz
                     v = vr + bx * x + bz * zz
                     q = u * u + v * v
-                    if q < rw2:
+                    if q < re2:
                         h[i, j] = _lookup(h[i, j], np.sqrt(q), sb, cd, cr, cref, row, tabs, crows)
+                    elif q < rw2:
+                        f = np.sqrt(q) * (1.0 / RHO_STEP)
+                        m = int(f)
+                        if m > NRHO - 2:
+                            m = NRHO - 2
+                        t = f - m
+                        if pk >= 0:
+                            p0 = prof[pk, m]
+                            h[i, j] += p0 + t * (prof[pk, m + 1] - p0)
+                        else:
+                            c0 = tabs[sb, 0, m]
+                            a0_ = tabs[sb, 1, m]
+                            h[i, j] += cd * (c0 + t * (tabs[sb, 0, m + 1] - c0)) + cr * (a0_ + t * (tabs[sb, 1, m + 1] - a0_))
 
 
 @numba.njit(**_JIT)
@@ -267,15 +320,6 @@ def resolve_guests(guests, gx, gy, gz, cell, P, I, tabs, crows, ptr, idx, cref, 
         obliterated[gk] = obl
 
 
-@numba.njit(**_JIT)
-def _bspline_weights(f):
-    """Uniform cubic B-spline weights of the 4 lattice nodes around fractional offset f."""
-    f2 = f * f
-    f3 = f2 * f
-    return ((1.0 - f) ** 3 / 6.0, (3.0 * f3 - 6.0 * f2 + 4.0) / 6.0,
-            (-3.0 * f3 + 3.0 * f2 + 3.0 * f + 1.0) / 6.0, f3 / 6.0)  # fmt: skip
-
-
 @numba.njit(parallel=True, **_JIT)
 def relief_points(X, Y, amp, cos_t, sin_t, inv_l, shift_u, shift_v, lat, off, i0, j0, ncol):
     """fBm relief sum_o amp[o] f_o(X, Y) at world-map points (flat arrays) [m].
@@ -285,29 +329,67 @@ def relief_points(X, Y, amp, cos_t, sin_t, inv_l, shift_u, shift_v, lat, off, i0
     the flat ``lat[off[o]:off[o+1]]`` (rows i0[o].., columns j0[o].., ncol[o] per row).
     """
     n = X.size
-    out = np.zeros(n)
+    out = np.empty(n)
     for p in numba.prange(n):
-        x = X[p]
-        y = Y[p]
-        acc = 0.0
-        for o in range(amp.size):
-            if amp[o] == 0.0:
-                continue
-            u = (cos_t[o] * x + sin_t[o] * y) * inv_l[o] + shift_u[o]
-            v = (cos_t[o] * y - sin_t[o] * x) * inv_l[o] + shift_v[o]
-            iu = int(np.floor(u))
-            iv = int(np.floor(v))
-            wu0, wu1, wu2, wu3 = _bspline_weights(u - iu)
-            wv0, wv1, wv2, wv3 = _bspline_weights(v - iv)
-            base = off[o] + (iv - 1 - i0[o]) * ncol[o] + (iu - 1 - j0[o])
-            nc = ncol[o]
-            s = 0.0
-            for a in range(4):
-                wv = wv0 if a == 0 else (wv1 if a == 1 else (wv2 if a == 2 else wv3))
-                r = base + a * nc
-                s += wv * (wu0 * lat[r] + wu1 * lat[r + 1] + wu2 * lat[r + 2] + wu3 * lat[r + 3])
-            acc += amp[o] * s
-        out[p] = acc
+        out[p] = _octaves(X[p], Y[p], amp, cos_t, sin_t, inv_l, shift_u, shift_v, lat, off, i0, j0, ncol)
+    return out
+
+
+@numba.njit(**_JIT, inline="always")
+def _octaves(x, y, amp, cos_t, sin_t, inv_l, shift_u, shift_v, lat, off, i0, j0, ncol):
+    acc = 0.0
+    sixth = 1.0 / 6.0
+    for o in range(amp.size):
+        if amp[o] == 0.0:
+            continue
+        u = (cos_t[o] * x + sin_t[o] * y) * inv_l[o] + shift_u[o]
+        v = (cos_t[o] * y - sin_t[o] * x) * inv_l[o] + shift_v[o]
+        fu = np.floor(u)
+        fv = np.floor(v)
+        a = u - fu
+        b = v - fv
+        a2, b2 = a * a, b * b
+        a3, b3 = a2 * a, b2 * b
+        u0 = (1.0 - a) * (1.0 - a) * (1.0 - a) * sixth
+        u1 = (3.0 * a3 - 6.0 * a2 + 4.0) * sixth
+        u2 = (-3.0 * a3 + 3.0 * a2 + 3.0 * a + 1.0) * sixth
+        u3 = a3 * sixth
+        v0 = (1.0 - b) * (1.0 - b) * (1.0 - b) * sixth
+        v1 = (3.0 * b3 - 6.0 * b2 + 4.0) * sixth
+        v2 = (-3.0 * b3 + 3.0 * b2 + 3.0 * b + 1.0) * sixth
+        v3 = b3 * sixth
+        nc = ncol[o]
+        r = off[o] + (np.int64(fv) - 1 - i0[o]) * nc + (np.int64(fu) - 1 - j0[o])
+        s0 = u0 * lat[r] + u1 * lat[r + 1] + u2 * lat[r + 2] + u3 * lat[r + 3]
+        r += nc
+        s1 = u0 * lat[r] + u1 * lat[r + 1] + u2 * lat[r + 2] + u3 * lat[r + 3]
+        r += nc
+        s2 = u0 * lat[r] + u1 * lat[r + 1] + u2 * lat[r + 2] + u3 * lat[r + 3]
+        r += nc
+        s3 = u0 * lat[r] + u1 * lat[r + 1] + u2 * lat[r + 2] + u3 * lat[r + 3]
+        acc += amp[o] * (v0 * s0 + v1 * s1 + v2 * s2 + v3 * s3)
+    return acc
+
+
+@numba.njit(parallel=True, **_JIT)
+def relief_grid(x0, y0, step, nx, ny, geo, amp, cos_t, sin_t, inv_l, shift_u, shift_v, lat, off, i0, j0, ncol):
+    """:func:`relief_points` on the site-frame grid x0 + j step, y0 + i step (ny, nx), with
+    the world-map coordinates of each node computed in place (azimuthal equidistant, as
+    :meth:`lunarsim.terrain.geo.WorldMap.xy_from_site_grid`): ``geo`` = (R, then the map-axis
+    components of origin / R and of the site axes E, N, U over R: 12 numbers)."""
+    out = np.empty((ny, nx))
+    R = geo[0]
+    for i in numba.prange(ny):
+        y = y0 + i * step
+        for j in range(nx):
+            x = x0 + j * step
+            z = np.sqrt(max(R * R - x * x - y * y, 0.0)) - R
+            pe = geo[1] + x * geo[4] + y * geo[7] + z * geo[10]
+            pn = geo[2] + x * geo[5] + y * geo[8] + z * geo[11]
+            pu = geo[3] + x * geo[6] + y * geo[9] + z * geo[12]
+            rh = np.sqrt(pe * pe + pn * pn)
+            f = np.arctan2(rh, pu) / rh * R if rh > 1e-300 else R
+            out[i, j] = _octaves(pe * f, pn * f, amp, cos_t, sin_t, inv_l, shift_u, shift_v, lat, off, i0, j0, ncol)
     return out
 
 

@@ -192,8 +192,23 @@ def kernel_params(cs: CraterSet, sel: NDArray, site: SiteFrame, radius_m: float,
     hw = cs.a[sel] * rw * 1.01 + 2.0 * (res_m or 0.0)
     P, I = kernels.pack_craters(A, B, rw, c[:, 0], c[:, 1], hw, sub.cd, sub.cr,
                                 cs.cref[sel] if cref is None else cref, cs.pop.d[sel], sb, row,
-                                cs.rank[sel], radius_m)
+                                cs.rank[sel], radius_m, erase_rho=morph.erase_radius_table()[sb])
     return P, I, np.ascontiguousarray(rows, dtype=np.float32)
+
+
+def profile_rows(P: NDArray, I: NDArray, crows: NDArray, res_m: float, min_cells: float = 16.0) -> NDArray[np.float64]:
+    """Precompute the combined profile rows of the craters whose window is at least
+    ``min_cells`` cells in radius (their many nodes read one row instead of two bases):
+    sets I[:, I_PROF] and returns the rows (m, NRHO) float64."""
+    big = np.nonzero(P[:, kernels.C_HW] >= min_cells * res_m)[0]
+    tabs = morph.basis_tables()
+    sb = I[big, kernels.I_SB]
+    rows = P[big, kernels.C_CD, None] * tabs[sb, morph.BASIS_DEPTH] + P[big, kernels.C_CR, None] * tabs[sb, morph.BASIS_RIM]
+    cx = I[big, kernels.I_ROW]
+    has = cx >= 0
+    rows[has] += crows[cx[has]]
+    I[big, kernels.I_PROF] = np.arange(big.size, dtype=np.int32)
+    return np.ascontiguousarray(rows, dtype=np.float64)
 
 
 def _sub_morph(mo: morph.Morphology, sel: NDArray) -> morph.Morphology:

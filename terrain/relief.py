@@ -30,7 +30,7 @@ from numpy.typing import NDArray
 from scipy import ndimage
 from scipy.interpolate import BSpline
 
-from lunarsim.rng import rng_for, zigzag
+from lunarsim.rng import generators_for, rng_for, zigzag
 
 from . import kernels
 from .config import ReliefConfig
@@ -161,7 +161,7 @@ class Relief:
         extra = np.sum(np.where(below, (w * A) ** 2, 0.0), axis=0)
         cols = np.nonzero(f >= 0)[0]
         wf = w[f[cols], cols]
-        w[f[cols], cols] = np.sqrt(wf**2 + extra[cols] / self.amplitudes[f[cols]] ** 2)
+        w[f[cols], cols] = np.sqrt(wf**2 + extra[cols] / np.maximum(self.amplitudes[f[cols]], 1e-300) ** 2)
         w = np.where(below, 0.0, w)
         if dem_res_m is not None:
             w = w * np.clip(1.0 - np.log2(L / dem_res_m), 0.0, 1.0)
@@ -181,12 +181,26 @@ class Relief:
     def lattice(self, o: int, i0: int, i1: int, j0: int, j1: int) -> NDArray:
         """Lattice coefficients of octave o, rows i0..i1-1 (V) and columns j0..j1-1 (U)."""
         out = np.empty((i1 - i0, j1 - j0))
-        for ti in range(i0 // TILE, (i1 - 1) // TILE + 1):
-            for tj in range(j0 // TILE, (j1 - 1) // TILE + 1):
+        tis = range(i0 // TILE, (i1 - 1) // TILE + 1)
+        tjs = range(j0 // TILE, (j1 - 1) // TILE + 1)
+        missing = [(ti, tj) for ti in tis for tj in tjs if (o, ti, tj) not in self._tiles]
+        fresh = {}
+        if missing:
+            # the streams of all missing tiles in one vectorised batch (same streams as rng_for)
+            keys = np.array([(1, o, zigzag(ti), zigzag(tj)) for ti, tj in missing], dtype=np.int64)
+            for (ti, tj), r in zip(missing, generators_for(self.seed, "terrain.relief", keys), strict=True):
+                t = r.standard_normal((TILE, TILE)) * self.coef_sigma
+                fresh[(ti, tj)] = t
+                if len(self._tiles) < 20000:
+                    self._tiles[(o, ti, tj)] = t
+        for ti in tis:
+            for tj in tjs:
+                t = fresh.get((ti, tj))
+                if t is None:
+                    t = self._tiles[(o, ti, tj)]
                 a0, a1 = max(i0, ti * TILE), min(i1, (ti + 1) * TILE)
                 b0, b1 = max(j0, tj * TILE), min(j1, (tj + 1) * TILE)
-                out[a0 - i0:a1 - i0, b0 - j0:b1 - j0] = self._tile(o, ti, tj)[
-                    a0 - ti * TILE:a1 - ti * TILE, b0 - tj * TILE:b1 - tj * TILE]
+                out[a0 - i0:a1 - i0, b0 - j0:b1 - j0] = t[a0 - ti * TILE:a1 - ti * TILE, b0 - tj * TILE:b1 - tj * TILE]
         return out
 
     def octave(self, o: int, X: NDArray, Y: NDArray) -> NDArray:
@@ -228,14 +242,21 @@ class Relief:
     def _coefficients(self, o: int, I: NDArray, J: NDArray) -> NDArray:
         """Lattice coefficients of octave o at integer (row I, column J) arrays."""
         ti, tj = I // TILE, J // TILE
-        keys, inv = np.unique(np.stack([ti, tj]), axis=1, return_inverse=True)
+        keys, inv = np.unique(ti * (1 << 32) + (tj + (1 << 31)), return_inverse=True)
+        kti = keys >> 32
+        ktj = (keys & 0xFFFFFFFF) - (1 << 31)
+        missing = [(int(a), int(b)) for a, b in zip(kti, ktj, strict=True) if (o, int(a), int(b)) not in self._tiles]
+        fresh = {}
+        if missing:
+            idx = np.array([(1, o, zigzag(a), zigzag(b)) for a, b in missing], dtype=np.int64)
+            for key, r in zip(missing, generators_for(self.seed, "terrain.relief", idx), strict=True):
+                fresh[key] = r.standard_normal((TILE, TILE)) * self.coef_sigma
+                if len(self._tiles) < 20000:
+                    self._tiles[(o, *key)] = fresh[key]
+        stack = np.stack([fresh.get((int(a), int(b))) if (int(a), int(b)) in fresh else self._tiles[(o, int(a), int(b))]
+                          for a, b in zip(kti, ktj, strict=True)])
         inv = inv.ravel()
-        out = np.empty(I.size)
-        for k in range(keys.shape[1]):
-            m = inv == k
-            tile = self._tile(o, int(keys[0, k]), int(keys[1, k]))
-            out[m] = tile[I[m] - keys[0, k] * TILE, J[m] - keys[1, k] * TILE]
-        return out
+        return stack[inv, I - kti[inv] * TILE, J - ktj[inv] * TILE]
 
     # ------------------------------------------------------------------ evaluation
     def at_points(self, X: NDArray, Y: NDArray, res_m: NDArray | float, dem_res_m: float | None = None) -> NDArray:
@@ -257,23 +278,13 @@ class Relief:
                 flat[sel] += self.amplitudes[o] * W[o, sel] * self.octave(o, Xf[sel], Yf[sel])
         return out
 
-    def on_grid(self, X: NDArray, Y: NDArray, res_m: float, dem_res_m: float | None = None) -> NDArray[np.float64]:
-        """Relief [m] at world-map points (X, Y) (equal shapes, e.g. a patch grid's nodes), all
-        band-limited at one resolution ``res_m``, evaluated exactly per point by the
-        compiled kernel (the same values as :meth:`at_points`)."""
-        X = np.ascontiguousarray(X, dtype=np.float64)
-        Y = np.ascontiguousarray(Y, dtype=np.float64)
-        amp = self.amplitudes * self.weights(res_m, dem_res_m)
-        if X.size == 0 or not np.any(amp > 0):
-            return np.zeros(X.shape)
-        active = np.nonzero(amp > 0)[0]
-        xs = np.array([X.min(), X.max()])
-        ys = np.array([Y.min(), Y.max()])
+    def _lattices(self, xs: NDArray, ys: NDArray, amp: NDArray) -> tuple:
+        """Dense lattices (flat, with offsets, first rows/columns and widths) of the octaves
+        with amp > 0 covering the world-map box [xs] x [ys] (min, max)."""
         cu, su = np.cos(self.theta), np.sin(self.theta)
         parts, off, i0s, j0s, ncol = [], [0], [], [], []
         for o in range(amp.size):
-            if o not in active:
-                parts.append(np.zeros(0))
+            if amp[o] == 0:
                 i0s.append(0)
                 j0s.append(0)
                 ncol.append(1)
@@ -289,9 +300,111 @@ class Relief:
             j0s.append(b0)
             ncol.append(b1 - b0)
             off.append(off[-1] + lat.size)
-        flat = np.concatenate(parts)
-        out = kernels.relief_points(
-            X.ravel(), Y.ravel(), amp, cu, su, 1.0 / self.wavelengths, self.shift[:, 0], self.shift[:, 1],
-            flat, np.asarray(off, np.int64), np.asarray(i0s, np.int64), np.asarray(j0s, np.int64),
-            np.asarray(ncol, np.int64))
-        return out.reshape(X.shape)
+        flat = np.concatenate(parts) if parts else np.zeros(1)
+        return (amp, cu, su, 1.0 / self.wavelengths, self.shift[:, 0].copy(), self.shift[:, 1].copy(), flat,
+                np.asarray(off, np.int64), np.asarray(i0s, np.int64), np.asarray(j0s, np.int64),
+                np.asarray(ncol, np.int64))
+
+    def _kernel(self, X: NDArray, Y: NDArray, amp: NDArray) -> NDArray[np.float64]:
+        """sum_o amp[o] f_o at world-map points (X, Y) by the compiled kernel."""
+        X = np.ascontiguousarray(X, dtype=np.float64)
+        Y = np.ascontiguousarray(Y, dtype=np.float64)
+        lat = self._lattices(np.array([X.min(), X.max()]), np.array([Y.min(), Y.max()]), amp)
+        return kernels.relief_points(X.ravel(), Y.ravel(), *lat).reshape(X.shape)
+
+    def on_grid(self, xy_of, x: NDArray, y: NDArray, res_m: float, dem_res_m: float | None = None) -> NDArray[np.float64]:
+        """Relief [m] on a regular patch grid (len(y), len(x)), band-limited at ``res_m``.
+
+        ``xy_of(xs, ys) -> (X, Y)`` gives the world-map coordinates of the grid nodes
+        (xs[None, :], ys[:, None]); a :class:`~lunarsim.terrain.geo.SiteGridMap` lets the
+        kernel compute them per node. Octaves with a lattice spacing L of at least
+        OVERSAMPLE x 2^m cells are evaluated exactly on the sub-grid of step 2^m cells, and
+        the sub-grids are merged coarse to fine by 2x interpolation with the 8-tap
+        Dubuc-Deslauriers filter; as every octave is sampled at >= OVERSAMPLE points per
+        lattice spacing, that reproduces the exact values (:meth:`at_points`) to ~1e-5 of
+        their amplitude (< 0.1 mm for the presets), whatever the patch. Finer octaves are
+        evaluated at every node.
+        """
+        nx, ny = x.size, y.size
+        amp = self.amplitudes * self.weights(res_m, dem_res_m)
+        active = np.nonzero(amp > 0)[0]
+        if active.size == 0:
+            return np.zeros((ny, nx))
+        level = np.maximum(np.floor(np.log2(self.wavelengths / (OVERSAMPLE * res_m))), 0).astype(int)
+        top = int(level[active].max())
+        acc = None
+        pad = _PAD
+        geo = getattr(xy_of, "geometry", None)
+        for m in range(top, -1, -1):
+            f = 2**m
+            jx = np.arange(-pad, -(-(nx - 1) // f) + pad + 1)
+            jy = np.arange(-pad, -(-(ny - 1) // f) + pad + 1)
+            here = active[level[active] == m]
+            if here.size:
+                xs, ys = x[0] + jx * f * res_m, y[0] + jy * f * res_m
+                a = np.where(np.isin(np.arange(amp.size), here), amp, 0.0)
+                # the lattices must cover the map box of the sub-grid: its edges suffice
+                ex = np.concatenate([xs[:: max(1, xs.size // 32)], xs[-1:]])
+                ey = np.concatenate([ys[:: max(1, ys.size // 32)], ys[-1:]])
+                bx = np.concatenate([xy_of(ex, ys[[0, -1]])[0].ravel(), xy_of(xs[[0, -1]], ey)[0].ravel()])
+                by = np.concatenate([xy_of(ex, ys[[0, -1]])[1].ravel(), xy_of(xs[[0, -1]], ey)[1].ravel()])
+                lat = self._lattices(np.array([bx.min(), bx.max()]), np.array([by.min(), by.max()]), a)
+                if geo is not None:
+                    cur = kernels.relief_grid(float(xs[0]), float(ys[0]), f * res_m, xs.size, ys.size, geo, *lat)
+                else:
+                    X, Y = xy_of(xs, ys)
+                    cur = kernels.relief_points(X.ravel(), Y.ravel(), *lat).reshape(X.shape)
+            else:
+                cur = np.zeros((jy.size, jx.size))
+            if acc is not None:
+                cur += _upsample2(acc)[pad:pad + jy.size, pad:pad + jx.size]
+            acc = cur
+        return acc[pad:pad + ny, pad:pad + nx]
+
+
+#: Octaves are sampled at least this many times per lattice spacing on patch sub-grids.
+OVERSAMPLE = 16
+_PAD = 4
+
+#: Half-sample interpolation taps (8-tap windowed-sinc, Dubuc-Deslauriers order 8).
+_HALF_TAPS = np.array([-5.0, 49.0, -245.0, 1225.0]) / 2048.0
+
+
+def _up1(a: NDArray, axis: int) -> NDArray:
+    """2x upsampling along one axis (slices along that axis, no transposed copies)."""
+    n = a.shape[axis]
+
+    def s(i0, i1, step=1):
+        idx = [slice(None)] * a.ndim
+        idx[axis] = slice(i0, i1, step)
+        return tuple(idx)
+
+    shape = list(a.shape)
+    shape[axis] = 2 * n - 1
+    out = np.empty(shape)
+    out[s(0, None, 2)] = a
+    mid = out[s(1, None, 2)]  # view: midpoints written in place
+    np.add(a[s(0, n - 1)], a[s(1, n)], out=mid)
+    mid *= 0.5
+    if n >= 8:
+        t = _HALF_TAPS
+        k = n - 1  # number of midpoints; interior ones j = 3 .. k-4 use a[j-3 .. j+4]
+        m = np.add(a[s(3, n - 4)], a[s(4, n - 3)])
+        m *= t[3]
+        tmp = np.empty_like(m)
+        for tap, lo, hi in ((t[2], (2, n - 5), (5, n - 2)), (t[1], (1, n - 6), (6, n - 1)),
+                            (t[0], (0, n - 7), (7, n))):
+            np.add(a[s(*lo)], a[s(*hi)], out=tmp)
+            tmp *= tap
+            m += tmp
+        mid[s(3, k - 3)] = m
+    if n >= 4:
+        for j in (1, 2, k - 3, k - 2) if n >= 8 else range(1, n - 2):
+            if 1 <= j <= n - 3:
+                mid[s(j, j + 1)] = (9.0 * (a[s(j, j + 1)] + a[s(j + 1, j + 2)]) - (a[s(j - 1, j)] + a[s(j + 2, j + 3)])) / 16.0
+    return out
+
+
+def _upsample2(a: NDArray) -> NDArray:
+    """2x upsampling of a grid (nodes kept, midpoints by 4-tap Keys cubic)."""
+    return _up1(_up1(a, 1), 0)

@@ -41,7 +41,7 @@ from . import population as popm
 from .catalog import CraterCatalog
 from .config import TerrainConfig
 from .degradation import CraterHistory, visibility_threshold
-from .geo import WorldMap
+from .geo import SiteGridMap, WorldMap
 from .patch import HeightPatch
 from .population import BAND_OFFSET, CELL_DIAMETERS, CraterSet, Population
 from .relief import Relief
@@ -50,10 +50,13 @@ from .sfd import CraterSFD
 log = logging.getLogger(__name__)
 
 BYTES_PER_NODE = 96  # map coordinates, sphere drop, relief, crater layer, heights, temporaries
-TAIL_CELLS = 1e-3  # profile tails below 1e-3 cell are cut (per crater, same at every patch)
+TAIL_CELLS = 5e-3  # profile tails below 5e-3 cell are cut (per crater, same at every patch)
 TILE_ROWS = 16
 #: Hosts of hosts lie within twice the largest window of a band: population margin in 2^b.
 HOST_MARGIN = 2.0 * popm.WINDOW_REACH
+#: Calibrated relief amplitudes per (terrain config, seed, radius), shared by the worlds of a
+#: process (a pure function of those).
+_ROUGHNESS_CACHE: dict[tuple, tuple[dict, NDArray]] = {}
 
 
 def _as_config(terrain_config: TerrainConfig | Mapping[str, Any] | None) -> TerrainConfig:
@@ -84,6 +87,24 @@ def available_memory_bytes() -> int:
         return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
     except (ValueError, OSError, AttributeError):
         return 8 << 30
+
+
+def _crest_heights(h: NDArray, site: SiteFrame, x: NDArray, y: NDArray, res: float, c: NDArray, e1: NDArray,
+                   e2: NDArray, a: NDArray, b: NDArray, n_az: int = 16) -> NDArray[np.float64]:
+    """Mean height of the grid h (radial heights, nodes x, y) along ellipses (site centre c,
+    axes e1, e2 of semi-axes a, b): NaN where the ellipse leaves the grid."""
+    from scipy.ndimage import map_coordinates
+
+    phi = 2 * np.pi * np.arange(n_az) / n_az
+    px = c[:, 0, None] + a[:, None] * np.cos(phi) * e1[:, 0, None] + b[:, None] * np.sin(phi) * e2[:, 0, None]
+    py = c[:, 1, None] + a[:, None] * np.cos(phi) * e1[:, 1, None] + b[:, None] * np.sin(phi) * e2[:, 1, None]
+    fj, fi = (px - x[0]) / res, (py - y[0]) / res
+    inside = ((fj >= 0) & (fj <= x.size - 1) & (fi >= 0) & (fi <= y.size - 1)).all(axis=1)
+    out = np.full(c.shape[0], np.nan)
+    if np.any(inside):
+        v = map_coordinates(h, [fi[inside].ravel(), fj[inside].ravel()], order=1, mode="nearest")
+        out[inside] = v.reshape(-1, n_az).mean(axis=1)
+    return out
 
 
 class World:
@@ -118,6 +139,25 @@ class World:
 
             self.dem = Dem(cfg.dem, self.radius_m)
         self._cells: dict[tuple[int, int, int], Population] = {}
+        self.roughness: dict | None = None
+        self._relief_ready = not (cfg.relief.enabled and self.sfd is not None
+                                  and cfg.relief.roughness_target == "total")
+
+    def _ready(self) -> None:
+        """Calibrate the relief against the crater roughness before the first height."""
+        if self._relief_ready:
+            return
+        self._relief_ready = True
+        from .roughness import calibrate
+
+        key = (self.config.model_dump_json(), self.seed, self.radius_m)
+        got = _ROUGHNESS_CACHE.get(key)
+        if got is None:
+            got = (calibrate(self), self.relief.amplitudes.copy())
+            if len(_ROUGHNESS_CACHE) > 64:
+                _ROUGHNESS_CACHE.clear()
+            _ROUGHNESS_CACHE[key] = got
+        self.roughness, self.relief.amplitudes = got[0], got[1].copy()
 
     # ------------------------------------------------------------------ geometry helpers
     def _center(self, center: ArrayLike) -> tuple[float, float]:
@@ -209,15 +249,20 @@ class World:
 
     # ------------------------------------------------------------------ catalog
     def _catalog_rows(self, cs: CraterSet, sel: NDArray, *, depth: NDArray, rim: NDArray, crest: NDArray,
-                      visible: NDArray) -> CraterCatalog:
+                      visible: NDArray, rim_plane_m: NDArray | None = None) -> CraterCatalog:
+        """Catalog rows; the rim-plane height is ``rim_plane_m`` where finite (measured on a
+        patch), else relief (at D / 8) + DEM + reference level + lift + rim height."""
         pop = cs.pop.take(sel)
         unit = cs.unit[sel]
         lat = np.arcsin(np.clip(unit[:, 2], -1, 1))
         lon = np.arctan2(unit[:, 1], unit[:, 0])
-        base = self.relief.at_points(pop.X, pop.Y, pop.d / 8, self._dem_res())
-        if self.dem is not None:
-            base = base + self.dem.at(lat, lon)
-        h = base + cs.cref[sel] + cs.lift[sel] + rim
+        h = np.full(sel.size, np.nan) if rim_plane_m is None else np.array(rim_plane_m, dtype=np.float64)
+        todo = np.nonzero(~np.isfinite(h))[0]
+        if todo.size:
+            base = self.relief.at_points(pop.X[todo], pop.Y[todo], pop.d[todo] / 8, self._dem_res())
+            if self.dem is not None:
+                base = base + self.dem.at(lat[todo], lon[todo])
+            h[todo] = base + cs.cref[sel][todo] + cs.lift[sel][todo] + rim[todo]
         center = unit * (self.radius_m + h)[:, None]
         return CraterCatalog(id=pop.id, lat_rad=lat, lon_rad=lon, center_pf=center, diameter_m=pop.d,
                              depth_m=depth, rim_height_m=rim, age_gyr=pop.age_gyr, degradation=cs.kt[sel],
@@ -236,6 +281,7 @@ class World:
         """
         if self.sfd is None:
             return CraterCatalog.empty()
+        self._ready()
         dmin = self.config.craters.d_min_m if min_diameter_m is None else float(min_diameter_m)
         if not dmin > 0:
             raise InputError(f"min_diameter_m = {min_diameter_m!r}: expected > 0")
@@ -300,31 +346,35 @@ class World:
         resolution_m : float
             Node spacing [m], > 0.
         """
+        self._ready()
+        return self._build_patch(center, extent_m, resolution_m)
+
+    def crater_patch(self, center: ArrayLike, extent_m: float | tuple[float, float], resolution_m: float) -> HeightPatch:
+        """:meth:`patch` of the crater layer alone (no relief, DEM or boulders)."""
+        return self._build_patch(center, extent_m, resolution_m, relief=False)
+
+    def _build_patch(self, center, extent_m, resolution_m, *, relief: bool = True) -> HeightPatch:
+        """The patch (``relief=False``: the crater layer alone, without a catalog)."""
         _, _, nx, ny = self._check_patch_args(extent_m, resolution_m)
         res = float(resolution_m)
         lat, lon = self._center(center)
         site = SiteFrame.at_latlon(lat, lon, body=self.body)
         x = (np.arange(nx) - (nx - 1) / 2) * res
         y = (np.arange(ny) - (ny - 1) / 2) * res
-        M = site.pf_from_site.as_matrix()
-        X, Y = self.map.xy_from_site_grid(site.origin_pf, M, x, y)
-        h = self.relief.on_grid(X, Y, res, self._dem_res())
-        del X, Y
-        if self.dem is not None:
+        xy_of = SiteGridMap(self.map, site.origin_pf, site.pf_from_site.as_matrix())
+        h = self.relief.on_grid(xy_of, x, y, res, self._dem_res()) if relief else np.zeros((ny, nx))
+        if self.dem is not None and relief:
             h += self._dem_on_grid(site, x, y)
         R = self.radius_m
         zs = np.sqrt(np.maximum(R * R - x[None, :] ** 2 - y[:, None] ** 2, 0.0)) - R
         ids, ncr, cat = np.zeros(0, np.int64), 0, CraterCatalog.empty()
         d_lod = max(self.config.craters.lod_min_cells * res, self.config.craters.d_min_m)
         if self.sfd is not None:
-            ids, cat = self._stamp_patch(h, zs, site, x, y, res, d_lod)
+            ids, cat = self._stamp_patch(h, zs, site, x, y, res, d_lod, catalog=relief)
             ncr = ids.size
         nb = 0
-        if self.config.boulders.enabled:
+        if self.config.boulders.enabled and relief:
             from .boulders import add_boulders
-
-            def xy_of(xs, ys):
-                return self.map.xy_from_site_grid(site.origin_pf, M, xs, ys)
 
             nb = add_boulders(self, h, site, x, y, res, xy_of)
         r2 = x[None, :] ** 2 + y[:, None] ** 2
@@ -372,7 +422,7 @@ class World:
         P, I, rows = popm.kernel_params(cs, sel, site, self.radius_m, res_m=res, tail_m=TAIL_CELLS * res)
         return sel, P, I, rows
 
-    def _stamp_patch(self, h, zs, site, x, y, res, d_lod) -> tuple[NDArray[np.int64], CraterCatalog]:
+    def _stamp_patch(self, h, zs, site, x, y, res, d_lod, *, catalog: bool = True) -> tuple[NDArray[np.int64], CraterCatalog]:
         M = site.pf_from_site.as_matrix()
 
         def xy_of(xs, ys):
@@ -392,23 +442,32 @@ class World:
         inside = (cx + hw >= x[0]) & (cx - hw <= x[-1]) & (cy + hw >= y[0]) & (cy - hw <= y[-1])
         sel, P, I = sel[inside], np.ascontiguousarray(P[inside]), np.ascontiguousarray(I[inside])
         layer = np.zeros(h.shape)
+        prof = popm.profile_rows(P, I, rows, res)
         ptr, idx = kernels.tile_lists(P, float(y[0]), res, h.shape[0], TILE_ROWS)
-        kernels.stamp_grid(layer, zs, float(x[0]), float(y[0]), res, P, I, morph.basis_tables(), rows, ptr, idx, TILE_ROWS)
+        kernels.stamp_grid(layer, zs, float(x[0]), float(y[0]), res, P, I, morph.basis_tables(), rows, prof, ptr,
+                           idx, TILE_ROWS)
         h += layer
         del layer
         log.debug("stamped %d craters (D >= %.3g m)", sel.size, d_lod)
-        cat = self._lod_catalog(cs, sel, res)
+        if not catalog:
+            return np.sort(cs.pop.id[sel]), CraterCatalog.empty()
+        cat = self._lod_catalog(cs, sel, res, h, site, x, y)
         order = np.argsort(cat.id, kind="stable")
         return np.asarray(cat.id)[order], cat.subset(order)
 
-    def _lod_catalog(self, cs: CraterSet, sel: NDArray, res: float) -> CraterCatalog:
-        """Catalog rows of craters ``sel`` with depth/rim/crest/visibility as stamped at ``res``."""
+    def _lod_catalog(self, cs: CraterSet, sel: NDArray, res: float, h: NDArray, site: SiteFrame, x: NDArray,
+                     y: NDArray) -> CraterCatalog:
+        """Catalog rows of craters ``sel`` with depth/rim/crest/visibility as stamped at ``res``;
+        the rim plane at the mean height of the patch along the rim crest where it is inside."""
         sub = popm._sub_morph(cs.morph, sel)
         s = morph.total_width(cs.kt[sel], cs.pop.d[sel] / 2, morph.cell_sigma(res))
         depth, rim, crest = sub.measured(s)
         thr = visibility_threshold(self.config.craters.visible_depth_to_diameter, sub.depth_fresh / sub.d)
         visible = (depth >= thr * sub.d) & ~cs.obliterated[sel]
-        return self._catalog_rows(cs, sel, depth=depth, rim=rim, crest=crest, visible=visible)
+        plane = _crest_heights(h, site, x, y, res, popm.site_coords(site, cs.unit[sel], self.radius_m),
+                               site.vector_from_pf(cs.e_major[sel]), site.vector_from_pf(cs.e_minor[sel]),
+                               cs.a[sel] * crest, cs.b[sel] * crest)
+        return self._catalog_rows(cs, sel, depth=depth, rim=rim, crest=crest, visible=visible, rim_plane_m=plane)
 
     # ------------------------------------------------------------------ points
     def height_at(self, lat_rad: ArrayLike, lon_rad: ArrayLike, resolution_m: float) -> NDArray[np.float64]:
@@ -423,6 +482,7 @@ class World:
         res = float(resolution_m)
         if not (math.isfinite(res) and res > 0):
             raise InputError(f"resolution_m = {resolution_m!r}: expected a finite number > 0 m")
+        self._ready()
         shape = lat.shape
         lat, lon = lat.ravel(), lon.ravel()
         unit = latlon_to_pf(lat, lon, 0.0, radius_m=1.0)
