@@ -110,8 +110,10 @@ class AlbedoMapConfig(Section):
     """Wavelength of the largest maria/highland noise octave."""
     edge_width: float = Field(0.15, gt=0.0, le=5.0)
     """Width of the mare/highland transition in units of the noise standard deviation."""
-    detail_amplitude: float = Field(0.05, ge=0.0, lt=1.0)
-    """Relative amplitude of the small-scale albedo texture (0: none)."""
+    detail_amplitude: float = Field(0.0, ge=0.0, lt=1.0)
+    """Relative amplitude of an isotropic small-scale albedo texture (random plane waves;
+    default 0: the brightness variations come from geology, the mare/highland units and the
+    crater maturity of ``terrain.maturity``)."""
     detail_size_m: float = Field(200.0, gt=0.0)
     """Wavelength of the largest small-scale texture octave."""
     octaves: int = Field(6, ge=1, le=16)

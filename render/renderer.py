@@ -68,12 +68,17 @@ def _bsdf_for(render: RenderConfig, mesh: TerrainMesh, seed: int):
         return mi.load_dict({"type": "diffuse", "reflectance": {"type": "uniform", "value": 0.12}}), {}
     attrs: dict[str, NDArray] = {}
     scale = None
+    values = None
     if phot.albedo_map.enabled:
         from .albedo import vertex_albedo
 
-        attrs[photometry.VERTEX_ALBEDO] = vertex_albedo(
+        values = vertex_albedo(
             mesh.vertices_site, mesh.site, seed=seed, config=phot.albedo_map, resolution_m=mesh.resolution_m
         )
+    if mesh.albedo is not None:  # the terrain's geology (crater maturity)
+        values = mesh.albedo if values is None else values * mesh.albedo
+    if values is not None:
+        attrs[photometry.VERTEX_ALBEDO] = np.asarray(values, dtype=np.float32)
         scale = {"type": "mesh_attribute", "name": photometry.VERTEX_ALBEDO}
     return photometry.make_bsdf(phot, albedo_scale=scale, mi=mi), attrs
 

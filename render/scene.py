@@ -42,6 +42,9 @@ class TerrainMesh:
     site : SiteFrame
     resolution_m : float
         Typical edge length [m] (pixel-footprint tolerances).
+    albedo : (N,) float32 or None
+        Per-vertex albedo multiplier of the terrain's geology (``HeightPatch.albedo``: crater
+        maturity); None: none.
     """
 
     vertices_site: NDArray[np.float64]
@@ -49,6 +52,7 @@ class TerrainMesh:
     vertex_normals: NDArray[np.float32] | None
     site: SiteFrame
     resolution_m: float
+    albedo: NDArray[np.float32] | None = None
 
     @classmethod
     def from_patch(cls, patch: Any) -> TerrainMesh:
@@ -66,7 +70,12 @@ class TerrainMesh:
         if f.ndim != 2 or f.shape[1] != 3 or len(f) < 1 or f.min() < 0 or f.max() >= len(v):
             raise InputError(f"patch mesh faces have shape {f.shape}: expected (M, 3) indices into the vertices")
         res = float(getattr(patch, "resolution_m", 0.0) or _edge_length(v, f))
-        return cls(v, f, None if n is None else np.asarray(n, dtype=np.float32), patch.site, res)
+        alb = getattr(patch, "albedo", None)
+        if alb is not None:
+            alb = np.asarray(alb, dtype=np.float32).reshape(-1)
+            if alb.size != len(v):
+                raise InputError(f"patch albedo has {alb.size} values: expected one per vertex ({len(v)})")
+        return cls(v, f, None if n is None else np.asarray(n, dtype=np.float32), patch.site, res, alb)
 
     def offset(self) -> NDArray[np.float64]:
         """Render-frame origin in the site frame: centre of the bounding box [m]."""

@@ -53,8 +53,9 @@ from lunarsim.frames import direction_from_elevation_azimuth
 
 log = logging.getLogger(__name__)
 
-#: Rim-crest search window of a radial profile, rho = r / R in the ellipse metric.
-CREST_RHO = (0.6, 1.6)
+#: Rim-crest search window of a radial profile, rho = r / R in the ellipse metric (diffusion
+#: moves the crest of a degraded crater out to ~1.8 R).
+CREST_RHO = (0.6, 2.0)
 #: The floor is sought in the azimuthally averaged profile over rho <= FLOOR_RHO_MAX.
 FLOOR_RHO_MAX = 0.5
 #: Far-field ("surroundings") annulus, rho in [SURROUNDINGS_RHO[0], SURROUNDINGS_RHO[1]].
@@ -247,10 +248,15 @@ def _crest(z: NDArray, rho: NDArray) -> tuple[NDArray, NDArray]:
     return np.take_along_axis(z, k[..., None], -1)[..., 0], rho[k]
 
 
-def _reduce(z: NDArray, rho: NDArray) -> dict[str, NDArray]:
+def _reduce(z: NDArray, rho: NDArray, crest: str = "profile") -> dict[str, NDArray]:
     """Crest, floor and surroundings of profiles z (n, n_az, n_rho)."""
-    ch, cr = _crest(z, rho)
     mean_profile = z.mean(axis=1)
+    if crest not in ("profile", "mean"):
+        raise ValueError(f"crest = {crest!r}: expected 'profile' or 'mean'")
+    if crest == "mean":
+        ch, cr = _crest(mean_profile[:, None, :], rho)
+    else:
+        ch, cr = _crest(z, rho)
     floor = mean_profile[:, rho <= FLOOR_RHO_MAX + 1e-9].min(axis=1)
     ring = (rho >= SURROUNDINGS_RHO[0] - 1e-9) & (rho <= SURROUNDINGS_RHO[1] + 1e-9)
     sur = np.median(z[:, :, ring].reshape(z.shape[0], -1), axis=1)
@@ -259,7 +265,7 @@ def _reduce(z: NDArray, rho: NDArray) -> dict[str, NDArray]:
 
 
 def measure_craters(patch, catalog, *, n_azimuth: int = 16, rho_step: float = 0.05,
-                    rho_max: float = 3.0) -> CraterMeasurements:
+                    rho_max: float = 3.0, crest: str = "profile") -> CraterMeasurements:
     """Measure depth, rim height, d/D and crest diameter of catalog craters on a DEM patch.
 
     The topographic-profile method (Pike 1977; Stopar et al. 2017). For each crater the
@@ -269,10 +275,12 @@ def measure_craters(patch, catalog, *, n_azimuth: int = 16, rho_step: float = 0.
     above the sphere (:func:`surface_heights`) by bilinear interpolation at the points
     centre + rho (a cos phi e_major + b sin phi e_minor), rho = 0, rho_step, ..., rho_max.
 
-    * rim crest of a profile: its largest sample over 0.6 <= rho <= 1.6 (so crest rho is a
+    * rim crest of a profile: its largest sample over 0.6 <= rho <= 2.0 (so crest rho is a
       multiple of rho_step: crest diameters carry up to +-rho_step/2 quantisation; on the demo
       terrain rho_step 0.05 gives 1.2 % rms against rho_step 0.01, 0.025 gives 0.4 %);
-    * crest height = mean over azimuths of the crest heights; crest rho = their median;
+    * crest height = mean over azimuths of the crest heights; crest rho = their median
+      (``crest="mean"``: the crest of the azimuthally averaged profile instead: less biased
+      upward by small-scale roughness, which lifts each profile's maximum);
     * floor = minimum over rho <= 0.5 of the azimuthally averaged profile;
     * surroundings = median of all samples with 2.5 <= rho <= 3.0;
     * depth = crest height - floor; rim height = crest height - surroundings;
@@ -312,7 +320,7 @@ def measure_craters(patch, catalog, *, n_azimuth: int = 16, rho_step: float = 0.
     for k0 in range(0, todo.size, step):
         sl = todo[k0:k0 + step]
         z, inside[sl] = _sample(h, patch, [e[sl] for e in ell], rho, phi)
-        for k, v in _reduce(z, rho).items():
+        for k, v in _reduce(z, rho, crest).items():
             out[k][sl] = v
     depth = out["crest_height_m"] - out["floor_m"]
     return CraterMeasurements(

@@ -78,7 +78,8 @@ class CraterConfig(Section):
     N(>=D) = C D^K; table: a CSV of N(>=D). Without the equilibrium cap, power_law and table
     are the *visible* population (PANGU's convention)."""
     surface_age_gyr: float = Field(3.5, gt=0.0, le=4.5)
-    d_min_m: float = Field(2.0, gt=0.0)
+    d_min_m: float = Field(0.5, gt=0.0)
+    """Smallest crater [m]; patches stamp craters of at least ``lod_min_cells`` cells."""
     d_max_m: float = Field(100_000.0, gt=0.0)
     """Largest crater [m]: 100 km covers the complex craters with central peaks (peak-ring
     basins, above ~150 km, are not modelled)."""
@@ -155,6 +156,30 @@ class BoulderConfig(Section):
         return self
 
 
+class MaturityConfig(Section):
+    """Optical maturity: fresh craters and their ejecta are brighter than the mature regolith
+    and fade as space weathering and gardening mature them (albedo multiplier of the patch)."""
+
+    enabled: bool = True
+    fresh_brightening: float = Field(0.8, ge=0.0, le=5.0)
+    """Albedo increase of a fresh crater's interior and proximal ejecta (0.8: 1.8 x the mature
+    albedo; fresh mare craters are 1.5-2x brighter in LROC WAC normal albedo)."""
+    timescale_gyr: float = Field(1.0, gt=0.0, le=10.0)
+    """e-folding time of the brightening of a crater >= 1 km; smaller ones mature faster, in
+    proportion to D / 1 km (thin ejecta are gardened sooner: ~10 Myr for 10 m). Project
+    assumption: Copernican rays fade in ~1 Gyr."""
+    ray_min_brightening: float = Field(0.3, ge=0.0)
+    """Craters whose current brightening exceeds this (and at least ray_min_diameter_m
+    across) also carry rays."""
+    ray_min_diameter_m: float = Field(100.0, ge=0.0)
+    rays: int = Field(10, ge=0, le=64)
+    """Rays per rayed crater (random azimuths from the crater's stream)."""
+    ray_extent: float = Field(10.0, ge=2.0, le=30.0)
+    """Ray length in crater radii."""
+    dark_halo_fraction: float = Field(0.0, ge=0.0, le=1.0)
+    """Share of craters that excavated darker material (dark-halo craters): their halo darkens."""
+
+
 class DemConfig(Section):
     """A real DEM base layer: float raster on a simple-cylindrical (lat/lon) grid.
 
@@ -189,6 +214,7 @@ class TerrainConfig(Section):
     relief: ReliefConfig = Field(default_factory=ReliefConfig)
     craters: CraterConfig = Field(default_factory=CraterConfig)
     boulders: BoulderConfig = Field(default_factory=BoulderConfig)
+    maturity: MaturityConfig = Field(default_factory=MaturityConfig)
     dem: DemConfig | None = None
     max_patch_memory_gb: float | None = Field(None, gt=0.0)
     """Refuse patches whose estimated working memory exceeds this (default: 80 % of RAM)."""

@@ -50,7 +50,7 @@ RHO_MAX = 10.0
 RHO = np.arange(0.0, RHO_MAX + RHO_STEP / 2, RHO_STEP)
 NRHO = RHO.size
 #: Diffusion widths s = sigma / R of the tables (log grid; every crater has s >= FRESH_ROUNDING).
-S_MIN, S_MAX, N_S = 0.03, 1.5, 96
+S_MIN, S_MAX, N_S = 0.03, 1.5, 256
 S_GRID = np.geomspace(S_MIN, S_MAX, N_S)
 FRESH_ROUNDING = S_MIN
 #: Exterior: rim (rho)^-3, tapered (smoothstep) to zero over [EJECTA_TAPER, EJECTA_END].
@@ -407,11 +407,13 @@ def erase_radius_table() -> NDArray[np.float64]:
 
 
 def volume_balance() -> tuple[float, float]:
-    """(cavity volume, rim + ejecta volume) of the fresh simple profile of unit depth and
-    radius (volumes in units of R^2 x depth), integrated on the fine grid."""
+    """(cavity volume, rim + ejecta volume) of the stamped fresh simple profile (before the
+    rim rounding, with the coefficients that make the rounded one measure Pike's depth and
+    rim) of unit depth and radius, in units of R^2 x depth."""
     r = np.linspace(0.0, EJECTA_END, 700_001)
     b = fresh_bases(r)
-    h = b[:, 0] + RIM_TO_DEPTH * b[:, 1]
+    _, _, _, ncd, ncr = _simple_shape()
+    h = float(ncd) * b[:, 0] + float(ncr) * b[:, 1]
     dv = 2 * np.pi * r * h * (r[1] - r[0])
     return float(-dv[h < 0].sum()), float(dv[h > 0].sum())
 

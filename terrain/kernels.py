@@ -393,6 +393,60 @@ def relief_grid(x0, y0, step, nx, ny, geo, amp, cos_t, sin_t, inv_l, shift_u, sh
     return out
 
 
+@numba.njit(parallel=True, **_JIT)
+def stamp_brightness(out, z, x0, y0, res, P, amp, win, skew, ray_of, ray_phi, ray_w, ray_len, ray_amp, n_rays,
+                     ptr, idx, tile_rows):
+    """Add crater brightening to ``out`` (ny, nx) in place: amp[k] x (halo + rays) over the
+    window rho < win[k]. Halo: 1 inside the rim, rho^-3 to 3 R, tapered to 0 at 4 R, made
+    lopsided by 1 + skew[k, 0] cos(phi - skew[k, 1]); rays (craters with ray_of[k] >= 0):
+    Gaussians in azimuth (centres ray_phi, widths ray_w [rad], amplitudes ray_amp) falling
+    as 1 / rho and tapered to 0 at ray_len [rho] (rows of the ray tables)."""
+    ny, nx = out.shape
+    for t in numba.prange(ptr.size - 1):
+        r0 = t * tile_rows
+        r1 = min(ny, r0 + tile_rows)
+        for e in range(ptr[t], ptr[t + 1]):
+            k = idx[e]
+            wk = win[k]
+            cy, hw = P[k, C_CY], P[k, C_HW]
+            a0, ax, ay, az = P[k, C_A0], P[k, C_AX], P[k, C_AY], P[k, C_AZ]
+            b0, bx, by, bz = P[k, C_B0], P[k, C_BX], P[k, C_BY], P[k, C_BZ]
+            cx = P[k, C_CX]
+            ro = ray_of[k]
+            lo = max(r0, int(np.ceil((cy - hw - y0) / res)))
+            hi = min(r1 - 1, int(np.floor((cy + hw - y0) / res)))
+            j0 = max(0, int(np.ceil((cx - hw - x0) / res)))
+            j1 = min(nx - 1, int(np.floor((cx + hw - x0) / res)))
+            for i in range(lo, hi + 1):
+                y = y0 + i * res
+                for j in range(j0, j1 + 1):
+                    x = x0 + j * res
+                    zz = z[i, j]
+                    u = a0 + ax * x + ay * y + az * zz
+                    v = b0 + bx * x + by * y + bz * zz
+                    q = u * u + v * v
+                    if q >= wk * wk:
+                        continue
+                    rho = np.sqrt(q)
+                    val = 0.0
+                    if rho <= 1.0:
+                        val = 1.0
+                    else:
+                        phi = np.arctan2(v, u)
+                        if rho < 4.0:
+                            halo = rho**-3 if rho <= 3.0 else 3.0**-3 * (4.0 - rho)
+                            val = halo * (1.0 + skew[k, 0] * np.cos(phi - skew[k, 1]))
+                        if ro >= 0:
+                            for m in range(n_rays[ro]):
+                                if rho < ray_len[ro, m]:
+                                    d = phi - ray_phi[ro, m]
+                                    d = d - 2.0 * np.pi * np.floor((d + np.pi) / (2.0 * np.pi))
+                                    g = d / ray_w[ro, m]
+                                    if g * g < 16.0:
+                                        val += ray_amp[ro, m] / rho * np.exp(-0.5 * g * g) * (1.0 - rho / ray_len[ro, m])
+                    out[i, j] += amp[k] * val
+
+
 def set_threads(n: int | None) -> None:
     """Use ``n`` threads in the kernels (default: numba's, i.e. all cores)."""
     if n is not None:

@@ -78,6 +78,9 @@ class HeightPatch:
         ``min_boulder_diameter_m``, ``smoothing_sigma_m``, counts.
     catalog : CraterCatalog, optional
         The stamped craters as the patch shows them (``World.patch_catalog``).
+    albedo : (ny, nx) float32, optional
+        Albedo multiplier of the terrain's geology at the nodes (crater maturity,
+        :mod:`lunarsim.terrain.maturity`); None: uniform.
     """
 
     heights: NDArray[np.float32]
@@ -88,6 +91,7 @@ class HeightPatch:
     crater_ids: NDArray[np.int64]
     lod: dict[str, Any] = field(default_factory=dict)
     catalog: Any = field(default=None, repr=False, compare=False)
+    albedo: NDArray[np.float32] | None = field(default=None, repr=False, compare=False)
 
     @property
     def shape(self) -> tuple[int, int]:

@@ -180,15 +180,7 @@ def kernel_params(cs: CraterSet, sel: NDArray, site: SiteFrame, radius_m: float,
         rows = sub.complex_rows(morph.S_GRID[sb[sub.complex_index]])
         row[sub.complex_index] = np.arange(sub.complex_index.size, dtype=np.int32)
     rw = sub.windows(morph.S_GRID[sb], tail_m, rows if sub.complex_index.size else None)
-    o = site.origin_pf
-    M = site.pf_from_site.as_matrix()  # columns E, N, U
-    A = np.empty((sel.size, 4))
-    B = np.empty((sel.size, 4))
-    ea = cs.e_major[sel] / cs.a[sel, None]
-    eb = cs.e_minor[sel] / cs.b[sel, None]
-    A[:, 0], B[:, 0] = ea @ o, eb @ o
-    A[:, 1:], B[:, 1:] = ea @ M, eb @ M
-    c = site_coords(site, cs.unit[sel], radius_m)
+    A, B, c = ellipse_coefficients(cs, sel, site, radius_m)
     hw = cs.a[sel] * rw * 1.01 + 2.0 * (res_m or 0.0)
     P, I = kernels.pack_craters(A, B, rw, c[:, 0], c[:, 1], hw, sub.cd, sub.cr,
                                 cs.cref[sel] if cref is None else cref, cs.pop.d[sel], sb, row,
@@ -209,6 +201,21 @@ def profile_rows(P: NDArray, I: NDArray, crows: NDArray, res_m: float, min_cells
     rows[has] += crows[cx[has]]
     I[big, kernels.I_PROF] = np.arange(big.size, dtype=np.int32)
     return np.ascontiguousarray(rows, dtype=np.float64)
+
+
+def ellipse_coefficients(cs: CraterSet, sel: NDArray, site: SiteFrame, radius_m: float) -> tuple[NDArray, NDArray, NDArray]:
+    """(A (n, 4), B (n, 4), site coordinates of the centres (n, 3)) of craters ``sel``: their
+    normalised ellipse coordinates u = A0 + Ax x + Ay y + Az z, v = B0 + ... at site-frame
+    sphere points (x, y, z) (:mod:`lunarsim.terrain.kernels`)."""
+    o = site.origin_pf
+    M = site.pf_from_site.as_matrix()  # columns E, N, U
+    A = np.empty((sel.size, 4))
+    B = np.empty((sel.size, 4))
+    ea = cs.e_major[sel] / cs.a[sel, None]
+    eb = cs.e_minor[sel] / cs.b[sel, None]
+    A[:, 0], B[:, 0] = ea @ o, eb @ o
+    A[:, 1:], B[:, 1:] = ea @ M, eb @ M
+    return A, B, site_coords(site, cs.unit[sel], radius_m)
 
 
 def _sub_morph(mo: morph.Morphology, sel: NDArray) -> morph.Morphology:

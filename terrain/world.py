@@ -236,6 +236,25 @@ class World:
         pop = pop.take(keep)
         return pop.take(np.argsort(pop.id, kind="stable"))
 
+    def make_population(self, lat_rad: ArrayLike, lon_rad: ArrayLike, diameter_m: ArrayLike, age_gyr: ArrayLike, *,
+                        axis_ratio: ArrayLike = 1.0, angle_rad: ArrayLike = 0.0,
+                        ids: ArrayLike | None = None) -> Population:
+        """A population of given craters (centres, rim diameters [m], clock ages [Gyr],
+        ellipse axis ratio a/b >= 1 and major-axis angle from east toward north) for
+        :meth:`patch`; ids default to 0..n-1."""
+        lat, lon, d, age = (np.atleast_1d(np.asarray(v, dtype=np.float64)) for v in (lat_rad, lon_rad, diameter_m, age_gyr))
+        lat, lon, d, age, q, ang = np.broadcast_arrays(lat, lon, d, age, np.asarray(axis_ratio, dtype=np.float64),
+                                                       np.asarray(angle_rad, dtype=np.float64))
+        if not (np.all(np.isfinite(d)) and np.all(d > 0)):
+            raise InputError(f"diameter_m = {d[~(np.isfinite(d) & (d > 0))][:3].tolist()}: expected finite diameters > 0 m")
+        if np.any(q < 1) or not np.all(np.isfinite(age)) or np.any(age < 0):
+            raise InputError("make_population: expected axis_ratio >= 1 and finite ages >= 0 Gyr")
+        X, Y = self.map.xy_from_unit(latlon_to_pf(lat, lon, 0.0, radius_m=1.0))
+        tau = self.sfd.rate_age_gyr(age) if self.sfd is not None else age
+        idv = np.arange(d.size, dtype=np.int64) if ids is None else np.asarray(ids, dtype=np.int64)
+        return Population(id=idv, X=X, Y=Y, d=d.copy(), q=q.copy(), angle=ang.copy(), age_gyr=age.copy(),
+                          tau_gyr=np.asarray(tau, dtype=np.float64))
+
     def resolve(self, pop: Population) -> CraterSet:
         """Overprinting, degradation and analytic morphometry of a population (:func:`population.resolve`)."""
         return popm.resolve(pop, self.history, self.map, self.radius_m)
@@ -334,7 +353,8 @@ class World:
             )
         return float(ext[0]), float(ext[1]), nx, ny
 
-    def patch(self, center: ArrayLike, extent_m: float | tuple[float, float], resolution_m: float) -> HeightPatch:
+    def patch(self, center: ArrayLike, extent_m: float | tuple[float, float], resolution_m: float, *,
+              population: Population | None = None) -> HeightPatch:
         """Heights on a regular grid of the site frame at ``center``.
 
         Parameters
@@ -345,15 +365,19 @@ class World:
             Side length(s) (east, north) [m]; nodes = round(extent / resolution) + 1.
         resolution_m : float
             Node spacing [m], > 0.
+        population : Population, optional
+            Craters to stamp instead of the world's own (e.g. a user's list from
+            :meth:`make_population`); resolved (overprinting, degradation) the same way.
         """
         self._ready()
-        return self._build_patch(center, extent_m, resolution_m)
+        return self._build_patch(center, extent_m, resolution_m, population=population)
 
     def crater_patch(self, center: ArrayLike, extent_m: float | tuple[float, float], resolution_m: float) -> HeightPatch:
         """:meth:`patch` of the crater layer alone (no relief, DEM or boulders)."""
         return self._build_patch(center, extent_m, resolution_m, relief=False)
 
-    def _build_patch(self, center, extent_m, resolution_m, *, relief: bool = True) -> HeightPatch:
+    def _build_patch(self, center, extent_m, resolution_m, *, relief: bool = True,
+                     population: Population | None = None) -> HeightPatch:
         """The patch (``relief=False``: the crater layer alone, without a catalog)."""
         _, _, nx, ny = self._check_patch_args(extent_m, resolution_m)
         res = float(resolution_m)
@@ -367,10 +391,10 @@ class World:
             h += self._dem_on_grid(site, x, y)
         R = self.radius_m
         zs = np.sqrt(np.maximum(R * R - x[None, :] ** 2 - y[:, None] ** 2, 0.0)) - R
-        ids, ncr, cat = np.zeros(0, np.int64), 0, CraterCatalog.empty()
+        ids, ncr, cat, albedo = np.zeros(0, np.int64), 0, CraterCatalog.empty(), None
         d_lod = max(self.config.craters.lod_min_cells * res, self.config.craters.d_min_m)
         if self.sfd is not None:
-            ids, cat = self._stamp_patch(h, zs, site, x, y, res, d_lod, catalog=relief)
+            ids, cat, albedo = self._stamp_patch(h, zs, site, x, y, res, d_lod, catalog=relief, population=population)
             ncr = ids.size
         nb = 0
         if self.config.boulders.enabled and relief:
@@ -387,7 +411,7 @@ class World:
                    min_relief_wavelength_m=res, smoothing_sigma_m=morph.cell_sigma(res),
                    min_boulder_diameter_m=self.config.boulders.lod_min_cells * res, craters=ncr, boulders=nb)
         return HeightPatch(heights=h.astype(np.float32), x_m=x, y_m=y, resolution_m=res, site=site,
-                           crater_ids=ids, lod=lod, catalog=cat)
+                           crater_ids=ids, lod=lod, catalog=cat, albedo=albedo)
 
     def _dem_on_grid(self, site, x, y):
         R = self.radius_m
@@ -422,15 +446,19 @@ class World:
         P, I, rows = popm.kernel_params(cs, sel, site, self.radius_m, res_m=res, tail_m=TAIL_CELLS * res)
         return sel, P, I, rows
 
-    def _stamp_patch(self, h, zs, site, x, y, res, d_lod, *, catalog: bool = True) -> tuple[NDArray[np.int64], CraterCatalog]:
+    def _stamp_patch(self, h, zs, site, x, y, res, d_lod, *, catalog: bool = True, population=None):
+        """Stamp the craters into h; returns (sorted ids, patch catalog, maturity albedo or None)."""
         M = site.pf_from_site.as_matrix()
 
         def xy_of(xs, ys):
             return self.map.xy_from_site_grid(site.origin_pf, M, xs, ys)
 
-        pop = self.population(self._patch_box(xy_of, x, y), d_lod, self._d_max_stamped())
+        if population is None:
+            pop = self.population(self._patch_box(xy_of, x, y), d_lod, self._d_max_stamped())
+        else:
+            pop = population.take(np.nonzero(population.d >= d_lod)[0])
         if len(pop) == 0:
-            return np.zeros(0, np.int64), CraterCatalog.empty()
+            return np.zeros(0, np.int64), CraterCatalog.empty(), None
         cs = self.resolve(pop)
         c = popm.site_coords(site, cs.unit, self.radius_m)
         reach = cs.a * morph.WINDOW_MAX * 1.01 + 2 * res
@@ -450,10 +478,13 @@ class World:
         del layer
         log.debug("stamped %d craters (D >= %.3g m)", sel.size, d_lod)
         if not catalog:
-            return np.sort(cs.pop.id[sel]), CraterCatalog.empty()
+            return np.sort(cs.pop.id[sel]), CraterCatalog.empty(), None
         cat = self._lod_catalog(cs, sel, res, h, site, x, y)
         order = np.argsort(cat.id, kind="stable")
-        return np.asarray(cat.id)[order], cat.subset(order)
+        from .maturity import albedo_on_grid
+
+        albedo = albedo_on_grid(self, cs, sel, site, x, y, zs, res) if self.config.maturity.enabled else None
+        return np.asarray(cat.id)[order], cat.subset(order), albedo
 
     def _lod_catalog(self, cs: CraterSet, sel: NDArray, res: float, h: NDArray, site: SiteFrame, x: NDArray,
                      y: NDArray) -> CraterCatalog:
