@@ -259,6 +259,29 @@ def cell_lists(P, gx0, gy0, g, ncx, ncy):
     return ptr, idx
 
 
+@numba.njit(**_JIT, inline="always")
+def _update(h, q, P, I, k, tabs, crows):
+    """One crater's update at squared normalised radius q < rw^2, exactly as stamp_grid does
+    it: erase and profile inside the erase radius, the profile alone beyond it."""
+    re = P[k, C_RE]
+    if q < re * re:
+        return _apply(h, np.sqrt(q), P, I, k, tabs, crows)
+    f = np.sqrt(q) * (1.0 / RHO_STEP)
+    m = int(f)
+    if m > NRHO - 2:
+        m = NRHO - 2
+    t = f - m
+    sb = I[k, I_SB]
+    c0 = tabs[sb, 0, m]
+    a0 = tabs[sb, 1, m]
+    p = P[k, C_CD] * (c0 + t * (tabs[sb, 0, m + 1] - c0)) + P[k, C_CR] * (a0 + t * (tabs[sb, 1, m + 1] - a0))
+    r = I[k, I_ROW]
+    if r >= 0:
+        v0 = crows[r, m]
+        p += v0 + t * (crows[r, m + 1] - v0)
+    return h + p
+
+
 @numba.njit(parallel=True, **_JIT)
 def stamp_points(px, py, pz, cell, P, I, tabs, crows, ptr, idx):
     """Crater layer at site-frame points (px, py, pz) [m] (their cells ``cell`` of the grid
@@ -274,7 +297,7 @@ def stamp_points(px, py, pz, cell, P, I, tabs, crows, ptr, idx):
             q = _rho2(P, k, px[p], py[p], pz[p])
             rw = P[k, C_RW]
             if q < rw * rw:
-                v = _apply(v, np.sqrt(q), P, I, k, tabs, crows)
+                v = _update(v, q, P, I, k, tabs, crows)
         out[p] = v
     return out
 
@@ -312,7 +335,7 @@ def resolve_guests(guests, gx, gy, gz, cell, P, I, tabs, crows, ptr, idx, cref, 
                 done = True
             if done and q < obliteration_rho * obliteration_rho:
                 obl = True
-            v = _apply(v, np.sqrt(q), P, I, k, tabs, crows)
+            v = _update(v, q, P, I, k, tabs, crows)
         if not done:
             before = v
         cref[gk] = before
