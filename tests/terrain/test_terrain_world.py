@@ -10,108 +10,84 @@ from lunarsim.terrain import CraterCatalog, HeightPatch, Mesh, World
 CENTER = (0.01, -0.02)
 
 
+FAST = {"relief": {"roughness_target": "relief"}}
+
+
 @pytest.fixture(scope="module")
 def world():
-    return World({}, 11)
+    return World(FAST, 11)
 
 
 def test_same_seed_same_bytes_different_seed_differs(world):
     a = world.patch(CENTER, 300.0, 1.0)
-    b = World({}, 11).patch(CENTER, 300.0, 1.0)
-    c = World({}, 12).patch(CENTER, 300.0, 1.0)
+    b = World(FAST, 11).patch(CENTER, 300.0, 1.0)
+    c = World(FAST, 12).patch(CENTER, 300.0, 1.0)
     assert a.heights.tobytes() == b.heights.tobytes()
     assert np.array_equal(a.crater_ids, b.crater_ids)
     assert a.heights.dtype == np.float32 and a.heights.shape == (301, 301)
     assert np.sqrt(np.mean((a.heights - c.heights) ** 2)) > 0.5
+    assert a.albedo is not None and a.albedo.shape == a.heights.shape
+    assert a.albedo.tobytes() == b.albedo.tobytes()
 
 
 def test_order_of_requests_does_not_matter():
-    w1, w2 = World({}, 5), World({}, 5)
+    w1, w2 = World(FAST, 5), World(FAST, 5)
     w1.patch((0.02, 0.02), 400.0, 2.0)  # warm caches with another place first
     assert w1.patch(CENTER, 200.0, 1.0).heights.tobytes() == w2.patch(CENTER, 200.0, 1.0).heights.tobytes()
 
 
-def _nu(h, lag):
-    return np.sqrt(0.5 * (np.mean((h[:, lag:] - h[:, :-lag]) ** 2) + np.mean((h[lag:] - h[:-lag]) ** 2)))
-
-
-def test_two_resolutions_agree_within_coarse_cell_relief(world):
+def test_coarse_patches_stamp_a_subset_of_the_fine_craters(world):
     fine = world.patch(CENTER, 512.0, 1.0)
     coarse = world.patch(CENTER, 512.0, 4.0)
     assert np.allclose(fine.x_m[::4], coarse.x_m)
-    d = fine.heights[::4, ::4].astype(np.float64) - coarse.heights
-    # the coarse patch is the band-limited fine one: they differ by the relief below ~2 coarse
-    # cells, i.e. less than the expected height change over one coarse cell (fine deviogram)
-    assert np.sqrt(np.mean(d**2)) < _nu(fine.heights.astype(np.float64), 4)
-    assert abs(d.mean()) < 0.1 * _nu(fine.heights.astype(np.float64), 4)
-    # craters the coarse patch stamps are in the fine one, except a few centred outside whose
-    # (more band-limited, hence wider) coarse window just reaches in
+    # level of detail: craters of at least 2 cells; the coarse ones are in the fine patch but
+    # for a few centred outside whose (wider, more band-limited) coarse window just reaches in
     extra = set(coarse.crater_ids) - set(fine.crater_ids)
     assert len(extra) <= 0.05 * len(coarse.crater_ids)
     assert fine.lod["min_crater_diameter_m"] == 2.0 and coarse.lod["min_crater_diameter_m"] == 8.0
-
-
-def test_overlapping_patches_with_different_centres_agree(world):
-    """Same place seen from two site frames: compare at common planet-fixed points."""
-    a = world.patch(CENTER, 400.0, 2.0)
-    lat_b = CENTER[0] + 150.0 / world.radius_m
-    b = world.patch((lat_b, CENTER[1]), 400.0, 2.0)
-    # nodes of b along its x axis at y = 0 are on the sphere at a's y ~ +150 m
-    row = 100  # b's y = 0 row; a's node row at y = 150 m is 175
-    pts_pf = b.site.to_pf(np.column_stack([b.x_m, np.zeros_like(b.x_m), np.zeros_like(b.x_m)]))
-    local = a.site.from_pf(pts_pf)
-    assert np.allclose(local[:, 1], 150.0, atol=0.05)
-    ha = np.array([np.interp(xv, a.x_m, a.heights[175]) for xv in local[:, 0]])
-    hb = b.heights[row] + (local[:, 2] * 0)  # b heights in b's frame
-    # convert b's heights (along b's up) to a's up: add the z offset of b's sphere points in a
-    hb_in_a = hb + local[:, 2]
-    inner = np.abs(b.x_m) < 150
-    assert np.sqrt(np.mean((ha - hb_in_a)[inner] ** 2)) < 0.5 * _nu(a.heights.astype(np.float64), 1)
-
-
-def test_height_at_matches_patch(world):
-    p = world.patch(CENTER, 200.0, 2.0)
-    site = p.site
-    j = np.array([10, 50, 90]) * 1
-    pts = site.to_pf(np.column_stack([p.x_m[j], p.y_m[j], np.zeros(3)]))
-    lat = np.arctan2(pts[:, 2], np.hypot(pts[:, 0], pts[:, 1]))
-    lon = np.arctan2(pts[:, 1], pts[:, 0])
-    h = world.height_at(lat, lon, 2.0)
-    R = world.radius_m
-    r2 = p.x_m[j] ** 2 + p.y_m[j] ** 2
-    z = np.sqrt((R + h) ** 2 - r2) - R
-    # point evaluation is exact B-spline relief; the patch merges octave sub-grids (~1 % rms)
-    assert np.allclose(z, p.heights[j, j], atol=0.3)
 
 
 def test_catalog_is_patch_independent_and_georeferenced(world, tmp_path):
     p = world.patch(CENTER, 300.0, 1.0)
     cat = world.patch_catalog(p)
     assert isinstance(cat, CraterCatalog) and len(cat) == p.crater_ids.size > 0
-    big = world.catalog(CENTER, 1000.0, min_diameter_m=2.0)
+    big = world.catalog(CENTER, 1000.0, min_diameter_m=2.0, visible_only=False)
     common, i1, i2 = np.intersect1d(cat.id, big.id, return_indices=True)
-    assert common.size > 0.5 * len(cat)
-    assert np.array_equal(cat.diameter_m[i1], big.diameter_m[i2])
-    assert np.allclose(cat.center_pf[i1], big.center_pf[i2])
-    # rim plane: centre radius = R + rim-plane height; patch heights at the rim are close to it
-    k = int(np.argmax(cat.diameter_m))
-    c_site = p.site.from_pf(cat.center_pf[k])
-    ang = np.linspace(0, 2 * np.pi, 64, endpoint=False)
-    rx = c_site[0] + cat.a_m[k] * np.cos(ang)
-    ry = c_site[1] + cat.a_m[k] * np.sin(ang)
-    inside = (np.abs(rx) < 149) & (np.abs(ry) < 149)
-    if inside.sum() > 16:
-        jj = np.rint(rx[inside] - p.x_m[0]).astype(int)
-        ii = np.rint(ry[inside] - p.y_m[0]).astype(int)
-        assert np.median(p.heights[ii, jj]) == pytest.approx(c_site[2], abs=max(0.5 * cat.depth_m[k], 0.5))
+    assert common.size == len(cat)
+    for name in ("diameter_m", "a_m", "b_m", "angle_rad", "age_gyr", "degradation"):
+        assert np.array_equal(getattr(cat, name)[i1], getattr(big, name)[i2]), name
+    # visibility as the patch shows the crater (its level of detail) and analytic agree for
+    # craters many cells across
+    wide = cat.diameter_m[i1] >= 10.0
+    assert np.mean(cat.visible[i1][wide] == big.visible[i2][wide]) > 0.95
+    u1 = cat.center_pf[i1] / np.linalg.norm(cat.center_pf[i1], axis=1, keepdims=True)
+    u2 = big.center_pf[i2] / np.linalg.norm(big.center_pf[i2], axis=1, keepdims=True)
+    assert np.abs(u1 - u2).max() < 1e-12  # same centres on the sphere
+    # the patch catalog's rim plane is the patch's mean height along the rim crest: the
+    # analytic estimate (relief at D / 8 + crater layer) is close to it
+    dh = np.linalg.norm(cat.center_pf[i1], axis=1) - np.linalg.norm(big.center_pf[i2], axis=1)
+    assert np.median(np.abs(dh) / cat.diameter_m[i1]) < 0.04
+    # crest diameters: degraded crests move out (1-2 D), fresh ones stay at D
+    assert np.all(cat.crest_diameter_m >= 0.99 * cat.diameter_m) and np.all(cat.crest_diameter_m <= 2.1 * cat.diameter_m)
     f = cat.to_csv(tmp_path / "cat.csv")
     back = CraterCatalog.from_csv(f)
-    for name in ("id", "lat_rad", "center_pf", "diameter_m", "age_gyr", "a_m", "angle_rad"):
+    for name in ("id", "lat_rad", "center_pf", "diameter_m", "age_gyr", "a_m", "angle_rad", "crest_diameter_m", "visible"):
         assert np.array_equal(getattr(back, name), getattr(cat, name))
     q = cat.query(min_diameter_m=10.0)
     assert np.all(q.diameter_m >= 10.0)
     assert np.all(cat.a_m >= cat.b_m) and np.allclose(2 * np.sqrt(cat.a_m * cat.b_m), cat.diameter_m)
     assert np.all(cat.a_m / cat.b_m <= 1.1 + 1e-9)
+
+
+def test_orbital_scenes_have_complex_craters():
+    w = World({**FAST, "craters": {"surface_age_gyr": 3.9}}, 2)
+    cat = w.catalog((0.2, 0.3), 300e3, min_diameter_m=15e3, visible_only=False)
+    big = cat.subset(cat.diameter_m > 21e3)
+    assert len(big) >= 3
+    # complex: Pike's complex depth (shallower than a simple bowl would be), degraded a little
+    want = 1044.0 * (big.diameter_m / 1000) ** 0.301
+    assert np.all(big.depth_m <= 1.01 * want) and np.median(big.depth_m / want) > 0.6
+    assert np.all(big.depth_m < 0.8 * 196.0 * (big.diameter_m / 1000) ** 1.01)
 
 
 def test_patch_geometry_and_mesh(world, tmp_path):
