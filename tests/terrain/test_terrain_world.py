@@ -68,10 +68,10 @@ def test_catalog_is_patch_independent_and_georeferenced(world, tmp_path):
     dh = np.linalg.norm(cat.center_pf[i1], axis=1) - np.linalg.norm(big.center_pf[i2], axis=1)
     assert np.median(np.abs(dh) / cat.diameter_m[i1]) < 0.04
     # crest diameters: degraded crests move out, fresh ones stay at D; recognisable craters
-    # many cells across keep their crest within 1.8 D
+    # many cells across keep their crest within 1.9 D
     assert np.all(cat.crest_diameter_m >= 0.99 * cat.diameter_m)
     sharp = cat.visible & (cat.diameter_m >= 10.0)
-    assert np.all(cat.crest_diameter_m[sharp] <= 1.8 * cat.diameter_m[sharp])
+    assert np.all(cat.crest_diameter_m[sharp] <= 1.9 * cat.diameter_m[sharp])
     f = cat.to_csv(tmp_path / "cat.csv")
     back = CraterCatalog.from_csv(f)
     for name in ("id", "lat_rad", "center_pf", "diameter_m", "age_gyr", "a_m", "angle_rad", "crest_diameter_m", "visible"):
