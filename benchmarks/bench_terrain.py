@@ -1,13 +1,17 @@
 """Terrain benchmark: seconds and peak memory of two reference patches.
 
-1. 4097 x 4097 nodes at 1 m (4.1 km) with every crater >= 2 m stamped (default mare config);
+1. 4097 x 4097 nodes at 1 m (4.1 km) with every crater >= 2 m stamped (default mare config:
+   visible and ghost craters, boulders, maturity albedo);
 2. 2049 x 2049 nodes at 50 m covering 102 km.
 
-Each run is a fresh process (``--child``): one warm-up patch (kernel tables, imports), then the
-timed patch on a fresh World (so the crater cells are regenerated). Printed per case: the median
-wall time over ``--repeat`` runs (seeds 1, 2, ...), the largest peak RSS of those processes
-(ru_maxrss: imports + warm-up + patch), and, from one extra run of seed 1 under tracemalloc (which
-slows numpy a lot, so it is never timed), the peak of the traced allocations.
+Each run is a fresh process (``--child``): one warm-up patch on another world (compiled kernels
+from numba's cache, profile tables, imports), then a fresh World whose relief calibration
+(``roughness``: the crater-only calibration patches, once per world) and patch are timed
+separately (the crater cells are regenerated). Printed per case: the median wall time of the
+patch and of the calibration over ``--repeat`` runs (seeds 1, 2, ...), the largest peak RSS of
+those processes (ru_maxrss: imports + warm-up + calibration + patch), and, from one extra run of
+seed 1 under tracemalloc (which slows numpy a lot, so it is never timed), the peak of the traced
+allocations.
 """
 
 from __future__ import annotations
@@ -28,15 +32,20 @@ def child(n: int, res: float, seed: int, trace: bool) -> dict:
     """One timed patch in this process; returns seconds, peak RSS and (traced) peak [GiB]."""
     from lunarsim.terrain import World
 
-    World({}, 0).patch((0.0, 0.0), 256.0, 1.0)  # warm-up: profile tables, imports
+    World({}, 0).patch((0.0, 0.0), 256.0, 1.0)  # warm-up: kernels, profile tables, imports
+    w = World({}, seed)
+    t = time.perf_counter()
+    w._ready()  # the relief calibration (once per world)
+    cal = time.perf_counter() - t
     if trace:
         import tracemalloc
 
         tracemalloc.start()
     t = time.perf_counter()
     c = time.process_time()
-    p = World({}, seed).patch((0.0, 0.0), (n - 1) * res, res)
-    out = dict(seconds=time.perf_counter() - t, cpu_seconds=time.process_time() - c, craters=int(p.lod["craters"]))
+    p = w.patch((0.0, 0.0), (n - 1) * res, res)
+    out = dict(seconds=time.perf_counter() - t, cpu_seconds=time.process_time() - c, calibration_seconds=cal,
+               craters=int(p.lod["craters"]), boulders=int(p.lod["boulders"]))
     if trace:
         out["traced_peak_gib"] = tracemalloc.get_traced_memory()[1] / 2**30
         tracemalloc.stop()
@@ -66,7 +75,9 @@ def main() -> None:
         secs = [o["seconds"] for o in out]
         line = (f"{name}: median {statistics.median(secs):.2f} s over {args.repeat} "
                 f"(min {min(secs):.2f}, max {max(secs):.2f}; cpu median {statistics.median(o['cpu_seconds'] for o in out):.2f} s), "
-                f"peak RSS {max(o['max_rss_gib'] for o in out):.2f} GiB, craters stamped {out[0]['craters']}")
+                f"relief calibration median {statistics.median(o['calibration_seconds'] for o in out):.2f} s, "
+                f"peak RSS {max(o['max_rss_gib'] for o in out):.2f} GiB, craters stamped {out[0]['craters']}, "
+                f"boulders {out[0]['boulders']}")
         if not args.no_trace_run:
             line += f", tracemalloc peak {run_child(n, res, 1, trace=True)['traced_peak_gib']:.2f} GiB"
         print(line, flush=True)

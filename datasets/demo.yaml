@@ -1,6 +1,6 @@
 # lunarsim demo: 30 frames of the approach phase of a powered descent to a mare site,
 # 512 x 512, camera pointed at the landing site, finite sun at 35 deg elevation, Hapke
-# photometry, EMVA 1288 sensor with motion blur from the real motion. `lunarsim demo` runs it.
+# photometry, EMVA 1288 sensor with auto exposure and motion blur from the real motion. `lunarsim demo` runs it.
 name: demo
 seed: 2026
 terrain:
@@ -20,7 +20,8 @@ camera:
   height_px: 512
   fov_deg: 50.0
   sensor:
-    exposure_s: 0.002
+    exposure_mode: auto     # 99th percentile at 80 % of the range (bright fresh craters clip least)
+    exposure_s: 0.0005      # the first frame's
 render:
   spp: 4
 trajectory:

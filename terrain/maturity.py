@@ -9,10 +9,11 @@ the regolith matures. Per crater of clock age t and diameter D the brightening i
 spread as 1 inside the rim and (r/R)^-3 over the ejecta to 3 R (tapered to 0 at 4 R), made
 lopsided by up to +-40 % (oblique impacts); craters of at least ``ray_min_diameter_m`` with
 A > ray_min_brightening add ``rays`` rays (random azimuths, widths of 2-8 deg, amplitudes
-0.2-0.8 R / r, lengths 0.3-1 x ray_extent radii) drawn from the crater's own stream
+0.5-2 R / r, lengths 0.3-1 x ray_extent radii) drawn from the crater's own stream
 ``rng_for(seed, "terrain.albedo", 2, id_hi, id_lo)``. A share ``dark_halo_fraction`` of the
 craters darken instead (dark-halo craters that excavated darker material). The patch carries
-the multiplier 1 + sum A x shape, clipped to [0.3, 3]; the renderer multiplies it into the
+the multiplier 1 + sum A x shape, with the sum saturating softly at +1.2 (and -0.5) where halos
+overlap; the renderer multiplies it into the
 mare/highland albedo (``render.photometry.albedo_map``). It is a function of position like the
 heights (intrinsic crater geometry, fixed crater order).
 """
@@ -80,7 +81,7 @@ def albedo_on_grid(world, cs: popm.CraterSet, sel: NDArray, site, x: NDArray, y:
             ray_phi[r_i] = 2 * np.pi * u[:, 0] - np.pi
             ray_w[r_i] = np.radians(2.0 + 6.0 * u[:, 1])
             ray_len[r_i] = cfg.ray_extent * (0.3 + 0.7 * u[:, 2])
-            ray_amp[r_i] = 0.2 + 0.6 * u[:, 3]
+            ray_amp[r_i] = 0.5 + 1.5 * u[:, 3]
         n_rays[:] = cfg.rays
         ray_of[rayed] = np.arange(rayed.size)
         win[rayed] = np.maximum(HALO_END, ray_len.max(axis=1))
@@ -98,4 +99,16 @@ def albedo_on_grid(world, cs: popm.CraterSet, sel: NDArray, site, x: NDArray, y:
     kernels.stamp_brightness(out, zs, float(x[0]), float(y[0]), res, P, amp[near], win[near],
                              np.ascontiguousarray(skew[near]), ray_of[near], ray_phi, ray_w, ray_len, ray_amp,
                              n_rays, ptr, idx, TILE)
-    return np.clip(1.0 + out, 0.3, 3.0).astype(np.float32)
+    return (1.0 + _saturate(out)).astype(np.float32)
+
+
+#: Overlapping halos and rays saturate at a brightening of SATURATION (fresh, immature
+#: regolith is at most ~2.2x the mature albedo), dark halos at -0.5.
+SATURATION = 1.2
+
+
+def _saturate(b: NDArray) -> NDArray:
+    """Soft limit of summed brightening b: ~b for small b, -> SATURATION (or -0.5) for large."""
+    pos = SATURATION * -np.expm1(-np.maximum(b, 0.0) / SATURATION)
+    neg = 0.5 * np.expm1(np.minimum(b, 0.0) / 0.5)
+    return pos + neg

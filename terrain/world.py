@@ -483,7 +483,10 @@ class World:
         order = np.argsort(cat.id, kind="stable")
         from .maturity import albedo_on_grid
 
-        albedo = albedo_on_grid(self, cs, sel, site, x, y, zs, res) if self.config.maturity.enabled else None
+        # every crater of the population whose halo or rays may reach the patch (not only the
+        # stamped ones: brightening reaches further than relief)
+        every = np.nonzero(cs.pop.d >= d_lod)[0]
+        albedo = albedo_on_grid(self, cs, every, site, x, y, zs, res) if self.config.maturity.enabled else None
         return np.asarray(cat.id)[order], cat.subset(order), albedo
 
     def _lod_catalog(self, cs: CraterSet, sel: NDArray, res: float, h: NDArray, site: SiteFrame, x: NDArray,
