@@ -134,19 +134,22 @@ def perturb_pose(pose, rng: np.random.Generator, position_error_m: float, attitu
 class _CatalogPf:
     """Catalog rim geometry computed once (planet-fixed), re-expressed per site frame.
 
-    Craters shallower than ``min_depth_to_diameter`` (current depth / diameter) are left out:
-    the on-board database holds the craters a camera can see, the same rule as the labels'
-    ``visible`` (``render.label_min_depth_to_diameter``).
+    Craters shallower than ``min_depth_to_diameter`` (current depth / diameter; None: the
+    catalog's own ``visible``) are left out: the on-board database holds the craters a camera
+    can see, the same rule as the labels' ``visible`` (``render.label_min_depth_to_diameter``).
     """
 
-    def __init__(self, catalog, min_depth_to_diameter: float = 0.0):
+    def __init__(self, catalog, min_depth_to_diameter: float | None = 0.0):
         from scipy.spatial.transform import Rotation
 
         from lunarsim.frames import SiteFrame
         from lunarsim.render.labels import CraterGeometry
 
         g = CraterGeometry.from_catalog(catalog, SiteFrame(np.zeros(3), Rotation.identity()))
-        if g.depth_to_diameter is not None and min_depth_to_diameter > 0:
+        if min_depth_to_diameter is None:
+            if g.recognisable is not None:
+                g = g.subset(g.recognisable)
+        elif g.depth_to_diameter is not None and min_depth_to_diameter > 0:
             g = g.subset(~(g.depth_to_diameter < min_depth_to_diameter))
         self.geom = g
 

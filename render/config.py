@@ -133,11 +133,13 @@ class RenderConfig(Section):
     sampler: Literal["independent", "stratified", "multijitter"] = "independent"
     label_min_diameter_px: float = Field(3.0, ge=0.0)
     """Craters smaller than this in the image are labelled visible = False."""
-    label_min_depth_to_diameter: float = Field(0.05, ge=0.0, le=1.0)
+    label_min_depth_to_diameter: float | None = Field(None, ge=0.0, le=1.0)
     """Craters whose current (degraded) depth / diameter is below this are labelled
     visible = False: their steepest wall, atan(4 d/D) (11.3 deg at 0.05), would be no steeper
     than the background relief, so they neither cast shadows nor shade distinctly
-    (lunarsim.render.labels, "Why a depth-to-diameter floor"). 0 disables the test."""
+    (lunarsim.render.labels, "Why a depth-to-diameter floor"). Default (None): the catalog's
+    own ``visible`` (terrain.craters.visible_depth_to_diameter, 0.05, or half the fresh d/D of
+    the shallow large complex craters; obliterated craters excluded). 0 disables the test."""
     patch_extent_m: float = Field(8000.0, gt=0.0)
     """Side of the terrain patch ``lunarsim render`` builds around the view target [m]."""
     patch_resolution_m: float = Field(8.0, gt=0.0)

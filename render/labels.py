@@ -33,8 +33,10 @@ Illumination and visibility (need the frame's :class:`~lunarsim.render.groundtru
   diameter_m`` (``depth_m`` is the degraded rim-crest-to-floor depth after topographic
   diffusion k t, not the fresh one). NaN when the catalog has no depth.
 * ``visible``: ellipse centre on the image, ``rim_visible_fraction >= 0.5``, not fully
-  shadowed (``shadow_fraction < 1``), ``diameter_px >= min_diameter_px`` and
-  ``depth_to_diameter >= min_depth_to_diameter`` (a NaN depth passes).
+  shadowed (``shadow_fraction < 1``), ``diameter_px >= min_diameter_px`` and recognisable:
+  by default the catalog's ``visible`` (the terrain's threshold: d/D >= 0.05, or half the fresh
+  d/D for the shallow large complex craters, and not obliterated by a younger crater), or
+  ``depth_to_diameter >= min_depth_to_diameter`` when a floor is given (a NaN depth passes).
 
 Why a depth-to-diameter floor
 -----------------------------
@@ -61,9 +63,9 @@ relief around it is not recognisable as a crater in the image; at d/D = 0.05 the
 wall (11.3 deg) exceeds the 99.9th percentile of the mare background slopes, at 0.02
 (4.6 deg) it is below the background's 90th percentile (4.9 deg) and casts no shadow unless the
 Sun is below 5 deg. Such craters are "don't care" in scoring rather than misses.
-``render.label_min_depth_to_diameter`` (default 0.05) sets the floor; lower it for
-low-sun or low-relief work, raise it for rough highlands (median slope 7.5 deg), or set 0
-to disable the test.
+``render.label_min_depth_to_diameter`` (default: the catalog's own visibility, the same
+0.05 floor for simple craters) sets the floor explicitly; lower it for low-sun or low-relief
+work, raise it for rough highlands (median slope 7.5 deg), or set 0 to disable the test.
 """
 
 from __future__ import annotations
@@ -96,6 +98,9 @@ LABEL_COLUMNS = (
 #: (point, crater) pairs tested per chunk by CraterGeometry.id_at.
 _PAIR_CHUNK = 1 << 18
 
+#: The depth/diameter floor of ``visible`` when the catalog does not say (module docstring).
+DEFAULT_MIN_DEPTH_TO_DIAMETER = 0.05
+
 #: Craters smaller than this in the image are left out of the table altogether [px].
 LIST_MIN_DIAMETER_PX = 1.0
 
@@ -116,6 +121,9 @@ class CraterGeometry:
         Semi-axes [m].
     depth_to_diameter : (K,) float64 or None
         Current (degraded) depth over rim diameter, from the catalog's depth_m / diameter_m.
+    recognisable : (K,) bool or None
+        The catalog's ``visible``: the terrain's own judgement that the crater is still a
+        crater (d/D at least its visibility threshold, not obliterated); None: unknown.
     """
 
     ids: NDArray[np.int64]
@@ -127,6 +135,7 @@ class CraterGeometry:
     b_m: NDArray[np.float64]
     depth_to_diameter: NDArray[np.float64] | None = None
     """(K,) current depth_m / diameter_m of the catalog (None or NaN: unknown)."""
+    recognisable: NDArray[np.bool_] | None = None
 
     @classmethod
     def from_catalog(cls, catalog: Any, site: SiteFrame) -> CraterGeometry:
@@ -156,6 +165,11 @@ class CraterGeometry:
         up = site.vector_from_pf(enu[:, :, 2])
         ca, sa = np.cos(ang)[:, None], np.sin(ang)[:, None]
         dd = _depth_to_diameter(catalog, len(ids))
+        rec = getattr(catalog, "visible", None)
+        if rec is not None:
+            rec = np.asarray(rec, dtype=bool).reshape(-1)
+            if rec.shape != (len(ids),):
+                raise InputError(f"catalog visible: {rec.size} values: expected {len(ids)}")
         return cls(
             ids=ids,
             center_site=site.from_pf(c_pf),
@@ -165,6 +179,7 @@ class CraterGeometry:
             a_m=a,
             b_m=b,
             depth_to_diameter=dd,
+            recognisable=rec,
         )
 
     def __len__(self) -> int:
@@ -397,7 +412,7 @@ def crater_labels(
     *,
     ground_truth: Any = None,
     min_diameter_px: float = 3.0,
-    min_depth_to_diameter: float = 0.0,
+    min_depth_to_diameter: float | None = 0.0,
     geometry: CraterGeometry | None = None,
 ) -> dict[str, NDArray]:
     """The label table of one frame (columns :data:`LABEL_COLUMNS`).
@@ -417,9 +432,10 @@ def crater_labels(
         ``visible`` only checks the image bounds and the size.
     min_diameter_px : float
         Smallest diameter that counts as visible.
-    min_depth_to_diameter : float
+    min_depth_to_diameter : float or None
         Shallower craters (current depth / diameter) are not visible (module docstring);
-        0 disables the test.
+        0 disables the test; None: the catalog's own ``visible`` decides (the terrain's
+        recognisability threshold, which is lower for the shallow large complex craters).
     geometry : CraterGeometry, optional
         Precomputed :meth:`CraterGeometry.from_catalog` (reuse across frames).
 
@@ -464,7 +480,13 @@ def crater_labels(
         table["shadow_fraction"] = _shadow_fraction(conic, table, camera, ground_truth)
     in_image = camera.in_image(np.column_stack([table["u_px"], table["v_px"]]))
     visible = in_image & (table["diameter_px"] >= min_diameter_px)
-    visible &= ~(table["depth_to_diameter"] < min_depth_to_diameter)  # NaN (unknown) passes
+    if min_depth_to_diameter is None:
+        if geom.recognisable is not None:
+            visible &= geom.recognisable
+        else:
+            visible &= ~(table["depth_to_diameter"] < DEFAULT_MIN_DEPTH_TO_DIAMETER)
+    else:
+        visible &= ~(table["depth_to_diameter"] < min_depth_to_diameter)  # NaN (unknown) passes
     if ground_truth is not None:
         visible &= table["rim_visible_fraction"] >= 0.5
         visible &= ~(table["shadow_fraction"] >= 1.0)

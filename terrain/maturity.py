@@ -103,12 +103,15 @@ def albedo_on_grid(world, cs: popm.CraterSet, sel: NDArray, site, x: NDArray, y:
 
 
 #: Overlapping halos and rays saturate at a brightening of SATURATION (fresh, immature
-#: regolith is at most ~2.2x the mature albedo), dark halos at -0.5.
-SATURATION = 1.2
+#: regolith is at most ~2.2x the mature albedo), dark halos at -0.5; below KNEE (one fresh
+#: crater's brightening) the sum is kept as it is.
+SATURATION, KNEE = 1.2, 0.8
 
 
 def _saturate(b: NDArray) -> NDArray:
-    """Soft limit of summed brightening b: ~b for small b, -> SATURATION (or -0.5) for large."""
-    pos = SATURATION * -np.expm1(-np.maximum(b, 0.0) / SATURATION)
+    """Soft limit of summed brightening b: b up to KNEE, then -> SATURATION (or -0.5)."""
+    over = np.maximum(b - KNEE, 0.0)
+    span = SATURATION - KNEE
+    pos = np.minimum(np.maximum(b, 0.0), KNEE) + span * -np.expm1(-over / span)
     neg = 0.5 * np.expm1(np.minimum(b, 0.0) / 0.5)
     return pos + neg

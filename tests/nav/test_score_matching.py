@@ -23,7 +23,7 @@ from lunarsim.nav.evaluate import frame_truth, perturb_pose, score_dataset
 TINY = [
     "camera.width_px=160", "camera.height_px=160", "render.spp=1", "trajectory.images.count=2",
     "output.layers=[radiance]", "output.patches.max_cells=257", "terrain.craters.d_min_m=20",
-    "trajectory.sensors.imu.rate_hz=100", "render.label_min_depth_to_diameter=0",
+    "trajectory.sensors.imu.rate_hz=100",
 ]  # fmt: skip
 
 

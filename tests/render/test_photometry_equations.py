@@ -302,7 +302,8 @@ def test_albedo_map_deterministic_bounded_and_mare_fraction():
 
 
 def test_albedo_map_smooth_and_band_limited():
-    cfg = AlbedoMapConfig()
+    assert AlbedoMapConfig().detail_amplitude == 0.0  # geology, not noise, by default
+    cfg = AlbedoMapConfig(detail_amplitude=0.05)
     lat = np.full(2001, 0.1)
     lon = 0.2 + np.arange(2001) * 1.0 / 1737.4e3  # 1 m steps along a parallel
     a = albedo_at_latlon(lat, lon, seed=3, config=cfg)
