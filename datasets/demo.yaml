@@ -20,8 +20,10 @@ camera:
   height_px: 512
   fov_deg: 50.0
   sensor:
-    exposure_mode: auto     # 99th percentile at 80 % of the range (bright fresh craters clip least)
+    exposure_mode: auto     # the 99.9th percentile at 80 % of the range
     exposure_s: 0.0005      # the first frame's
+    auto_exposure:
+      target_percentile: 99.9
 render:
   spp: 4
 trajectory:

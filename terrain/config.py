@@ -163,7 +163,8 @@ class MaturityConfig(Section):
     enabled: bool = True
     fresh_brightening: float = Field(0.8, ge=0.0, le=5.0)
     """Albedo increase of a fresh crater's interior and proximal ejecta (0.8: 1.8 x the mature
-    albedo; fresh mare craters are 1.5-2x brighter in LROC WAC normal albedo)."""
+    albedo; fresh mare craters are 1.5-2x brighter in LROC WAC normal albedo), for craters of
+    200 m and more; smaller ones as sqrt(D / 200 m) (thin, patchy ejecta). Assumption."""
     timescale_gyr: float = Field(1.0, gt=0.0, le=10.0)
     """e-folding time of the brightening of a crater >= 1 km; smaller ones mature faster, in
     proportion to D / 1 km (thin ejecta are gardened sooner: ~10 Myr for 10 m). Project

@@ -4,7 +4,10 @@ Fresh craters excavate immature regolith: their interiors, proximal ejecta and, 
 youngest, rays are brighter than the space-weathered surface around them, and they fade as
 the regolith matures. Per crater of clock age t and diameter D the brightening is
 
-    A = fresh_brightening exp(-t / tau(D)),  tau(D) = timescale min(1, D / 1 km),
+    A = fresh_brightening min(1, sqrt(D / 200 m)) exp(-t / tau(D)),  tau(D) = timescale min(1, D / 1 km),
+
+(small craters throw thin, patchy ejecta that mixes with the mature surface, and it is gardened
+sooner: project assumptions, documented in ``terrain.maturity``),
 
 spread as 1 inside the rim and (r/R)^-3 over the ejecta to 3 R (tapered to 0 at 4 R), made
 lopsided by up to +-40 % (oblique impacts); craters of at least ``ray_min_diameter_m`` with
@@ -29,6 +32,8 @@ from . import kernels
 from . import population as popm
 
 HALO_END = 4.0
+#: Craters smaller than this have proportionally fainter halos (as sqrt(D / FULL_HALO_M)).
+FULL_HALO_M = 200.0
 MIN_AMPLITUDE = 0.01
 TILE = 16
 
@@ -45,8 +50,9 @@ def _unit_hash(ids: NDArray[np.int64]) -> NDArray[np.float64]:
 
 def brightening(cfg, d_m: NDArray, age_gyr: NDArray, ids: NDArray) -> NDArray[np.float64]:
     """Current brightening A of craters (negative for dark-halo craters)."""
-    tau = cfg.timescale_gyr * np.minimum(1.0, np.asarray(d_m) / 1000.0)
-    a = cfg.fresh_brightening * np.exp(-np.asarray(age_gyr) / tau)
+    d = np.asarray(d_m, dtype=np.float64)
+    tau = cfg.timescale_gyr * np.minimum(1.0, d / 1000.0)
+    a = cfg.fresh_brightening * np.minimum(1.0, np.sqrt(d / FULL_HALO_M)) * np.exp(-np.asarray(age_gyr) / tau)
     dark = _unit_hash(np.asarray(ids, dtype=np.int64)) < cfg.dark_halo_fraction
     return np.where(dark, -0.5 * a, a)
 

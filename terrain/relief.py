@@ -126,6 +126,11 @@ class Relief:
         self.coef_sigma = 1.0 / _b7(np.zeros(1))[0]
         self._tiles: dict[tuple[int, int, int], NDArray] = {}
 
+    def __getstate__(self) -> dict:
+        state = self.__dict__.copy()
+        state["_tiles"] = {}  # a per-process cache of lattice tiles
+        return state
+
     # ------------------------------------------------------------------ theory
     def deviogram(self, lag_m: NDArray, res_m: float | None = None, dem_res_m: float | None = None) -> NDArray:
         """Expected deviogram nu(lag) [m] of the relief sampled at ``res_m`` (None: all octaves)."""

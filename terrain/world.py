@@ -143,6 +143,13 @@ class World:
         self._relief_ready = not (cfg.relief.enabled and self.sfd is not None
                                   and cfg.relief.roughness_target == "total")
 
+    def __getstate__(self) -> dict:
+        """Pickle without the per-process caches (crater cells): a World travels to workers
+        with its calibrated relief and rebuilds the rest on demand."""
+        state = self.__dict__.copy()
+        state["_cells"] = {}
+        return state
+
     def _ready(self) -> None:
         """Calibrate the relief against the crater roughness before the first height."""
         if self._relief_ready:

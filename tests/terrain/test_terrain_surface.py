@@ -80,7 +80,7 @@ def test_maturity_brightens_fresh_craters_and_fades_with_age():
     d = np.array([10.0, 10.0, 1000.0, 1000.0])
     age = np.array([0.001, 0.1, 0.01, 3.0])
     a = M.brightening(cfg, d, age, np.arange(4))
-    assert a[0] > 0.7 and a[1] < 0.01 * a[0]  # a 10 m crater matures in ~10 Myr
+    assert a[0] > 0.15 and a[1] < 0.01 * a[0]  # a 10 m crater: a faint halo that matures in ~10 Myr
     assert a[2] > 0.7 and a[3] < 0.05  # a 1 km one in ~1 Gyr
     dark = M.brightening(cfg.model_copy(update={"dark_halo_fraction": 1.0}), d, age, np.arange(4))
     assert np.all(dark <= 0)
