@@ -9,9 +9,8 @@
   0.29 D^0.66 m (Bart & Melosh 2010).
 * Background: ``background_fraction`` of that SFD anywhere (isolated blocks).
 
-Both are sampled per world-map cell of 256 x 2^b m and size band b from the stream
-``rng_for(seed, "terrain.boulders", 0, b + 16, zigzag(i), zigzag(j))``
-(:func:`boulder_population`).
+Both are sampled per world-map cell of 256 x 2^b m and size band b, each from its own stream
+(:func:`boulder_population`), so a boulder exists whichever patch asks for it.
 
 A boulder of diameter d is a half-spheroid bump of height ``height_ratio x d``; only boulders
 of at least ``lod_min_cells`` cells are added (:func:`lunarsim.terrain.kernels.stamp_bumps`:
@@ -46,22 +45,24 @@ def largest_block_m(crater_d_m: NDArray) -> NDArray[np.float64]:
 def boulder_population(world, box: tuple[float, float, float, float], d_lo: float) -> NDArray[np.float64]:
     """Boulders (X, Y, d) (n, 3) [m, world map] with d >= d_lo that may lie in the map box.
 
-    Per size band b and world-map cell of 256 x 2^b m, a Poisson number of candidates at the
-    highest density in the cell (background + every young host ring that overlaps it) is
-    thinned to the local density; each kept boulder belongs to the background or to one
-    host (in proportion to their densities) and is dropped if larger than that host's
-    largest block. Everything comes from the cell's stream, so the boulders do not depend on
-    the query box."""
+    Per size band b the world map is cut into cells of 256 x 2^b m. The background of a cell
+    comes from ``rng_for(seed, "terrain.boulders", 0, b + 16, zigzag(i), zigzag(j))``; the
+    field of a young host crater in a cell its ring overlaps from
+    ``(1, b + 16, zigzag(i), zigzag(j), id_hi, id_lo)``: a Poisson number of candidates
+    uniform over the part of the ring's bounding box in the cell, kept inside the ring
+    (0.6-2 R) and no larger than the host's largest block. Only the cells that meet the box
+    are drawn, and each draws the same boulders for any box."""
     cfg = world.config.boulders
     c, k = SFD[cfg.model]
     hi_all = cfg.d_max_m
     if d_lo >= hi_all:
         return np.zeros((0, 3))
     hx = hy = hr = henh = hcap = np.zeros(0)
+    hid = np.zeros(0, np.int64)
     if world.sfd is not None and cfg.ejecta_enhancement > 0:
         pop = world.population(box, max(cfg.min_host_crater_m, world.config.craters.d_min_m), margin=RING_OUT)
         young = np.nonzero(pop.age_gyr * 1000.0 < 5 * cfg.lifetime_myr)[0]
-        hx, hy, hr = pop.X[young], pop.Y[young], pop.d[young] / 2
+        hx, hy, hr, hid = pop.X[young], pop.Y[young], pop.d[young] / 2, pop.id[young]
         henh = cfg.ejecta_enhancement * np.exp(-pop.age_gyr[young] * 1000.0 / cfg.lifetime_myr)
         hcap = largest_block_m(pop.d[young])
     pts = []
@@ -71,34 +72,38 @@ def boulder_population(world, box: tuple[float, float, float, float], d_lo: floa
             continue
         dens = c * (lo**k - hi**k)
         L = CELL_DIAMETERS * 2.0**b
+        ci = range(int(math.floor(box[0] / L)), int(math.floor(box[1] / L)) + 1)
+        cj = range(int(math.floor(box[2] / L)), int(math.floor(box[3] / L)) + 1)
+        if cfg.background_fraction > 0:
+            cells = [(i, j) for i in ci for j in cj]
+            keys = np.array([(0, b + 16, zigzag(i), zigzag(j)) for i, j in cells], dtype=np.int64).reshape(-1, 4)
+            for (i, j), r in zip(cells, generators_for(world.seed, "terrain.boulders", keys), strict=True):
+                n = int(r.poisson(cfg.background_fraction * dens * L * L))
+                u = r.random((n, 4))
+                X, Y = (i + u[:, 0]) * L, (j + u[:, 1]) * L
+                ok = u[:, 2] < world.map.area_factor(X, Y)
+                pts.append(np.column_stack([X, Y, _sample_d(u[:, 3], lo, hi, k)])[ok])
         able = np.nonzero(hcap > lo)[0]
-        cells = [(i, j) for i in range(int(math.floor(box[0] / L)), int(math.floor(box[1] / L)) + 1)
-                 for j in range(int(math.floor(box[2] / L)), int(math.floor(box[3] / L)) + 1)]
-        keys = np.array([(0, b + 16, zigzag(i), zigzag(j)) for i, j in cells], dtype=np.int64).reshape(-1, 4)
-        for (i, j), r in zip(cells, generators_for(world.seed, "terrain.boulders", keys), strict=True):
-            x0, y0 = i * L, j * L
-            reach = RING_OUT * hr[able]
-            near = able[(hx[able] + reach >= x0) & (hx[able] - reach <= x0 + L)
-                        & (hy[able] + reach >= y0) & (hy[able] - reach <= y0 + L)]
-            peak = cfg.background_fraction + float(henh[near].sum())
-            if peak <= 0:
-                continue
-            n = int(r.poisson(peak * dens * L * L))
+        pairs = []  # (host, cell i, cell j, box of the ring's bounding box in the cell)
+        for h in able:
+            x0, x1 = hx[h] - RING_OUT * hr[h], hx[h] + RING_OUT * hr[h]
+            y0, y1 = hy[h] - RING_OUT * hr[h], hy[h] + RING_OUT * hr[h]
+            for i in range(max(ci.start, int(math.floor(x0 / L))), min(ci.stop, int(math.floor(x1 / L)) + 1)):
+                for j in range(max(cj.start, int(math.floor(y0 / L))), min(cj.stop, int(math.floor(y1 / L)) + 1)):
+                    pairs.append((h, i, j, max(x0, i * L), min(x1, (i + 1) * L), max(y0, j * L), min(y1, (j + 1) * L)))
+        if not pairs:
+            continue
+        keys = np.array([(1, b + 16, zigzag(i), zigzag(j), int(hid[h]) >> 31, int(hid[h]) & 0x7FFFFFFF)
+                         for h, i, j, *_ in pairs], dtype=np.int64)
+        for (h, _, _, ax, bx, ay, by), r in zip(pairs, generators_for(world.seed, "terrain.boulders", keys), strict=True):
+            n = int(r.poisson(henh[h] * dens * (bx - ax) * (by - ay)))
             if n == 0:
                 continue
-            u = r.random((n, 5))
-            X, Y = x0 + u[:, 0] * L, y0 + u[:, 1] * L
+            u = r.random((n, 4))
+            X, Y = ax + u[:, 0] * (bx - ax), ay + u[:, 1] * (by - ay)
+            rho = np.hypot(X - hx[h], Y - hy[h]) / hr[h]
             d = _sample_d(u[:, 2], lo, hi, k)
-            # density of each source at each candidate: background, then the near hosts
-            rho = np.hypot(X[:, None] - hx[near], Y[:, None] - hy[near]) / hr[near]
-            src = np.where((rho >= RING_IN) & (rho <= RING_OUT), henh[near], 0.0)
-            dens_src = np.concatenate([np.full((n, 1), cfg.background_fraction), src], axis=1)
-            cum = np.cumsum(dens_src, axis=1)
-            local = cum[:, -1]
-            keep = u[:, 3] * peak < local * world.map.area_factor(X, Y)
-            pick = np.argmax(cum > (u[:, 4] * local)[:, None], axis=1)  # which source
-            cap = np.concatenate([[np.inf], hcap[near]])[pick]
-            keep &= d <= cap
+            keep = (rho >= RING_IN) & (rho <= RING_OUT) & (d <= hcap[h]) & (u[:, 3] < world.map.area_factor(X, Y))
             pts.append(np.column_stack([X, Y, d])[keep])
     return np.concatenate(pts) if pts else np.zeros((0, 3))
 

@@ -109,6 +109,9 @@ class CraterConfig(Section):
     this; still older ones are left to the base relief."""
     lod_min_cells: float = Field(2.0, gt=0.0)
     """Craters smaller than this many grid cells are not stamped into a patch."""
+    ghost_lod_min_cells: float = Field(4.0, gt=0.0)
+    """Ghost (no longer recognisable) and obliterated craters smaller than this many cells
+    are not stamped either: their few-centimetre relief is below the grid's own roughness."""
 
     @model_validator(mode="after")
     def _range(self):

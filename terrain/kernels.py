@@ -434,14 +434,23 @@ def stamp_brightness(out, z, x0, y0, res, P, amp, win, skew, ray_of, ray_phi, ra
             cy, hw = P[k, C_CY], P[k, C_HW]
             a0, ax, ay, az = P[k, C_A0], P[k, C_AX], P[k, C_AY], P[k, C_AZ]
             b0, bx, by, bz = P[k, C_B0], P[k, C_BX], P[k, C_BY], P[k, C_BZ]
-            cx = P[k, C_CX]
             ro = ray_of[k]
+            ub, vb = P[k, C_UB], P[k, C_VB]
+            qa = ub * ub + vb * vb
+            wide = wk * 1.01 + 2.0 * res * np.sqrt(qa)
             lo = max(r0, int(np.ceil((cy - hw - y0) / res)))
             hi = min(r1 - 1, int(np.floor((cy + hw - y0) / res)))
-            j0 = max(0, int(np.ceil((cx - hw - x0) / res)))
-            j1 = min(nx - 1, int(np.floor((cx + hw - x0) / res)))
             for i in range(lo, hi + 1):
                 y = y0 + i * res
+                pu = P[k, C_UA] + P[k, C_UC] * y
+                pv = P[k, C_VA] + P[k, C_VC] * y
+                qb = 2.0 * (ub * pu + vb * pv)
+                disc = qb * qb - 4.0 * qa * (pu * pu + pv * pv - wide * wide)
+                if disc <= 0.0:
+                    continue
+                sq = np.sqrt(disc)
+                j0 = max(0, int(np.ceil(((-qb - sq) / (2.0 * qa) - x0) / res)))
+                j1 = min(nx - 1, int(np.floor(((-qb + sq) / (2.0 * qa) - x0) / res)))
                 for j in range(j0, j1 + 1):
                     x = x0 + j * res
                     zz = z[i, j]

@@ -34,7 +34,7 @@ from . import population as popm
 HALO_END = 4.0
 #: Craters smaller than this have proportionally fainter halos (as sqrt(D / FULL_HALO_M)).
 FULL_HALO_M = 200.0
-MIN_AMPLITUDE = 0.01
+MIN_AMPLITUDE = 0.02
 TILE = 16
 
 
@@ -58,7 +58,7 @@ def brightening(cfg, d_m: NDArray, age_gyr: NDArray, ids: NDArray) -> NDArray[np
 
 
 def albedo_on_grid(world, cs: popm.CraterSet, sel: NDArray, site, x: NDArray, y: NDArray, zs: NDArray,
-                   res: float) -> NDArray[np.float32]:
+                   res: float, coefficients=None) -> NDArray[np.float32]:
     """Maturity albedo multiplier (ny, nx) of a patch from its craters ``sel`` (stamping order)."""
     cfg = world.config.maturity
     out = np.zeros((y.size, x.size))
@@ -93,7 +93,10 @@ def albedo_on_grid(world, cs: popm.CraterSet, sel: NDArray, site, x: NDArray, y:
         win[rayed] = np.maximum(HALO_END, ray_len.max(axis=1))
     h = _unit_hash(cs.pop.id[sel] ^ np.int64(0x5DEECE66D))
     skew = np.column_stack([0.4 * h, 2 * np.pi * _unit_hash(cs.pop.id[sel] ^ np.int64(0x2545F491))])
-    A, B, c = popm.ellipse_coefficients(cs, sel, site, world.radius_m)
+    if coefficients is None:
+        A, B, c = popm.ellipse_coefficients(cs, sel, site, world.radius_m)
+    else:
+        A, B, c = (v[sel] for v in coefficients)
     z = np.zeros(sel.size)
     P, _ = kernels.pack_craters(A, B, win, c[:, 0], c[:, 1], cs.a[sel] * win * 1.01 + 2 * res, z, z, z, z,
                                 np.zeros(sel.size, np.int32), np.full(sel.size, -1, np.int32), cs.rank[sel],
@@ -115,9 +118,10 @@ SATURATION, KNEE = 1.2, 0.8
 
 
 def _saturate(b: NDArray) -> NDArray:
-    """Soft limit of summed brightening b: b up to KNEE, then -> SATURATION (or -0.5)."""
-    over = np.maximum(b - KNEE, 0.0)
+    """Soft limit of summed brightening b (in place): b up to KNEE, then -> SATURATION (or -0.5)."""
     span = SATURATION - KNEE
-    pos = np.minimum(np.maximum(b, 0.0), KNEE) + span * -np.expm1(-over / span)
-    neg = 0.5 * np.expm1(np.minimum(b, 0.0) / 0.5)
-    return pos + neg
+    hi = np.nonzero(b > KNEE)
+    b[hi] = KNEE + span * -np.expm1(-(b[hi] - KNEE) / span)
+    lo = np.nonzero(b < 0)
+    b[lo] = 0.5 * np.expm1(b[lo] / 0.5)
+    return b

@@ -40,7 +40,7 @@ OBLITERATION_RHO = 0.9
 WINDOW_REACH = morph.WINDOW_MAX
 #: Profiles of the analytic (LOD-free) evaluation are cut where they change the surface by
 #: less than this fraction of the crater's fresh depth.
-ANALYTIC_TAIL = 1e-4
+ANALYTIC_TAIL = 1e-3
 
 
 @dataclass
@@ -159,14 +159,18 @@ def _axes(world_map, pop: Population) -> tuple[NDArray, NDArray, NDArray]:
 
 def site_coords(site: SiteFrame, unit: NDArray, radius_m: float) -> NDArray[np.float64]:
     """Site-frame (x, y, z) of points R x unit on the reference sphere (z: the sphere's drop)."""
-    return site.from_pf(np.asarray(unit) * radius_m)
+    u = np.asarray(unit, dtype=np.float64) * radius_m - np.asarray(site.origin_pf, dtype=np.float64)
+    M = site.pf_from_site.as_matrix()
+    return np.stack([u[..., 0] * M[0, k] + u[..., 1] * M[1, k] + u[..., 2] * M[2, k] for k in range(3)], axis=-1)
 
 
 def kernel_params(cs: CraterSet, sel: NDArray, site: SiteFrame, radius_m: float, *,
                   res_m: float | None, tail_m: NDArray | float,
-                  cref: NDArray | None = None) -> tuple[NDArray, NDArray, NDArray]:
+                  cref: NDArray | None = None, coefficients=None) -> tuple[NDArray, NDArray, NDArray]:
     """Kernel parameters (P, I, complex rows) of craters ``sel`` (in the given order) in a
-    site frame, at the level of detail of a grid of cell ``res_m`` (None: analytic)."""
+    site frame, at the level of detail of a grid of cell ``res_m`` (None: analytic).
+    ``coefficients``: :func:`ellipse_coefficients` of the whole population in this site
+    frame, when already computed."""
     sel = np.asarray(sel, dtype=np.int64)
     mo = cs.morph
     r = cs.pop.d[sel] / 2
@@ -180,7 +184,10 @@ def kernel_params(cs: CraterSet, sel: NDArray, site: SiteFrame, radius_m: float,
         rows = sub.complex_rows(morph.S_GRID[sb[sub.complex_index]])
         row[sub.complex_index] = np.arange(sub.complex_index.size, dtype=np.int32)
     rw = sub.windows(morph.S_GRID[sb], tail_m, rows if sub.complex_index.size else None)
-    A, B, c = ellipse_coefficients(cs, sel, site, radius_m)
+    if coefficients is None:
+        A, B, c = ellipse_coefficients(cs, sel, site, radius_m)
+    else:
+        A, B, c = (v[sel] for v in coefficients)
     hw = cs.a[sel] * rw * 1.01 + 2.0 * (res_m or 0.0)
     P, I = kernels.pack_craters(A, B, rw, c[:, 0], c[:, 1], hw, sub.cd, sub.cr,
                                 cs.cref[sel] if cref is None else cref, cs.pop.d[sel], sb, row,
@@ -188,7 +195,7 @@ def kernel_params(cs: CraterSet, sel: NDArray, site: SiteFrame, radius_m: float,
     return P, I, np.ascontiguousarray(rows, dtype=np.float32)
 
 
-def profile_rows(P: NDArray, I: NDArray, crows: NDArray, res_m: float, min_cells: float = 16.0) -> NDArray[np.float64]:
+def profile_rows(P: NDArray, I: NDArray, crows: NDArray, res_m: float, min_cells: float = 32.0) -> NDArray[np.float64]:
     """Precompute the combined profile rows of the craters whose window is at least
     ``min_cells`` cells in radius (their many nodes read one row instead of two bases):
     sets I[:, I_PROF] and returns the rows (m, NRHO) float64."""
@@ -207,15 +214,19 @@ def ellipse_coefficients(cs: CraterSet, sel: NDArray, site: SiteFrame, radius_m:
     """(A (n, 4), B (n, 4), site coordinates of the centres (n, 3)) of craters ``sel``: their
     normalised ellipse coordinates u = A0 + Ax x + Ay y + Az z, v = B0 + ... at site-frame
     sphere points (x, y, z) (:mod:`lunarsim.terrain.kernels`)."""
-    o = site.origin_pf
+    o = np.asarray(site.origin_pf, dtype=np.float64)
     M = site.pf_from_site.as_matrix()  # columns E, N, U
     A = np.empty((sel.size, 4))
     B = np.empty((sel.size, 4))
-    ea = cs.e_major[sel] / cs.a[sel, None]
-    eb = cs.e_minor[sel] / cs.b[sel, None]
-    A[:, 0], B[:, 0] = ea @ o, eb @ o
-    A[:, 1:], B[:, 1:] = ea @ M, eb @ M
-    return A, B, site_coords(site, cs.unit[sel], radius_m)
+    for K, e, s in ((A, cs.e_major, cs.a), (B, cs.e_minor, cs.b)):
+        v = e[sel]
+        inv = 1.0 / s[sel]
+        # (n, 3) x (3, 3) by columns: BLAS is slow on tall thin products
+        for col, w in enumerate((o, M[:, 0], M[:, 1], M[:, 2])):
+            K[:, col] = (v[:, 0] * w[0] + v[:, 1] * w[1] + v[:, 2] * w[2]) * inv
+    u = cs.unit[sel] * radius_m - o
+    c = np.stack([u[:, 0] * M[0, k] + u[:, 1] * M[1, k] + u[:, 2] * M[2, k] for k in range(3)], axis=-1)
+    return A, B, c
 
 
 def _sub_morph(mo: morph.Morphology, sel: NDArray) -> morph.Morphology:

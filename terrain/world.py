@@ -89,8 +89,8 @@ def available_memory_bytes() -> int:
         return 8 << 30
 
 
-def _crest_heights(h: NDArray, site: SiteFrame, x: NDArray, y: NDArray, res: float, c: NDArray, e1: NDArray,
-                   e2: NDArray, a: NDArray, b: NDArray, n_az: int = 16) -> NDArray[np.float64]:
+def _crest_heights(h: NDArray, x: NDArray, y: NDArray, res: float, c: NDArray, e1: NDArray,
+                   e2: NDArray, a: NDArray, b: NDArray, n_az: int = 12) -> NDArray[np.float64]:
     """Mean height of the grid h (radial heights, nodes x, y) along ellipses (site centre c,
     axes e1, e2 of semi-axes a, b): NaN where the ellipse leaves the grid."""
     from scipy.ndimage import map_coordinates
@@ -447,10 +447,34 @@ class World:
             return cat
         return CraterCatalog.empty()
 
-    def _lod_params(self, cs: CraterSet, sel: NDArray, site: SiteFrame, res: float):
+    def _lod_population(self, pop: Population, res: float) -> Population:
+        """The craters a grid of cell ``res`` may stamp: at least lod_min_cells cells, and
+        ghost_lod_min_cells unless still recognisable (the analytic depth; obliteration is
+        decided later). Small ghosts are no host of a stamped crater (a host is at least twice
+        its guest's size), so they can be left out before the population is resolved."""
+        c = self.config.craters
+        keep = pop.d >= c.lod_min_cells * res
+        small = np.nonzero(keep & (pop.d < c.ghost_lod_min_cells * res))[0]
+        if small.size:
+            mo = morph.Morphology(pop.d[small], self.history.g)
+            s = morph.total_width(self.history.kt_m2(pop.d[small], pop.tau_gyr[small]), pop.d[small] / 2)
+            depth = mo.measured(s)[0]
+            thr = visibility_threshold(c.visible_depth_to_diameter, mo.depth_fresh / pop.d[small])
+            keep[small[depth < thr * pop.d[small]]] = False
+        return pop.take(np.nonzero(keep)[0])
+
+    def _stamped(self, cs: CraterSet, res: float) -> NDArray[np.bool_]:
+        """Which craters of a resolved population a grid of cell ``res`` stamps: at least
+        lod_min_cells cells, and ghost_lod_min_cells if no longer recognisable."""
+        c = self.config.craters
+        return (cs.pop.d >= c.lod_min_cells * res) & (cs.visible | (cs.pop.d >= c.ghost_lod_min_cells * res))
+
+    def _lod_params(self, cs: CraterSet, sel: NDArray, site: SiteFrame, res: float, coefficients=None):
         """Kernel parameters at a grid resolution, in stamping order."""
+        sel = sel[self._stamped(cs, res)[sel]]
         sel = sel[np.argsort(cs.rank[sel], kind="stable")]
-        P, I, rows = popm.kernel_params(cs, sel, site, self.radius_m, res_m=res, tail_m=TAIL_CELLS * res)
+        P, I, rows = popm.kernel_params(cs, sel, site, self.radius_m, res_m=res, tail_m=TAIL_CELLS * res,
+                                        coefficients=coefficients)
         return sel, P, I, rows
 
     def _stamp_patch(self, h, zs, site, x, y, res, d_lod, *, catalog: bool = True, population=None):
@@ -464,14 +488,16 @@ class World:
             pop = self.population(self._patch_box(xy_of, x, y), d_lod, self._d_max_stamped())
         else:
             pop = population.take(np.nonzero(population.d >= d_lod)[0])
+        pop = self._lod_population(pop, res)
         if len(pop) == 0:
             return np.zeros(0, np.int64), CraterCatalog.empty(), None
         cs = self.resolve(pop)
-        c = popm.site_coords(site, cs.unit, self.radius_m)
+        coef = popm.ellipse_coefficients(cs, np.arange(len(cs)), site, self.radius_m)
+        c = coef[2]
         reach = cs.a * morph.WINDOW_MAX * 1.01 + 2 * res
         near = np.nonzero((c[:, 0] + reach >= x[0]) & (c[:, 0] - reach <= x[-1]) & (c[:, 1] + reach >= y[0])
                           & (c[:, 1] - reach <= y[-1]))[0]
-        sel, P, I, rows = self._lod_params(cs, near, site, res)
+        sel, P, I, rows = self._lod_params(cs, near, site, res, coefficients=coef)
         hw = P[:, kernels.C_HW]
         cx, cy = P[:, kernels.C_CX], P[:, kernels.C_CY]
         inside = (cx + hw >= x[0]) & (cx - hw <= x[-1]) & (cy + hw >= y[0]) & (cy - hw <= y[-1])
@@ -486,18 +512,19 @@ class World:
         log.debug("stamped %d craters (D >= %.3g m)", sel.size, d_lod)
         if not catalog:
             return np.sort(cs.pop.id[sel]), CraterCatalog.empty(), None
-        cat = self._lod_catalog(cs, sel, res, h, site, x, y)
+        cat = self._lod_catalog(cs, sel, res, h, site, x, y, coef)
         order = np.argsort(cat.id, kind="stable")
         from .maturity import albedo_on_grid
 
         # every crater of the population whose halo or rays may reach the patch (not only the
         # stamped ones: brightening reaches further than relief)
         every = np.nonzero(cs.pop.d >= d_lod)[0]
-        albedo = albedo_on_grid(self, cs, every, site, x, y, zs, res) if self.config.maturity.enabled else None
+        albedo = (albedo_on_grid(self, cs, every, site, x, y, zs, res, coefficients=coef)
+                  if self.config.maturity.enabled else None)
         return np.asarray(cat.id)[order], cat.subset(order), albedo
 
     def _lod_catalog(self, cs: CraterSet, sel: NDArray, res: float, h: NDArray, site: SiteFrame, x: NDArray,
-                     y: NDArray) -> CraterCatalog:
+                     y: NDArray, coefficients) -> CraterCatalog:
         """Catalog rows of craters ``sel`` with depth/rim/crest/visibility as stamped at ``res``;
         the rim plane at the mean height of the patch along the rim crest where it is inside."""
         sub = popm._sub_morph(cs.morph, sel)
@@ -505,9 +532,12 @@ class World:
         depth, rim, crest = sub.measured(s)
         thr = visibility_threshold(self.config.craters.visible_depth_to_diameter, sub.depth_fresh / sub.d)
         visible = (depth >= thr * sub.d) & ~cs.obliterated[sel]
-        plane = _crest_heights(h, site, x, y, res, popm.site_coords(site, cs.unit[sel], self.radius_m),
-                               site.vector_from_pf(cs.e_major[sel]), site.vector_from_pf(cs.e_minor[sel]),
-                               cs.a[sel] * crest, cs.b[sel] * crest)
+        # the rim plane measured on the patch for craters of at least 4 cells, else analytic
+        plane = np.full(sel.size, np.nan)
+        wide = np.nonzero(cs.pop.d[sel] >= 4 * res)[0]
+        ws = sel[wide]
+        plane[wide] = _crest_heights(h, x, y, res, coefficients[2][ws], site.vector_from_pf(cs.e_major[ws]),
+                                     site.vector_from_pf(cs.e_minor[ws]), cs.a[ws] * crest[wide], cs.b[ws] * crest[wide])
         return self._catalog_rows(cs, sel, depth=depth, rim=rim, crest=crest, visible=visible, rim_plane_m=plane)
 
     # ------------------------------------------------------------------ points
@@ -537,7 +567,7 @@ class World:
 
     def _craters_at(self, unit: NDArray, X: NDArray, Y: NDArray, res: float) -> NDArray[np.float64]:
         d_lod = max(self.config.craters.lod_min_cells * res, self.config.craters.d_min_m)
-        pop = self.population((X.min(), X.max(), Y.min(), Y.max()), d_lod, self._d_max_stamped())
+        pop = self._lod_population(self.population((X.min(), X.max(), Y.min(), Y.max()), d_lod, self._d_max_stamped()), res)
         out = np.zeros(X.size)
         if len(pop) == 0:
             return out
