@@ -399,6 +399,39 @@ def _envelopes() -> NDArray[np.float64]:
 
 
 @functools.lru_cache(maxsize=1)
+def _simple_envelope() -> tuple[NDArray, NDArray]:
+    """Per width bin, the decreasing envelope (N_S, NRHO) of |C + (cr/cd) A| of the simple
+    family (unit depth coefficient) past the rim, and the first index where the erase
+    weight is below ERASE_TAIL."""
+    _, _, _, ncd, ncr = _simple_shape()
+    tab = basis_tables().astype(np.float64)
+    prof = np.abs(tab[:, BASIS_DEPTH] + (float(ncr) / float(ncd)) * tab[:, BASIS_RIM])
+    env = np.maximum.accumulate(prof[:, ::-1], axis=1)[:, ::-1]
+    w_env = _envelopes()[:, BASIS_ERASE]
+    first = int(np.searchsorted(RHO, INHERIT_OUT))
+    e_idx = np.maximum(np.argmax(w_env < ERASE_TAIL, axis=1), first)
+    return env, e_idx
+
+
+def _simple_window_index(sb: NDArray, rel_tail: NDArray) -> NDArray[np.intp]:
+    """First RHO index past which a simple crater of width bin sb changes the surface by less
+    than rel_tail x its depth coefficient (and its erase weight is negligible)."""
+    env, e_idx = _simple_envelope()
+    out = np.empty(sb.size, dtype=np.intp)
+    first = int(np.searchsorted(RHO, INHERIT_OUT))
+    order = np.argsort(sb, kind="stable")
+    bounds = np.searchsorted(sb[order], np.arange(N_S + 1))
+    for k in range(N_S):
+        idx = order[bounds[k]:bounds[k + 1]]
+        if idx.size == 0:
+            continue
+        e = env[k]  # decreasing: count nodes with e >= threshold from the start
+        n_ge = np.searchsorted(-e, -rel_tail[idx], side="right")
+        out[idx] = np.clip(np.maximum(n_ge, max(first, int(e_idx[k]))), first, NRHO - 3)
+    return out
+
+
+@functools.lru_cache(maxsize=1)
 def erase_radius_table() -> NDArray[np.float64]:
     """Per width bin, the rho beyond which the degraded erase weight is below ERASE_TAIL."""
     env = _envelopes()[:, BASIS_ERASE]
@@ -491,24 +524,29 @@ class Morphology:
         tail = np.broadcast_to(np.asarray(tail_m, dtype=np.float64), self.d.shape)
         sb = s_bin(s)
         env = _envelopes()
-        acd, acr = np.abs(self.cd), np.abs(self.cr)
         lo = np.full(self.d.size, int(np.searchsorted(RHO, INHERIT_OUT)), dtype=np.intp)
         hi = np.full(self.d.size, NRHO - 3, dtype=np.intp)
-        extra = np.zeros(self.d.size)
         cx = self.complex_index
+        simple = np.ones(self.d.size, dtype=bool)
+        simple[cx] = False
+        # the simple family has cr / cd fixed: one envelope per width bin, inverted on a table
+        si = np.nonzero(simple)[0]
+        if si.size:
+            hi[si] = _simple_window_index(sb[si], tail[si] / np.maximum(np.abs(self.cd[si]), 1e-300))
         if cx.size:
-            cr = self.complex_rows(s[cx]) if rows is None else rows
-            cenv = np.maximum.accumulate(np.abs(cr)[:, ::-1], axis=1)[:, ::-1]
-        # smallest index i with bound(i) < tail (bound decreases with i): bisection
-        for _ in range(11):
-            mid = (lo + hi) // 2
-            b = acd * env[sb, BASIS_DEPTH, mid] + acr * env[sb, BASIS_RIM, mid]
-            if cx.size:
-                extra[cx] = cenv[np.arange(cx.size), mid[cx]]
-                b = b + extra
-            ok = (b < tail) & (env[sb, BASIS_ERASE, mid] < ERASE_TAIL)
-            hi = np.where(ok, mid, hi)
-            lo = np.where(ok, lo, mid + 1)
+            crs = self.complex_rows(s[cx]) if rows is None else rows
+            cenv = np.maximum.accumulate(np.abs(crs)[:, ::-1], axis=1)[:, ::-1]
+            acd, acr = np.abs(self.cd[cx]), np.abs(self.cr[cx])
+            sc = sb[cx]
+            lc, hc = lo[cx], hi[cx]
+            # smallest index i with bound(i) < tail (bound decreases with i): bisection
+            for _ in range(11):
+                mid = (lc + hc) // 2
+                b = acd * env[sc, BASIS_DEPTH, mid] + acr * env[sc, BASIS_RIM, mid] + cenv[np.arange(cx.size), mid]
+                ok = (b < tail[cx]) & (env[sc, BASIS_ERASE, mid] < ERASE_TAIL)
+                hc = np.where(ok, mid, hc)
+                lc = np.where(ok, lc, mid + 1)
+            hi[cx] = hc
         return np.minimum(RHO[np.minimum(hi, NRHO - 1)] + RHO_STEP, WINDOW_MAX)
 
 

@@ -232,27 +232,30 @@ def stamp_grid(h, z, x0, y0, res, P, I, tabs, crows, prof, ptr, idx, tile_rows):
 
 
 @numba.njit(**_JIT)
-def cell_lists(P, gx0, gy0, g, ncx, ncy):
-    """CSR (ptr, idx) of the craters whose window bounding boxes meet each cell of a grid of
-    ncx x ncy square cells of side g from (gx0, gy0), in crater order."""
-    n = P.shape[0]
+def cell_lists(P, gx0, gy0, g, ncx, ncy, sel=None):
+    """CSR (ptr, idx) of the craters (rows ``sel`` of P, default all, in that order) whose
+    window bounding boxes meet each cell of a grid of ncx x ncy square cells of side g from
+    (gx0, gy0); idx holds P row numbers."""
+    n = P.shape[0] if sel is None else sel.size
     cnt = np.zeros(ncx * ncy + 1, dtype=np.int64)
     box = np.empty((n, 4), dtype=np.int64)
-    for k in range(n):
+    for e in range(n):
+        k = e if sel is None else sel[e]
         i0 = max(0, int(np.floor((P[k, C_CY] - P[k, C_HW] - gy0) / g)))
         i1 = min(ncy - 1, int(np.floor((P[k, C_CY] + P[k, C_HW] - gy0) / g)))
         j0 = max(0, int(np.floor((P[k, C_CX] - P[k, C_HW] - gx0) / g)))
         j1 = min(ncx - 1, int(np.floor((P[k, C_CX] + P[k, C_HW] - gx0) / g)))
-        box[k, 0], box[k, 1], box[k, 2], box[k, 3] = i0, i1, j0, j1
+        box[e, 0], box[e, 1], box[e, 2], box[e, 3] = i0, i1, j0, j1
         for i in range(i0, i1 + 1):
             for j in range(j0, j1 + 1):
                 cnt[i * ncx + j + 1] += 1
     ptr = np.cumsum(cnt)
     fill = ptr[:-1].copy()
     idx = np.empty(ptr[-1], dtype=np.int64)
-    for k in range(n):
-        for i in range(box[k, 0], box[k, 1] + 1):
-            for j in range(box[k, 2], box[k, 3] + 1):
+    for e in range(n):
+        k = e if sel is None else sel[e]
+        for i in range(box[e, 0], box[e, 1] + 1):
+            for j in range(box[e, 2], box[e, 3] + 1):
                 c = i * ncx + j
                 idx[fill[c]] = k
                 fill[c] += 1

@@ -301,8 +301,7 @@ def _resolve_hosts(cs: CraterSet, order: NDArray, radius_m: float) -> None:
         if hosts.size == 0:
             continue
         grid = _grid_for(xyz[guests, :2], 2.0 ** (bb + 1))
-        ptr, idx = kernels.cell_lists(P[hosts], *grid)
-        idx = hosts[idx]
+        ptr, idx = kernels.cell_lists(P, *grid, hosts)
         cells = point_cells(xyz[guests, :2], grid)
         kernels.resolve_guests(guests, xyz[guests, 0], xyz[guests, 1], xyz[guests, 2], cells, P, I, tabs,
                                rows, ptr, idx, cref_col, lift, obl, OBLITERATION_RHO)
