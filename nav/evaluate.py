@@ -159,7 +159,7 @@ class _CatalogPf:
         g = self.geom
         return CraterGeometry(g.ids, site.from_pf(g.center_site), site.vector_from_pf(g.e1_site),
                               site.vector_from_pf(g.e2_site), site.vector_from_pf(g.up_site), g.a_m, g.b_m,
-                              g.depth_to_diameter)
+                              g.depth_to_diameter, g.recognisable, g.crest_scale)
 
 
 def match_frame(dets: CraterDetections, record: dict[str, Any], catalog_pf: _CatalogPf, camera, cfg: NavConfig,

@@ -1,5 +1,10 @@
 """Per-frame crater labels: exact image conics of catalog rim ellipses, visibility, lighting.
 
+The labelled ellipse is the crater's current rim crest, the one the image shows: the catalog's
+rim ellipse scaled by ``crest_diameter_m / diameter_m`` (topographic diffusion moves the crest
+of a degraded crater outward, up to ~1.8 D); ``catalog_diameter_px`` keeps the projected
+fresh (catalog) diameter.
+
 Geometry
 --------
 A catalog crater's rim is the ellipse (semi-axes ``a_m >= b_m``, major axis at ``angle_rad``
@@ -92,7 +97,7 @@ from .sun import Sun
 LABEL_COLUMNS = (
     "crater_id", "u_px", "v_px", "a_px", "b_px", "angle_rad", "u_center_px", "v_center_px",
     "diameter_px", "rim_visible_fraction", "shadow_fraction", "incidence_deg", "range_m",
-    "visible", "c00", "c01", "c02", "c11", "c12", "c22", "depth_to_diameter",
+    "visible", "c00", "c01", "c02", "c11", "c12", "c22", "depth_to_diameter", "catalog_diameter_px",
 )  # fmt: skip
 
 #: (point, crater) pairs tested per chunk by CraterGeometry.id_at.
@@ -118,7 +123,9 @@ class CraterGeometry:
     center_site, e1_site, e2_site, up_site : (K, 3) float64
         Rim-plane centre [m]; unit major axis, minor axis and local up.
     a_m, b_m : (K,) float64
-        Semi-axes [m].
+        Semi-axes [m] of the rim crest the terrain shows (the catalog's ``a_m``, ``b_m``
+        scaled by ``crest_diameter_m / diameter_m``: a degraded crater's crest lies outside
+        its fresh rim).
     depth_to_diameter : (K,) float64 or None
         Current (degraded) depth over rim diameter, from the catalog's depth_m / diameter_m.
     recognisable : (K,) bool or None
@@ -136,6 +143,8 @@ class CraterGeometry:
     depth_to_diameter: NDArray[np.float64] | None = None
     """(K,) current depth_m / diameter_m of the catalog (None or NaN: unknown)."""
     recognisable: NDArray[np.bool_] | None = None
+    crest_scale: NDArray[np.float64] | None = None
+    """(K,) crest diameter / fresh (catalog) diameter; None: 1."""
 
     @classmethod
     def from_catalog(cls, catalog: Any, site: SiteFrame) -> CraterGeometry:
@@ -170,6 +179,8 @@ class CraterGeometry:
             rec = np.asarray(rec, dtype=bool).reshape(-1)
             if rec.shape != (len(ids),):
                 raise InputError(f"catalog visible: {rec.size} values: expected {len(ids)}")
+        scale = _crest_scale(catalog, len(ids))
+        a, b = a * scale, b * scale
         return cls(
             ids=ids,
             center_site=site.from_pf(c_pf),
@@ -180,6 +191,7 @@ class CraterGeometry:
             b_m=b,
             depth_to_diameter=dd,
             recognisable=rec,
+            crest_scale=scale,
         )
 
     def __len__(self) -> int:
@@ -276,6 +288,20 @@ class CraterGeometry:
             box = (np.abs(d[:, 0]) <= reach) & (np.abs(d[:, 1]) <= reach)
             out[box & (x * x + y * y <= 1.0)] = self.ids[k]
         return out
+
+
+def _crest_scale(catalog: Any, n: int) -> NDArray[np.float64]:
+    """(n,) crest_diameter_m / diameter_m of a catalog (1 where it has no crest column)."""
+    crest, diam = getattr(catalog, "crest_diameter_m", None), getattr(catalog, "diameter_m", None)
+    if crest is None or diam is None:
+        return np.ones(n)
+    crest = np.asarray(crest, dtype=np.float64).reshape(-1)
+    diam = np.asarray(diam, dtype=np.float64).reshape(-1)
+    if crest.shape != (n,) or diam.shape != (n,):
+        raise InputError(f"catalog crest_diameter_m / diameter_m: {crest.size} / {diam.size} values: expected {n}")
+    with np.errstate(invalid="ignore", divide="ignore"):
+        r = np.where((diam > 0) & np.isfinite(crest) & (crest > 0), crest / diam, 1.0)
+    return r
 
 
 def _depth_to_diameter(catalog: Any, n: int) -> NDArray[np.float64]:
@@ -475,6 +501,8 @@ def crater_labels(
         "depth_to_diameter": (np.full(k, np.nan) if geom.depth_to_diameter is None
                               else np.asarray(geom.depth_to_diameter, dtype=np.float64)),
     }  # fmt: skip
+    scale = np.ones(k) if geom.crest_scale is None else geom.crest_scale
+    table["catalog_diameter_px"] = table["diameter_px"] / scale
     if ground_truth is not None:
         table["rim_visible_fraction"] = _rim_visible(geom, rim_cam, rim_px, camera, ground_truth)
         table["shadow_fraction"] = _shadow_fraction(conic, table, camera, ground_truth)

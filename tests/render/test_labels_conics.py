@@ -144,3 +144,27 @@ def test_vectorised_crater_id_matches_the_painting_rule():
     got, ref = geom.id_at(pts), geom.id_at_reference(pts)
     np.testing.assert_array_equal(got, ref)
     assert (got >= 0).mean() > 0.3 and len(np.unique(got)) > 100
+
+
+def test_labels_of_degraded_craters_describe_the_rim_crest_the_terrain_shows():
+    """A degraded crater's crest lies outside its fresh rim (diffusion): the label ellipse is
+    the crest measured on the DEM, and the fresh diameter is kept in its own column."""
+    from lunarsim.terrain import World
+    from lunarsim.terrain import analysis as A
+
+    w = World({"relief": {"enabled": False}, "boulders": {"enabled": False}, "maturity": {"enabled": False}}, 1)
+    d = 100.0
+    life = float(w.history.visible_lifetime_gyr(d))
+    pop = w.make_population([0.0], [0.0], [d], [float(w.sfd.clock_age_gyr(0.8 * life))])
+    p = w.patch((0.0, 0.0), 6 * d, 1.0, population=pop)
+    cat = p.catalog
+    m = A.measure_craters(p, cat, crest="mean")
+    assert cat.crest_diameter_m[0] > 1.25 * d  # well outside the fresh rim
+    assert m.crest_diameter_m[0] == pytest.approx(cat.crest_diameter_m[0], rel=0.05)
+    cam = Camera.from_fov(256, 256, math.radians(40))
+    pose = Pose.from_view([0.0, 0.0, 0.0], 1500.0)
+    t = crater_labels(cat, cam, pose, p.site, SUN)
+    px_per_m = cam.fx / (1500.0 - float(p.site.from_pf(cat.center_pf)[0, 2]))
+    assert t["diameter_px"][0] == pytest.approx(m.crest_diameter_m[0] * px_per_m, rel=0.05)
+    assert t["catalog_diameter_px"][0] == pytest.approx(d * px_per_m, rel=0.01)
+    assert t["visible"][0]  # recognisable: d/D above the threshold at 0.8 of its lifetime
