@@ -1,10 +1,12 @@
 """Crater ages and degradation: which craters a surface holds and how worn each one is.
 
 The model is one statement made twice (REFERENCE.md, "Crater populations"): a crater is
-*recognisable* (its DEM-measured depth/diameter at least ``visible_depth_to_diameter``,
-default 0.05) for a visible lifetime tau_vis(D), and in equilibrium the recognisable craters
-are those formed during the last tau_vis(D) = N_eq(D) / (dN(>=D)/dt), so that their density is
-N_eq(D) where that is below the production, and the production where it is not.
+*recognisable* (its measured depth/diameter at least ``visible_depth_to_diameter``, default
+0.05, or half its fresh d/D for the shallow large complex craters) for a visible lifetime
+tau_vis(D), and in equilibrium the recognisable craters are those formed during the last
+tau_vis(D), the ratio of the equilibrium's and the production's *differential* densities
+(:meth:`~.sfd.CraterSFD.equilibrium_lifetime_gyr`), so that their cumulative density is
+N_eq(>=D) where that is below the production, and the production where it is not.
 
 * Degradation is impact-driven topographic diffusion (Fassett & Thomson 2014; Minton et al.
   2019): each crater's profile is the fresh one convolved with a Gaussian of width

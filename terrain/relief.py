@@ -12,12 +12,19 @@ keyed by absolute position and never by patch. Its structure function is known i
 (the top octave carries the dx^2 share of the octaves above the outer scale), which fixes A_0 so that the RMS slope nu(baseline)/baseline equals the configured value
 (median |slope| = 0.6745 RMS slope for Gaussian increments); the octave sum makes nu ~ dx^H.
 
+The amplitudes above are the preset's relief on its own (``roughness_target = relief``); by
+default :mod:`lunarsim.terrain.roughness` replaces them with the ones that complete the
+crater population's roughness to the preset's.
+
 Level of detail: a grid of cell size dx holds the cell average of the relief. Each octave is
 weighted by the RMS transfer of that average, w(dx / L_o) = sqrt(<|box|^2>) over the octave's
-spectrum (:func:`cell_average_weight`; 0.99 at L = 4 dx, 0.72 at L = dx), and octaves with
-w < 0.05 (L < dx / 2) are dropped. Every node is evaluated exactly from its own world-map
-position (:func:`lunarsim.terrain.kernels.relief_points`), so a planet-fixed point gets the
-same height from any patch or point query of the same resolution.
+spectrum (:func:`cell_average_weight`; 0.97 at L = 2 dx, 0.90 at L = dx); the octaves finer
+than the cell are not evaluated and their cell-averaged variance is folded into the finest
+evaluated one. Points are evaluated exactly from their world-map position
+(:func:`lunarsim.terrain.kernels.relief_points`); on patch grids the long octaves are sampled
+at >= 16 points per lattice spacing and interpolated (:meth:`Relief.on_grid`, < 0.1 mm), so
+a planet-fixed point gets the same height from any patch or point query of the same
+resolution.
 """
 
 from __future__ import annotations
