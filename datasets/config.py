@@ -26,7 +26,7 @@ from typing import Annotated, Literal
 
 from pydantic import Field, model_validator
 
-from lunarsim.schema import Section, require_smaller
+from lunarsim.schema import Section, require_nonzero, require_smaller
 
 # ----------------------------------------------------------------------------- motion parts
 
@@ -234,6 +234,10 @@ class AttitudeConfig(Section):
 
     @model_validator(mode="after")
     def _user(self):
+        require_nonzero("camera_mount_xyzw", self.camera_mount_xyzw)
+        require_nonzero("quaternion_xyzw", self.quaternion_xyzw)
+        for row in self.table or ():
+            require_nonzero(f"table row at t = {row[0]!r}: quaternion", row[1:])
         if self.kind == "user" and (self.quaternion_xyzw is None) == (self.table is None):
             raise ValueError("attitude kind 'user' needs exactly one of quaternion_xyzw or table")
         if self.table is not None:
@@ -337,6 +341,11 @@ class StarTrackerConfig(Section):
     sun_exclusion_deg: float = Field(30.0, ge=0.0, lt=180.0)
     """Half-angle around the Sun (applied when a Sun direction is given)."""
 
+    @model_validator(mode="after")
+    def _boresight(self):
+        require_nonzero("boresight_body", self.boresight_body)
+        return self
+
 
 class AltimeterConfig(Section):
     """Laser/radar altimeter (project assumption: 1 % of range)."""
@@ -346,6 +355,11 @@ class AltimeterConfig(Section):
     sigma_percent: float = Field(1.0, ge=0.0)
     max_range_m: float = Field(50_000.0, gt=0.0)
     boresight_body: tuple[float, float, float] = (0.0, 0.0, -1.0)
+
+    @model_validator(mode="after")
+    def _boresight(self):
+        require_nonzero("boresight_body", self.boresight_body)
+        return self
 
 
 class NavSensorsConfig(Section):

@@ -377,19 +377,29 @@ def parse_frames(text: str | None) -> tuple[int | None, int | None]:
 
 
 def resolve_selection(frames: tuple[int | None, int | None] | slice | None, n: int) -> tuple[int, int]:
-    """Clip a (start, stop) selection to [0, n); negative values count from the end."""
+    """Resolve a (start, stop) selection of an ``n``-frame sequence to ``0 <= start < stop <= n``.
+
+    Negative values count from the end (Python slices); a bound beyond the sequence is refused
+    rather than clipped, so ``--frames 6:100`` of 8 frames never quietly makes 2 frames.
+    """
     if frames is None:
         return 0, n
     if isinstance(frames, slice):
         if frames.step not in (None, 1):
             raise ConfigError(f"frames = {frames!r}: expected a contiguous range (step 1)")
         frames = (frames.start, frames.stop)
+    shown = f"--frames = {'' if frames[0] is None else frames[0]}:{'' if frames[1] is None else frames[1]}"
     start, stop, _ = slice(*frames).indices(n)
     if stop <= start:
         raise ConfigError(
-            f"--frames = {frames[0]}:{frames[1]}: selects no frame of the {n}-frame sequence "
-            f"(valid indices 0..{n - 1})"
+            f"{shown}: selects no frame of the {n}-frame sequence (valid indices 0..{n - 1})"
         )
+    for name, v in zip(("start", "stop"), frames, strict=True):
+        if v is not None and not -n <= v <= n:
+            raise ConfigError(
+                f"{shown}: {name} {v} is outside the {n}-frame sequence (valid indices 0..{n - 1}); "
+                f"expected {start}:{stop} for the frames it overlaps, or {start}: for all from {start} on"
+            )
     return start, stop
 
 

@@ -12,6 +12,7 @@ path, the bad value and what is accepted.
 from __future__ import annotations
 
 import copy
+import logging
 import types
 import typing
 from collections.abc import Iterable, Mapping
@@ -31,6 +32,8 @@ from .frames import MOON, Body
 from .schema import Section
 
 SCHEMA_VERSION = 1
+
+log = logging.getLogger(__name__)
 
 
 class BodyConfig(Section):
@@ -84,6 +87,35 @@ class Scenario(Section):
 # --------------------------------------------------------------------------- YAML reading
 
 
+class _UniqueKeyLoader(yaml.SafeLoader):
+    """PyYAML's safe loader, but a key given twice in one mapping is an error (PyYAML keeps
+    the last one silently, so a typo'd copy of a section would win unnoticed)."""
+
+    def construct_mapping(self, node, deep=False):
+        if isinstance(node, yaml.MappingNode):
+            first: dict[Any, int] = {}
+            for key_node, _ in node.value:
+                if key_node.tag == "tag:yaml.org,2002:merge":
+                    continue  # `<<: *anchor` merges may be overridden by explicit keys
+                key = self.construct_object(key_node, deep=True)
+                try:
+                    seen = key in first
+                except TypeError:  # unhashable key: let PyYAML report it
+                    continue
+                if seen:
+                    raise yaml.constructor.ConstructorError(
+                        None, None, f"duplicate key {key!r} (first given at line {first[key] + 1})",
+                        key_node.start_mark,
+                    )
+                first[key] = key_node.start_mark.line
+        return super().construct_mapping(node, deep=deep)
+
+
+def parse_yaml(text: str):
+    """Parse YAML text like ``yaml.safe_load``, refusing duplicate keys."""
+    return yaml.load(text, Loader=_UniqueKeyLoader)  # noqa: S506 - a SafeLoader subclass
+
+
 def _read_yaml(path: Path) -> dict[str, Any]:
     try:
         text = path.read_text(encoding="utf-8")
@@ -94,15 +126,18 @@ def _read_yaml(path: Path) -> dict[str, Any]:
     except (OSError, UnicodeDecodeError) as e:
         raise ConfigError(f"{path}: cannot read ({e})") from None
     try:
-        data = yaml.safe_load(text)
+        data = parse_yaml(text)
     except yaml.YAMLError as e:
         where = ""
         mark = getattr(e, "problem_mark", None)
         if mark is not None:
             where = f" line {mark.line + 1}, column {mark.column + 1}"
         problem = getattr(e, "problem", None) or str(e)
+        if problem.startswith("duplicate key"):
+            raise ConfigError(f"{path}:{where}: {problem}: give each key once per section") from None
         raise ConfigError(f"{path}:{where}: malformed YAML: {problem}") from None
     if data is None:
+        log.warning("%s: the scenario file is empty: every field takes its default value", path)
         return {}
     if not isinstance(data, dict):
         raise ConfigError(
@@ -208,7 +243,9 @@ def apply_overrides(tree: dict[str, Any], sets: Iterable[str]) -> dict[str, Any]
             raise ConfigError(f"--set {item!r}: empty field path")
         _check_path(dotted)
         try:
-            value = yaml.safe_load(raw) if raw.strip() else None
+            value = parse_yaml(raw) if raw.strip() else None
+        except yaml.constructor.ConstructorError as e:
+            raise ConfigError(f"--set {item!r}: {e.problem}") from None
         except yaml.YAMLError:
             value = raw
         node = out
@@ -281,6 +318,8 @@ def format_validation_error(
             lines.append(f"{source}: {path}: required field is missing")
         elif e["type"] == "value_error" and e.get("input") is not None and isinstance(e["input"], dict):
             lines.append(f"{source}: {path}: {msg}")
+        elif e["type"] == "finite_number":
+            lines.append(f"{source}: {path} = {value!r}: expected a finite number (not NaN or infinity)")
         else:
             lines.append(f"{source}: {path} = {value!r}: {msg}")
     return "\n".join(lines)

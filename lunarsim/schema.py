@@ -10,6 +10,9 @@ Convention: SI units inside; a field holding a non-SI quantity carries its unit 
 
 from __future__ import annotations
 
+import math
+from collections.abc import Sequence
+
 from pydantic import BaseModel, ConfigDict
 
 
@@ -20,12 +23,25 @@ def require_smaller(lo_name: str, lo: float, hi_name: str, hi: float) -> None:
         raise ValueError(f"{lo_name} = {lo!r} must be smaller than {hi_name} = {hi!r}")
 
 
+def require_nonzero(name: str, vector: Sequence[float] | None) -> None:
+    """Raise ``ValueError`` unless ``vector`` (a direction or quaternion) has a finite, non-zero
+    length; ``None`` passes. For validators of fields such as ``boresight_body``."""
+    if vector is not None and not (0.0 < math.hypot(*vector) < math.inf):
+        raise ValueError(f"{name} = {list(vector)!r}: expected a non-zero vector (a direction)")
+
+
 class Section(BaseModel):
-    """Frozen pydantic model that forbids unknown keys."""
+    """Frozen pydantic model that forbids unknown keys and non-finite numbers.
+
+    ``allow_inf_nan=False`` applies to every float of the section, bounded or not, inside
+    tuples and lists too: NaN and infinity are refused with the full field path
+    (``camera.distortion.k1``), so they never reach the code that would crash on them.
+    """
 
     model_config = ConfigDict(
         frozen=True,
         extra="forbid",
         validate_default=True,
         use_attribute_docstrings=True,
+        allow_inf_nan=False,
     )

@@ -112,6 +112,11 @@ def _as_n3(points: ArrayLike, name: str) -> NDArray[np.float64]:
     return a
 
 
+#: Camera attribute -> the scenario field it comes from (for error messages).
+_FIELD_PATHS = {"cx": "camera.cx_px", "cy": "camera.cy_px", **{
+    k: f"camera.distortion.{k}" for k in ("k1", "k2", "p1", "p2", "k3")}}
+
+
 @dataclass(frozen=True)
 class Camera:
     """Pinhole camera with OpenCV intrinsics and Brown-Conrady distortion.
@@ -156,9 +161,9 @@ class Camera:
             v = getattr(self, name)
             if int(v) != v or v < 1:
                 raise bad_value(f"camera.{name}", v, "an integer >= 1 [px]")
-        for name in ("cx", "cy", "k1", "k2", "p1", "p2", "k3"):
+        for name, field in _FIELD_PATHS.items():
             if not math.isfinite(getattr(self, name)):
-                raise bad_value(f"camera.{name}", getattr(self, name), "a finite number")
+                raise bad_value(field, getattr(self, name), "a finite number")
         if self.has_distortion:
             self._check_no_fold()
             self._check_undistort_converges()

@@ -212,6 +212,40 @@ class SensorConfig(Section):
     optics: OpticsConfig = Field(default_factory=OpticsConfig)
     psf: PsfConfig = Field(default_factory=PsfConfig)
 
+    @model_validator(mode="after")
+    def _cross_check(self):
+        top = 2**self.bits - 1
+        if self.black_level_dn >= top:
+            raise ValueError(
+                f"black_level_dn = {self.black_level_dn!r} must be below the largest ADC code "
+                f"2^bits - 1 = {top} (bits = {self.bits}): every pixel would read {top} DN, whatever "
+                "the light"
+            )
+        t = self.auto_exposure.target_dn
+        if t is not None and not self.black_level_dn < t <= top:
+            raise ValueError(
+                f"auto_exposure.target_dn = {t!r} must lie above black_level_dn = "
+                f"{self.black_level_dn!r} and at most 2^bits - 1 = {top} (bits = {self.bits})"
+            )
+        if not math.isfinite(self.dark_current_at_temperature):
+            dt = self.temperature_c - self.dark_reference_temperature_c
+            raise ValueError(
+                f"dark current at temperature_c = {self.temperature_c!r}: dark_current_e_per_s = "
+                f"{self.dark_current_e_per_s!r} doubling every dark_doubling_k = "
+                f"{self.dark_doubling_k!r} K over {dt:.6g} K is 2^{dt / self.dark_doubling_k:.6g} "
+                "times larger, beyond any finite number; expected a doubling interval of a few "
+                "kelvin (REFERENCE.md: ~8 K) or a temperature nearer the reference"
+            )
+        return self
+
+    def _dark_factor(self) -> float:
+        """2^(dT / doubling) (inf when it overflows)."""
+        dt = self.temperature_c - self.dark_reference_temperature_c
+        try:
+            return 2.0 ** (dt / self.dark_doubling_k)
+        except OverflowError:
+            return math.inf
+
     @property
     def temperature_k(self) -> float:
         return self.temperature_c + 273.15
@@ -219,8 +253,9 @@ class SensorConfig(Section):
     @property
     def dark_current_at_temperature(self) -> float:
         """Mean dark current [e-/s] at ``temperature_c`` (doubling every dark_doubling_k)."""
-        dt = self.temperature_c - self.dark_reference_temperature_c
-        return self.dark_current_e_per_s * 2.0 ** (dt / self.dark_doubling_k)
+        if self.dark_current_e_per_s == 0:
+            return 0.0
+        return self.dark_current_e_per_s * self._dark_factor()
 
     @property
     def max_dn(self) -> int:

@@ -106,7 +106,13 @@ def test_bad_parallel_arguments(tmp_path):
         generate(sc, tmp_path / "b", producer=synth.SPEC, scheduler="carrier-pigeon", progress=False)
     with pytest.raises(ConfigError, match="--frames = 9:12: selects no frame"):
         generate(sc, tmp_path / "c", producer=synth.SPEC, frames=(9, 12), progress=False)
-    assert not any((tmp_path / n).exists() for n in "abc")  # refused before writing anything
+    with pytest.raises(ConfigError, match=r"--frames = 6:100: stop 100 is outside the 8-frame sequence.*6:8"):
+        generate(sc, tmp_path / "f", producer=synth.SPEC, frames=(6, 100), progress=False)
+    with pytest.raises(ConfigError, match=r"--frames = -9:: start -9 is outside"):
+        generate(sc, tmp_path / "g", producer=synth.SPEC, frames=(-9, None), progress=False)
+    assert writer.resolve_selection((6, None), 8) == (6, 8)
+    assert writer.resolve_selection((-2, 8), 8) == (6, 8)
+    assert not any((tmp_path / n).exists() for n in "abcfg")  # refused before writing anything
     with pytest.raises(ConfigError, match="producer = 'nope'"):
         generate(sc, tmp_path / "d", producer="nope", progress=False)
     with pytest.raises(ConfigError, match="cannot import module 'no_such_mod'"):
