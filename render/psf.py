@@ -228,9 +228,11 @@ def kernel_from_config(
 def apply_psf(image: np.ndarray, kernel: np.ndarray) -> np.ndarray:
     """Convolve an image with a normalised kernel, keeping its shape.
 
-    Uses FFT convolution in float32 with symmetric (mirror) extension at the borders, so a
-    flat field stays flat and photons are conserved away from the borders. Tiny negative
-    round-off values are clipped to 0.
+    Uses FFT convolution in float64 with symmetric (mirror) extension at the borders, so a
+    flat field stays flat, and with a symmetric kernel the photons a point source sends past
+    the border come back from its mirror image: the total is conserved to round-off (1e-12
+    relative) anywhere on the image. The round-off values below 0 (at most ~1e-16 of the
+    peak) are clipped; in float32 they added up to 1e-4 of a point source's light.
 
     Parameters
     ----------
@@ -246,6 +248,6 @@ def apply_psf(image: np.ndarray, kernel: np.ndarray) -> np.ndarray:
     if kernel.shape == (1, 1):
         return np.asarray(image, dtype=np.float64) * float(kernel[0, 0])
     ry, rx = kernel.shape[0] // 2, kernel.shape[1] // 2
-    padded = np.pad(np.asarray(image, dtype=np.float32), ((ry, ry), (rx, rx)), mode="symmetric")
-    out = signal.fftconvolve(padded, kernel.astype(np.float32), mode="valid")
-    return np.maximum(out, 0.0).astype(np.float64)
+    padded = np.pad(np.asarray(image, dtype=np.float64), ((ry, ry), (rx, rx)), mode="symmetric")
+    out = signal.fftconvolve(padded, np.asarray(kernel, dtype=np.float64), mode="valid")
+    return np.maximum(out, 0.0, out=out)

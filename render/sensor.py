@@ -23,10 +23,16 @@ Chain, per frame (``Sensor.capture``):
    ``K^2 sigma_d^2 + K^2 eta mu_p + 1/12`` (quantisation by rounding to nearest, half up).
    Stuck pixels then replace their DN by a fixed value.
 
-Seeding: fixed-pattern maps (PRNU, DSNU, defects) come from
-``rng_for(seed, "sensor.fixed_pattern", serial)`` and are identical for every frame; temporal
-noise of frame k comes from ``rng_for(seed, "sensor.temporal", k, serial)`` (the serial is
-part of the key so that two cameras of one rig do not share noise).
+Seeding: the fixed-pattern maps (PRNU, DSNU, defects) belong to the detector, like a real
+one: they are a function of the camera ``serial`` and the absolute pixel coordinate on the
+detector alone, not of the scenario seed or the read-out size (see :func:`fixed_pattern`), so
+hot pixels stay put between Monte Carlo seeds and a smaller read-out is a crop of the same
+pattern. Temporal noise of frame k comes from ``rng_for(seed, "sensor.temporal", k, serial)``
+(the serial is part of the key so that two cameras of one rig do not share noise).
+
+Extreme charges: a Poisson mean above :data:`POISSON_MAX_E` (1e18 e-, far beyond any full
+well) is read without shot noise (relative noise below 1e-9), so any finite radiance or dark
+current gives a (saturated) image instead of numpy's "lam value too large".
 
 Exposure: ``fixed`` uses ``exposure_s``; ``auto`` asks an :class:`AutoExposure` that scales
 the previous frame's DN percentile onto a target (see :func:`next_exposure`).
@@ -43,7 +49,7 @@ from typing import Any
 import numpy as np
 
 from lunarsim.errors import InputError, bad_value
-from lunarsim.rng import rng_for
+from lunarsim.rng import generators_for, rng_for
 
 from . import psf as _psf
 from .sensor_config import AutoExposureConfig, SensorConfig
@@ -54,6 +60,16 @@ H_PLANCK = 6.62607015e-34  # J s
 C_LIGHT = 299_792_458.0  # m / s
 K_BOLTZMANN = 1.380649e-23  # J / K
 SIGMA_SB = 5.670374419e-8  # W m^-2 K^-4
+
+#: Largest Poisson mean drawn as such [e-]; above it the charge is its mean (numpy refuses
+#: means above ~9.2e18, and the relative shot noise there is below 1e-9).
+POISSON_MAX_E = 1e18
+_MAX_CHARGE_E = 1e300
+#: Side [px] of the square tiles the fixed pattern is drawn in; tile (i, j) of map m is the
+#: stream ``rng_for(serial, "sensor.fixed_pattern", m, i, j)`` (part of the byte contract).
+PATTERN_TILE_PX = 64
+#: Map codes of the fixed-pattern streams (append only).
+_PATTERN_MAPS = {"prnu": 0, "dsnu": 1, "defect": 2, "kind": 3, "stuck": 4}
 
 
 # --------------------------------------------------------------------------- input checks
@@ -175,19 +191,64 @@ class FixedPattern:
         return FixedPattern(**{k: getattr(self, k)[rows, cols] for k in self.__dataclass_fields__})
 
 
-def fixed_pattern(cfg: SensorConfig, shape: tuple[int, int], seed: int) -> FixedPattern:
-    """Draw the fixed-pattern maps of camera ``cfg.serial`` from
-    ``rng_for(seed, "sensor.fixed_pattern", serial)``.
+def pattern_field(serial: int, name: str, shape: tuple[int, int], origin: tuple[int, int] = (0, 0),
+                  *, normal: bool) -> np.ndarray:
+    """One standard fixed-pattern field of detector ``serial`` over a window.
 
-    The same five standard arrays are always drawn in the same order, so changing an
-    amplitude (PRNU, DSNU, defect probability) rescales the same pattern.
+    Pixel (r, c) of the detector (absolute coordinates, r, c >= 0) takes value
+    ``(r % T, c % T)`` of the T x T tile ``(r // T, c // T)`` drawn from
+    ``rng_for(serial, "sensor.fixed_pattern", map, r // T, c // T)`` (T =
+    :data:`PATTERN_TILE_PX`), so the value of a pixel depends on nothing but the serial, the
+    map and its coordinate: any window of the detector is a crop of the same field.
+
+    Parameters
+    ----------
+    serial : int
+        Camera serial (``camera.sensor.serial``).
+    name : str
+        Map: ``prnu``, ``dsnu`` (standard normal), ``defect``, ``kind``, ``stuck`` (uniform [0, 1)).
+    shape : (int, int)
+        Window (height, width) [px].
+    origin : (int, int)
+        Detector (row, column) of the window's top-left pixel.
+    normal : bool
+        Standard normal (True) or uniform (False) values.
+
+    Returns
+    -------
+    (H, W) float64
     """
-    rng = rng_for(seed, "sensor.fixed_pattern", cfg.serial)
-    z_prnu = rng.standard_normal(shape)
-    z_dsnu = rng.standard_normal(shape)
-    u_def = rng.random(shape)
-    u_kind = rng.random(shape)
-    u_stuck = rng.random(shape)
+    (h, w), (r0, c0), t = shape, origin, PATTERN_TILE_PX
+    if r0 < 0 or c0 < 0:
+        raise bad_value("sensor origin", origin, "(row, column) >= 0 on the detector")
+    rows = range(r0 // t, (r0 + h - 1) // t + 1)
+    cols = range(c0 // t, (c0 + w - 1) // t + 1)
+    index = [(_PATTERN_MAPS[name], i, j) for i in rows for j in cols]
+    out = np.empty((len(rows) * t, len(cols) * t))
+    for (_, i, j), g in zip(index, generators_for(serial, "sensor.fixed_pattern", index), strict=True):
+        tile = g.standard_normal((t, t)) if normal else g.random((t, t))
+        out[(i - rows[0]) * t:(i - rows[0] + 1) * t, (j - cols[0]) * t:(j - cols[0] + 1) * t] = tile
+    dr, dc = r0 - rows[0] * t, c0 - cols[0] * t
+    return out[dr:dr + h, dc:dc + w]
+
+
+def fixed_pattern(cfg: SensorConfig, shape: tuple[int, int], origin: tuple[int, int] = (0, 0)) -> FixedPattern:
+    """The fixed-pattern maps of detector ``cfg.serial`` over the window ``shape`` whose
+    top-left pixel is detector pixel ``origin`` (row, column).
+
+    A function of (serial, absolute pixel coordinate) only (:func:`pattern_field`): the
+    scenario seed and the read-out size play no part. The same five standard fields are
+    always used, so changing an amplitude (PRNU, DSNU, defect probability) rescales the same
+    pattern.
+    """
+    def field(name: str, normal: bool) -> np.ndarray:
+        return pattern_field(cfg.serial, name, shape, origin, normal=normal)
+
+    z_prnu = field("prnu", True)
+    z_dsnu = field("dsnu", True)
+    u_def = field("defect", False)
+    u_kind = field("kind", False)
+    u_stuck = field("stuck", False)
     d = cfg.defects
     damaged = u_def < d.probability
     total = d.hot_fraction + d.dead_fraction + d.stuck_fraction
@@ -378,7 +439,10 @@ class Sensor:
     principal_point_px : (float, float), optional
         (cx, cy) [px]; default the image centre ((W - 1) / 2, (H - 1) / 2).
     seed : int
-        Root scenario seed.
+        Root scenario seed (temporal noise only; the fixed pattern belongs to the serial).
+    origin_px : (int, int)
+        Detector (row, column) of the read-out's top-left pixel (default (0, 0)): the fixed
+        pattern of this sensor is that window of the detector's.
 
     Use :meth:`from_camera` to build one from a ``CameraConfig``.
     """
@@ -391,6 +455,7 @@ class Sensor:
         focal_length_px: float,
         principal_point_px: tuple[float, float] | None = None,
         seed: int = 0,
+        origin_px: tuple[int, int] = (0, 0),
         _pattern: FixedPattern | None = None,
     ):
         self.config = config
@@ -404,6 +469,7 @@ class Sensor:
         cx, cy = principal_point_px if principal_point_px is not None else ((w - 1) / 2, (h - 1) / 2)
         self.principal_point_px = (float(cx), float(cy))
         self.seed = int(seed)
+        self.origin_px = (int(origin_px[0]), int(origin_px[1]))
         o = config.optics
         self.pixel_pitch_m = o.pixel_pitch_m
         self.focal_length_m = self.focal_length_px * self.pixel_pitch_m
@@ -415,7 +481,7 @@ class Sensor:
             self.wavelength_m = o.wavelength_m
             self.photons_per_joule = self.wavelength_m / (H_PLANCK * C_LIGHT)
             self.eta = config.quantum_efficiency
-        self.pattern = _pattern if _pattern is not None else fixed_pattern(config, self.shape, self.seed)
+        self.pattern = _pattern if _pattern is not None else fixed_pattern(config, self.shape, self.origin_px)
         self._response = self.eta * self.pattern.prnu
         self._vignetting = self._vignetting_map()
         self._irr: np.ndarray | float | None = None
@@ -439,12 +505,14 @@ class Sensor:
         """A sensor for a window of this detector (same fixed pattern, cropped)."""
         pat = self.pattern.crop(rows, cols)
         cx, cy = self.principal_point_px
+        r0, c0 = rows.start or 0, cols.start or 0
         return Sensor(
             self.config,
             shape=pat.prnu.shape,
             focal_length_px=self.focal_length_px,
-            principal_point_px=(cx - (cols.start or 0), cy - (rows.start or 0)),
+            principal_point_px=(cx - c0, cy - r0),
             seed=self.seed,
+            origin_px=(self.origin_px[0] + r0, self.origin_px[1] + c0),
             _pattern=pat,
         )
 
@@ -569,7 +637,10 @@ class Sensor:
         cfg = self.config
         rng = rng_for(self.seed, "sensor.temporal", frame_index, cfg.serial)
         lam = self._mean_electrons(mu_p, t)
-        e = rng.poisson(lam).astype(np.float64)
+        e = rng.poisson(np.minimum(lam, POISSON_MAX_E)).astype(np.float64)
+        huge = lam > POISSON_MAX_E
+        if huge.any():  # shot noise below 1e-9 relative: the mean is the charge (kept finite
+            e[huge] = np.minimum(lam[huge], _MAX_CHARGE_E)  # so blooming sums cannot overflow)
         e += self.pattern.dsnu_e
         if cfg.read_noise_e > 0:
             e += cfg.read_noise_e * rng.standard_normal(self.shape, dtype=np.float32)

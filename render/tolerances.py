@@ -31,3 +31,7 @@ RIM_OCCLUSION_DIAMETER_FRACTION = 0.05
 RIM_OCCLUSION_PX = 2.0
 #: Rim points sampled per crater for visibility and for the distorted-ellipse fit.
 RIM_SAMPLES = 64
+
+#: Photons a PSF convolution may add or lose, relative to the image total (issue 12: float32
+#: FFT round-off clipped at zero added up to 7.7e-5 around point sources).
+PSF_ENERGY_REL = 1e-6

@@ -8,6 +8,7 @@ from scipy import ndimage, special
 
 from lunarsim.errors import InputError
 from lunarsim.render import psf
+from lunarsim.render import tolerances as tol
 from lunarsim.render.sensor_config import PsfConfig
 
 REL_MOMENT = 0.01  # relative tolerance on kernel second moments
@@ -152,3 +153,23 @@ def test_apply_psf_conserves_energy_and_matches_direct_convolution():
     np.testing.assert_allclose(out, direct, atol=1e-3)
     flat = np.full((40, 50), 123.0)
     np.testing.assert_allclose(psf.apply_psf(flat, k), flat, rtol=1e-5)
+
+
+@pytest.mark.parametrize("kernel", ["airy", "gaussian", "defocused"])
+@pytest.mark.parametrize("where", [(128, 128), (0, 0), (3, 250), (255, 17)])
+def test_point_source_keeps_its_photons_anywhere_on_the_image(kernel, where):
+    k = {
+        "airy": lambda: psf.airy_kernel(600e-9, 8.0, 5.5e-6),
+        "gaussian": lambda: psf.gaussian_kernel(1.5),
+        "defocused": lambda: psf.combine(psf.gaussian_kernel(0.7), psf.pillbox_kernel(6.0)),
+    }[kernel]()
+    img = np.zeros((256, 256))
+    img[where] = 1e6
+    out = psf.apply_psf(img, k)
+    assert abs(out.sum() / img.sum() - 1.0) < tol.PSF_ENERGY_REL
+    assert out.min() >= 0.0
+    # no light appears outside the kernel's reach (the float32 FFT spread round-off there)
+    r = k.shape[0] // 2
+    far = np.ones(img.shape, bool)
+    far[max(where[0] - r, 0):where[0] + r + 1, max(where[1] - r, 0):where[1] + r + 1] = False
+    assert out[far].sum() < tol.PSF_ENERGY_REL * img.sum() * 1e-3

@@ -199,3 +199,54 @@ def test_output_dtype_and_range():
     assert f.saturated_fraction == 1.0
     s = make(bits=32, gain_dn_per_e=1e6, full_well_e=1e5)
     assert s.detect(np.full(s.shape, 1e9), exposure_s=0.01, frame_index=0).dn.max() == 2**32 - 1
+
+
+DEFECTS = {"probability": 0.01, "hot_fraction": 1, "dead_fraction": 1, "stuck_fraction": 1}
+
+
+def _maps(s: Sensor) -> dict[str, np.ndarray]:
+    return {k: getattr(s.pattern, k) for k in s.pattern.__dataclass_fields__}
+
+
+def test_fixed_pattern_belongs_to_the_serial_not_the_scenario_seed():
+    a = make(shape=(96, 80), seed=1, serial=5, defects=DEFECTS)
+    b = make(shape=(96, 80), seed=2, serial=5, defects=DEFECTS)
+    assert a.pattern.hot.sum() > 10  # hot pixels to compare
+    for name, m in _maps(a).items():
+        np.testing.assert_array_equal(m, _maps(b)[name], err_msg=name)
+    # temporal noise still follows the scenario seed
+    img = np.full(a.shape, 3000.0)
+    assert not np.array_equal(a.detect(img, exposure_s=0.01, frame_index=0).dn,
+                              b.detect(img, exposure_s=0.01, frame_index=0).dn)
+
+
+@pytest.mark.parametrize("small", [(70, 90), (64, 64), (1, 200), (130, 3)])
+def test_a_smaller_readout_is_a_crop_of_the_same_pattern(small):
+    big = make(shape=(200, 210), serial=5, defects=DEFECTS)
+    s = make(shape=small, serial=5, defects=DEFECTS)
+    for name, m in _maps(s).items():
+        np.testing.assert_array_equal(m, _maps(big)[name][: small[0], : small[1]], err_msg=name)
+
+
+def test_a_window_is_the_detector_at_its_absolute_position():
+    big = make(shape=(200, 210), serial=5, defects=DEFECTS)
+    rows, cols = slice(37, 150), slice(70, 201)
+    win = big.window(rows, cols)
+    assert win.origin_px == (37, 70)
+    direct = Sensor(big.config, shape=(113, 131), focal_length_px=1000.0, seed=7, origin_px=(37, 70))
+    for name, m in _maps(direct).items():
+        np.testing.assert_array_equal(m, _maps(big)[name][rows, cols], err_msg=name)
+        np.testing.assert_array_equal(m, _maps(win)[name], err_msg=name)
+    # a window of a window keeps counting from the detector's corner
+    assert win.window(slice(3, 10), slice(2, 5)).origin_px == (40, 72)
+
+
+@pytest.mark.parametrize("what", ["radiance", "dark"])
+def test_absurd_but_finite_charge_saturates_instead_of_crashing(what):
+    s = make(shape=(16, 16), dark_current_e_per_s=1e30 if what == "dark" else 100.0)
+    img = np.full(s.shape, 1e30 if what == "radiance" else 0.0)
+    f = s.detect(img, exposure_s=0.01, frame_index=0, expected=True)
+    assert np.all(f.dn == s.config.saturation_dn) and f.saturated_fraction == 1.0
+    assert np.all(np.isfinite(f.expected_e))
+    lens = make(shape=(16, 16), psf={"kind": "airy"}, dark_current_e_per_s=s.config.dark_current_e_per_s)
+    assert np.all(lens.capture(img, frame_index=1).dn == s.config.saturation_dn)
