@@ -29,6 +29,15 @@ Analysis (:func:`analyze`), with the equations of EMVA 1288 (R3.1 / 4.0):
 
 Spatial figures are computed over the whole window (no high-pass filtering: the simulated
 flat field is exactly uniform); defect pixels, if configured, are included.
+
+Validity (:func:`check_measurable`, run by :func:`characterize` before simulating): the
+method needs an unclipped dark signal (black level at least :data:`DARK_CLIP_SIGMA` standard
+deviations of the dark pixels above 0 DN and below 2^bits - 1; otherwise the clipped dark
+variance inflates K, e.g. +127 % at gain 50 DN/e- and 12 bits) and a window of at least
+:data:`MIN_PIXELS` pixels. The pair variance uses the unbiased ``N / (N - 1)`` form (the
+standard's formula is low by 1/N: -25 % on a 2 x 2 window), and the result carries the
+standard error of K from the photon-transfer fit; above :data:`MAX_K_REL_ERROR` a warning
+says the figures are uncertain.
 """
 
 from __future__ import annotations
@@ -56,6 +65,13 @@ SIGMA_Q2 = 1.0 / 12.0
 MIN_DARK_VARIANCE_DN2 = 0.24
 #: Fit range upper limit as a fraction of the saturation signal.
 FIT_FRACTION = 0.7
+#: The dark signal of every pixel must lie this many standard deviations (temporal and DSNU)
+#: inside the ADC range; clipping the dark noise biases the variance and with it K.
+DARK_CLIP_SIGMA = 3.0
+#: Smallest measured window [pixels] (16 x 16): fewer give K no better than ~+-5 %.
+MIN_PIXELS = 256
+#: Relative standard error of K above which the result comes with a warning.
+MAX_K_REL_ERROR = 0.02
 
 
 def pair_statistics(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
@@ -64,9 +80,11 @@ def pair_statistics(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
     b = np.asarray(b, dtype=np.float64)
     if a.shape != b.shape or a.ndim != 2:
         raise InputError(f"frame pair shapes {a.shape}, {b.shape}: expected two equal (H, W) images")
-    ma, mb = a.mean(), b.mean()
-    d = a - b
-    return 0.5 * (ma + mb), 0.5 * float(np.mean(d * d)) - 0.5 * (ma - mb) ** 2
+    if a.size < 2:
+        raise InputError(f"frame pair of {a.size} pixel: expected at least 2 pixels")
+    # = N / (N - 1) [<(y_A - y_B)^2> / 2 - (<y_A> - <y_B>)^2 / 2]: the standard's formula
+    # without its -1/N bias (negligible on a full detector, -25 % on 2 x 2 pixels)
+    return 0.5 * float(a.mean() + b.mean()), 0.5 * float(np.var(a - b, ddof=1))
 
 
 def stack_statistics(stack: np.ndarray) -> tuple[float, float, float]:
@@ -129,6 +147,8 @@ class EmvaResult:
     snr_max: float
     snr_max_db: float
     linearity_error_percent: float
+    K_rel_std_error: float
+    """Relative standard error of K from the photon-transfer fit (scatter of the levels)."""
     exposure_s: float
     stack_length: int
     shape: tuple[int, int]
@@ -148,11 +168,27 @@ class EmvaResult:
         return mu_e / np.sqrt(self.sigma_d_e**2 + SIGMA_Q2 / self.K_dn_per_e**2 + mu_e)
 
 
-def _fit(x: np.ndarray, y: np.ndarray, what: str) -> tuple[float, float]:
+def _fit(x: np.ndarray, y: np.ndarray, what: str) -> tuple[float, float, float]:
+    """Straight-line fit: (slope, offset, standard error of the slope)."""
     if x.size < 2 or np.ptp(x) <= 0:
-        raise InputError(f"{what}: {x.size} usable level(s) in the fit range: expected >= 2 distinct")
+        raise InputError(
+            f"{what}: {x.size} usable level(s) in the fit range: expected >= 2 distinct (is the "
+            "sensor saturated or its dark signal clipped? see lunarsim.render.emva.check_measurable)"
+        )
     slope, offset = np.polyfit(x, y, 1)
-    return float(slope), float(offset)
+    se = math.inf
+    if x.size > 2:
+        resid = y - (slope * x + offset)
+        se = math.sqrt(float(resid @ resid) / (x.size - 2) / float(((x - x.mean()) ** 2).sum()))
+    return float(slope), float(offset), se
+
+
+def _degenerate(what: str, value: float) -> InputError:
+    return InputError(
+        f"photon transfer analysis: {what} = {value!r}: the measurement is degenerate (dark "
+        "signal clipped, no usable signal range or too few pixels); check the sensor with "
+        "lunarsim.render.emva.check_measurable"
+    )
 
 
 def analyze(series: MeasurementSeries) -> EmvaResult:
@@ -169,16 +205,22 @@ def analyze(series: MeasurementSeries) -> EmvaResult:
     sig = mu_y - mu_d
     top = FIT_FRACTION * (mu_y_sat - mu_d)
     sel = (sig > 0) & (sig <= top) & (np.arange(mu_p.size) <= isat)
-    K, _ = _fit(sig[sel], (var_y - var_d)[sel], "photon transfer (K) fit")
-    if K <= 0:
+    K, _, K_se = _fit(sig[sel], (var_y - var_d)[sel], "photon transfer (K) fit")
+    if not (K > 0 and math.isfinite(K)):
         raise InputError(f"photon transfer fit gave K = {K!r}: expected > 0 (is the series saturated?)")
-    R, _ = _fit(mu_p[sel], sig[sel], "responsivity fit")
+    R, _, _ = _fit(mu_p[sel], sig[sel], "responsivity fit")
     eta = R / K
+    if not (eta > 0 and math.isfinite(eta)):
+        raise _degenerate("eta", eta)
+    if not (var_d >= 0 and math.isfinite(var_d)):
+        raise _degenerate("dark variance sigma_y.dark^2", var_d)
     upper = var_d < MIN_DARK_VARIANCE_DN2
     sigma_d = 0.40 / K if upper else math.sqrt(var_d - SIGMA_Q2) / K
     mu_e_sat = eta * mu_p_sat
     mu_p_min = (math.sqrt(var_d) / K + 0.5) / eta
     dr = mu_p_sat / mu_p_min
+    if not (dr > 0 and math.isfinite(dr)):
+        raise _degenerate("dynamic range", dr)
     d_mu, d_t, d_s = series.dark_stack
     b_mu, b_t, b_s = series.bright_stack
     dsnu = math.sqrt(max(d_s, 0.0)) / K
@@ -205,6 +247,7 @@ def analyze(series: MeasurementSeries) -> EmvaResult:
         snr_max=math.sqrt(max(mu_e_sat, 0.0)),
         snr_max_db=10.0 * math.log10(max(mu_e_sat, 1e-300)),
         linearity_error_percent=le,
+        K_rel_std_error=K_se / K,
         exposure_s=series.exposure_s,
         stack_length=series.stack_length,
         shape=tuple(series.shape),
@@ -312,14 +355,59 @@ def simulate_series(
     )
 
 
-def characterize(sensor: Sensor, **kwargs) -> EmvaResult:
-    """Simulate the series (:func:`simulate_series` keywords) and analyse it.
+def check_measurable(sensor: Sensor, exposure_s: float | None = None) -> None:
+    """Refuse a camera the photon-transfer method cannot characterise (module docstring).
 
-    The result's ``nominal`` holds the configured values for comparison.
+    Raises
+    ------
+    InputError
+        A window below :data:`MIN_PIXELS` pixels, or a dark signal clipped by the ADC: the
+        dark level of the pixels (black level + K x dark signal, spread by the temporal dark
+        noise and the DSNU) must lie :data:`DARK_CLIP_SIGMA` sigma inside [0, 2^bits - 1].
     """
+    cfg = sensor.config
+    n = sensor.shape[0] * sensor.shape[1]
+    if n < MIN_PIXELS:
+        raise InputError(
+            f"measured window {sensor.shape[0]} x {sensor.shape[1]} = {n} pixels: expected at least "
+            f"{MIN_PIXELS} (e.g. --size 16 or more): the pair variances of {n} pixels give K only to "
+            f"about +-{100 * math.sqrt(2.0 / n) / 3:.0f} %"
+        )
+    t = check_exposure(cfg.exposure_s if exposure_s is None else exposure_s)
+    K = cfg.gain_dn_per_e
+    dark_e = cfg.dark_current_at_temperature * t
+    level = cfg.black_level_dn + K * dark_e
+    spread = K * math.sqrt(cfg.read_noise_e**2 + dark_e + cfg.dsnu_e**2)
+    low, high = level - DARK_CLIP_SIGMA * spread, level + DARK_CLIP_SIGMA * spread
+    if low < 0 or high > cfg.max_dn:
+        where = "0 DN" if low < 0 else f"2^bits - 1 = {cfg.max_dn} DN"
+        raise InputError(
+            f"camera.sensor: the dark signal is clipped at {where}: black_level_dn = "
+            f"{cfg.black_level_dn!r} + dark {K * dark_e:.4g} DN, spread {spread:.4g} DN (gain_dn_per_e = "
+            f"{K!r} x sqrt(read_noise_e^2 + dark electrons + dsnu_e^2)) at bits = {cfg.bits}; the "
+            f"photon transfer method needs the dark level {DARK_CLIP_SIGMA:g} sigma inside the ADC "
+            "range (clipped noise inflates K): lower gain_dn_per_e, raise black_level_dn or bits, "
+            "or shorten the exposure"
+        )
+
+
+def characterize(sensor: Sensor, **kwargs) -> EmvaResult:
+    """Check the camera (:func:`check_measurable`), simulate the series
+    (:func:`simulate_series` keywords) and analyse it.
+
+    The result's ``nominal`` holds the configured values for comparison. A K standard error
+    above :data:`MAX_K_REL_ERROR` is logged as a warning.
+    """
+    check_measurable(sensor, kwargs.get("exposure_s"))
     series = simulate_series(sensor, **kwargs)
     res = analyze(series)
     res.nominal = sensor.nominal(series.exposure_s)
+    if not res.K_rel_std_error <= MAX_K_REL_ERROR:
+        log.warning(
+            "K = %.4g DN/e- is uncertain to +-%.1f %% (standard error of the photon-transfer fit "
+            "over %d x %d pixels); measure a larger window or more levels for a reliable result",
+            res.K_dn_per_e, 100 * res.K_rel_std_error, *sensor.shape,
+        )
     return res
 
 

@@ -26,8 +26,8 @@ def _characterize(args: argparse.Namespace) -> int:
         raise bad_value("--refine", args.refine, ">= 0")
     sensor = Sensor.from_camera(scenario.camera, seed=scenario.seed)
     h, w = sensor.shape
-    if args.size < 0 or args.size == 1:
-        raise bad_value("--size", args.size, "0 (whole detector) or >= 2 pixels")
+    if args.size < 0 or 0 < args.size < 16:
+        raise bad_value("--size", args.size, "0 (whole detector) or >= 16 pixels (256 pixels at least)")
     if args.size:
         sh, sw = min(args.size, h), min(args.size, w)
         r0, c0 = (h - sh) // 2, (w - sw) // 2

@@ -4,12 +4,14 @@ on analytic photon-transfer data."""
 from __future__ import annotations
 
 import json
+import re
 
 import numpy as np
 import pytest
 from scipy import stats
 
 from lunarsim.cli import main
+from lunarsim.errors import InputError
 from lunarsim.render import emva
 from lunarsim.render.sensor import Sensor
 from lunarsim.render.sensor_config import SensorConfig
@@ -172,3 +174,65 @@ def _empty(tmp_path):
     p = tmp_path / "empty.yaml"
     p.write_text("{}\n")
     return p
+
+
+@pytest.mark.parametrize(
+    "over, where",
+    [
+        ({"gain_dn_per_e": 50.0}, "clipped at 0 DN"),  # before: exit 0 with K +127 %
+        ({"gain_dn_per_e": 1e6}, "clipped at 0 DN"),  # before: a math error or a bad fit
+        ({"dark_current_e_per_s": 1e30}, "clipped at 2^bits - 1 = 4095 DN"),  # Poisson 'lam too large'
+        ({"black_level_dn": 2.0}, "clipped at 0 DN"),
+    ],
+)
+def test_unmeasurable_cameras_are_refused_before_simulating(over, where):
+    s = Sensor(SensorConfig(**{**CAMERA_12BIT, **over}), shape=(32, 32), focal_length_px=1000.0)
+    with pytest.raises(InputError, match=re.escape(where)) as e:
+        emva.characterize(s, n_levels=5, n_refine=0, stack_length=2)
+    assert "camera.sensor" in str(e.value) and "gain_dn_per_e" in str(e.value)
+
+
+def test_tiny_window_is_refused(capsys, tmp_path):
+    s = Sensor(SensorConfig(**CAMERA_12BIT), shape=(2, 2), focal_length_px=1000.0)
+    with pytest.raises(InputError, match=r"2 x 2 = 4 pixels: expected at least 256"):
+        emva.characterize(s)
+    assert main(["sensor", "characterize", str(_empty(tmp_path)), "-o", str(tmp_path / "o"),
+                 "--size", "2"]) == 2
+    err = capsys.readouterr().err
+    assert "--size = 2" in err and "Traceback" not in err
+
+
+def test_pair_variance_is_unbiased_on_few_pixels():
+    # the standard's formula is low by 1/N: -25 % with 4 pixels (issue 12: K -17..-30 %)
+    rng = np.random.default_rng(3)
+    a, b = rng.normal(100.0, 2.0, (2, 40_000, 2, 2))
+    v = np.mean([emva.pair_statistics(x, y)[1] for x, y in zip(a, b, strict=True)])
+    assert v == pytest.approx(4.0, rel=0.02)
+
+
+def test_uncertain_result_says_so(caplog):
+    s = Sensor(SensorConfig(**CAMERA_12BIT), shape=(16, 16), focal_length_px=1000.0)
+    with caplog.at_level("WARNING", logger="lunarsim.render.emva"):
+        r = emva.characterize(s, n_levels=20, n_refine=0, stack_length=4)
+    assert r.K_rel_std_error > emva.MAX_K_REL_ERROR
+    assert any("uncertain" in m for m in caplog.messages)
+    _, big = characterize(CAMERA_16BIT, shape=(128, 128))
+    assert 0 < big.K_rel_std_error < emva.MAX_K_REL_ERROR
+
+
+@pytest.mark.parametrize(
+    "sets",
+    [["camera.sensor.gain_dn_per_e=50"], ["camera.sensor.gain_dn_per_e=1e6"],
+     ["camera.sensor.dark_current_e_per_s=1e30"],
+     ["camera.sensor.temperature_c=200", "camera.sensor.dark_doubling_k=0.001"],
+     ["camera.sensor.black_level_dn=4095"]],
+)
+def test_cli_refuses_meaningless_sensors_in_one_line(sets, tmp_path, capsys):
+    argv = ["sensor", "characterize", str(_empty(tmp_path)), "-o", str(tmp_path / "o"), "--size", "32",
+            "--no-plots"]
+    for s in sets:
+        argv += ["--set", s]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("lunarsim: error:") and "negative" not in err
+    assert not (tmp_path / "o").exists()

@@ -80,3 +80,19 @@ def test_single_channel_radiance_is_accepted():
     s = sensor()
     a = s.capture(np.ones((6, 7, 1)), frame_index=0).dn
     assert np.array_equal(a, s.capture(np.ones((6, 7)), frame_index=0).dn)
+
+
+def test_black_level_must_leave_room_in_the_adc_range():
+    with pytest.raises(ConfigError, match=r"camera.sensor: black_level_dn = 4095.0 must be below .* 2\^bits - 1 = 4095"):
+        validate({"camera": {"sensor": {"black_level_dn": 4095, "bits": 12}}})
+    validate({"camera": {"sensor": {"black_level_dn": 4094, "bits": 12}}})
+    with pytest.raises(ConfigError, match="auto_exposure.target_dn = 50"):
+        validate({"camera": {"sensor": {"auto_exposure": {"target_dn": 50}}}})
+
+
+def test_dark_current_that_overflows_is_a_config_error():
+    with pytest.raises(ConfigError, match=r"temperature_c = 200.0.*dark_doubling_k = 0.001.*2\^180000"):
+        validate({"camera": {"sensor": {"temperature_c": 200, "dark_doubling_k": 0.001}}})
+    cfg = validate({"camera": {"sensor": {"temperature_c": 200, "dark_doubling_k": 0.001,
+                                          "dark_current_e_per_s": 0}}}).camera.sensor
+    assert cfg.dark_current_at_temperature == 0.0
