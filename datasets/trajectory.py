@@ -156,29 +156,37 @@ def _forward(k: Kinematics) -> NDArray:
     return _unit(np.cross(k.normal, _unit(k.r)))
 
 
-def nadir_law(cam_from_body: Rotation) -> AttitudeLaw:
+# The attitude laws are small callable classes rather than closures so that a Trajectory
+# pickles (the frame plan travels to worker processes once instead of being rebuilt there).
+
+
+@dataclass(frozen=True)
+class NadirLaw:
     """Camera boresight to nadir, image up along the flight direction."""
 
-    def law(k: Kinematics) -> Rotation:
+    cam_from_body: Rotation
+
+    def __call__(self, k: Kinematics) -> Rotation:
         pf_from_cam = Rotation.from_matrix(_frame(-_unit(k.r), -_forward(k)))
-        return pf_from_cam * cam_from_body
-
-    return law
+        return pf_from_cam * self.cam_from_body
 
 
-def target_law(
-    cam_from_body: Rotation, target_pf: NDArray, *, max_off_nadir_deg: float = 60.0,
-    aim_offset_m: float = 1.0,
-) -> AttitudeLaw:
+@dataclass(frozen=True)
+class TargetLaw:
     """Camera boresight at the target; beyond ``max_off_nadir_deg - 15`` the off-nadir angle
     saturates smoothly at ``max_off_nadir_deg`` (the site below the horizon: near nadir)."""
-    psi_max = math.radians(max_off_nadir_deg)
-    psi0 = psi_max - math.radians(15.0)
 
-    def law(k: Kinematics) -> Rotation:
+    cam_from_body: Rotation
+    target_pf: NDArray
+    max_off_nadir_deg: float = 60.0
+    aim_offset_m: float = 1.0
+
+    def __call__(self, k: Kinematics) -> Rotation:
+        psi_max = math.radians(self.max_off_nadir_deg)
+        psi0 = psi_max - math.radians(15.0)
         rh = _unit(k.r)
         nadir = -rh
-        to_t = _unit(target_pf - k.r - aim_offset_m * rh)
+        to_t = _unit(self.target_pf - k.r - self.aim_offset_m * rh)
         psi = np.arccos(np.clip(np.sum(nadir * to_t, axis=1), -1.0, 1.0))
         sat = psi0 + (psi_max - psi0) * np.tanh((psi - psi0) / (psi_max - psi0))
         psi_c = np.where(psi > psi0, sat, psi)
@@ -187,32 +195,64 @@ def target_law(
         axis = np.where(an > 1e-12, axis / np.maximum(an, 1e-300), k.normal)
         b = Rotation.from_rotvec(axis * psi_c[:, None]).apply(nadir)
         pf_from_cam = Rotation.from_matrix(_frame(b, -_forward(k)))
-        return pf_from_cam * cam_from_body
-
-    return law
+        return pf_from_cam * self.cam_from_body
 
 
-def thrust_law(cam_from_body: Rotation, *, min_force_m_s2: float = 1e-3) -> AttitudeLaw:
+@dataclass(frozen=True)
+class ThrustLaw:
     """+z_body along the specific force, +y_body = -normal; coasting: camera at nadir."""
-    coast = nadir_law(cam_from_body)
 
-    def law(k: Kinematics) -> Rotation:
+    cam_from_body: Rotation
+    min_force_m_s2: float = 1e-3
+
+    def __call__(self, k: Kinematics) -> Rotation:
         fn = np.linalg.norm(k.f, axis=1)
-        powered = fn > min_force_m_s2
+        powered = fn > self.min_force_m_s2
         z = np.where(powered[:, None], k.f, _unit(k.r))
         m = _frame(z, -k.normal)
         out = Rotation.from_matrix(m)
         if (~powered).any():
             q = out.as_quat()
-            q[~powered] = coast(_sub(k, ~powered)).as_quat()
+            q[~powered] = NadirLaw(self.cam_from_body)(_sub(k, ~powered)).as_quat()
             out = Rotation.from_quat(q)
         return out
-
-    return law
 
 
 def _sub(k: Kinematics, sel) -> Kinematics:
     return Kinematics(k.t[sel], k.r[sel], k.v[sel], k.f[sel], k.normal[sel])
+
+
+@dataclass(frozen=True)
+class TableLaw:
+    """Slerp through (times, ``frame_from_body``); clamped outside; frame 'pf' or 'inertial'."""
+
+    times: NDArray
+    frame_from_body: Rotation
+    frame: str
+
+    def __call__(self, k: Kinematics) -> Rotation:
+        rot = Slerp(self.times, self.frame_from_body)(np.clip(k.t, self.times[0], self.times[-1]))
+        if self.frame == "inertial":
+            rot = pf_from_inertial(k.t) * rot
+        return rot
+
+
+def nadir_law(cam_from_body: Rotation) -> AttitudeLaw:
+    """Camera boresight to nadir, image up along the flight direction."""
+    return NadirLaw(cam_from_body)
+
+
+def target_law(
+    cam_from_body: Rotation, target_pf: NDArray, *, max_off_nadir_deg: float = 60.0,
+    aim_offset_m: float = 1.0,
+) -> AttitudeLaw:
+    """Camera boresight at the target (:class:`TargetLaw`)."""
+    return TargetLaw(cam_from_body, np.asarray(target_pf, dtype=np.float64), max_off_nadir_deg, aim_offset_m)
+
+
+def thrust_law(cam_from_body: Rotation, *, min_force_m_s2: float = 1e-3) -> AttitudeLaw:
+    """+z_body along the specific force (:class:`ThrustLaw`)."""
+    return ThrustLaw(cam_from_body, min_force_m_s2)
 
 
 def table_law(times: NDArray, frame_from_body: Rotation, frame: str) -> AttitudeLaw:
@@ -221,15 +261,8 @@ def table_law(times: NDArray, frame_from_body: Rotation, frame: str) -> Attitude
     if len(times) == 1:
         times = np.r_[times, times[0] + 1.0]
         frame_from_body = Rotation.concatenate([frame_from_body, frame_from_body])
-    slerp = Slerp(times, frame_from_body)
-
-    def law(k: Kinematics) -> Rotation:
-        rot = slerp(np.clip(k.t, times[0], times[-1]))
-        if frame == "inertial":
-            rot = pf_from_inertial(k.t) * rot
-        return rot
-
-    return law
+    Slerp(times, frame_from_body)  # validates now, not at the first call
+    return TableLaw(times, frame_from_body, frame)
 
 
 # ----------------------------------------------------------------------------- trajectory
