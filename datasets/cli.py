@@ -9,7 +9,7 @@ import sys
 
 def _generate(args: argparse.Namespace) -> int:
     from lunarsim.config import load_scenario, validate
-    from lunarsim.errors import ConfigError
+    from lunarsim.errors import ConfigError, Interrupted
 
     from . import manifest as mf
     from .writer import generate, parse_frames
@@ -23,19 +23,25 @@ def _generate(args: argparse.Namespace) -> int:
             raise ConfigError("generate --resume without CONFIG: --set is not allowed (the dataset's scenario is used)")
     else:
         scenario = load_scenario(args.config, args.sets)
-    res = generate(
-        scenario,
-        args.output,
-        producer=args.producer,
-        frames=parse_frames(args.frames) if args.frames is not None else None,
-        workers=args.workers,
-        scheduler=args.scheduler,
-        threads=args.threads,
-        resume=args.resume,
-        force=args.force,
-        progress=False if args.quiet else None,
-        fsync=not args.no_fsync,
-    )
+    try:
+        res = generate(
+            scenario,
+            args.output,
+            producer=args.producer,
+            frames=parse_frames(args.frames) if args.frames is not None else None,
+            workers=args.workers,
+            scheduler=args.scheduler,
+            threads=args.threads,
+            resume=args.resume,
+            force=args.force,
+            progress=False if args.quiet else None,
+            fsync=not args.no_fsync,
+        )
+    except KeyboardInterrupt:
+        raise Interrupted(
+            f"interrupted; the frames finished so far are kept in {args.output}: finish with "
+            f"lunarsim generate -o {args.output} --resume"
+        ) from None
     kept = f", {res.reused} kept from an earlier run" if res.reused else ""
     print(f"{res.path}: {res.n_frames} frames ({res.produced} produced{kept}); complete")
     return 0

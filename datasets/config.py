@@ -24,9 +24,9 @@ from __future__ import annotations
 import math
 from typing import Annotated, Literal
 
-from pydantic import Field, model_validator
+from pydantic import Field, field_validator, model_validator
 
-from lunarsim.schema import Section, require_nonzero, require_smaller
+from lunarsim.schema import Section, nonzero_vector, require_smaller
 
 # ----------------------------------------------------------------------------- motion parts
 
@@ -232,12 +232,13 @@ class AttitudeConfig(Section):
     frame: Literal["pf", "inertial"] = "pf"
     """Frame of the user quaternions."""
 
+    _nonzero = field_validator("camera_mount_xyzw", "quaternion_xyzw")(nonzero_vector)
+
     @model_validator(mode="after")
     def _user(self):
-        require_nonzero("camera_mount_xyzw", self.camera_mount_xyzw)
-        require_nonzero("quaternion_xyzw", self.quaternion_xyzw)
         for row in self.table or ():
-            require_nonzero(f"table row at t = {row[0]!r}: quaternion", row[1:])
+            if not 0.0 < math.hypot(*row[1:]) < math.inf:
+                raise ValueError(f"table row at t = {row[0]!r}: expected a non-zero quaternion")
         if self.kind == "user" and (self.quaternion_xyzw is None) == (self.table is None):
             raise ValueError("attitude kind 'user' needs exactly one of quaternion_xyzw or table")
         if self.table is not None:
@@ -341,10 +342,7 @@ class StarTrackerConfig(Section):
     sun_exclusion_deg: float = Field(30.0, ge=0.0, lt=180.0)
     """Half-angle around the Sun (applied when a Sun direction is given)."""
 
-    @model_validator(mode="after")
-    def _boresight(self):
-        require_nonzero("boresight_body", self.boresight_body)
-        return self
+    _nonzero = field_validator("boresight_body")(nonzero_vector)
 
 
 class AltimeterConfig(Section):
@@ -356,10 +354,7 @@ class AltimeterConfig(Section):
     max_range_m: float = Field(50_000.0, gt=0.0)
     boresight_body: tuple[float, float, float] = (0.0, 0.0, -1.0)
 
-    @model_validator(mode="after")
-    def _boresight(self):
-        require_nonzero("boresight_body", self.boresight_body)
-        return self
+    _nonzero = field_validator("boresight_body")(nonzero_vector)
 
 
 class NavSensorsConfig(Section):

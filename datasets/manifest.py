@@ -169,6 +169,14 @@ def read(path: str | Path) -> dict[str, Any]:
     return m
 
 
+def listed_files(manifest: Mapping[str, Any]) -> dict[str, dict[str, Any]]:
+    """Every file the manifest lists: relative path -> {"sha256", "bytes"}."""
+    files = dict(manifest.get("files", {}))
+    for e in manifest.get("frames", []):
+        files.update(e.get("files", {}))
+    return files
+
+
 def tree_diff(a: Any, b: Any, prefix: str = "") -> list[str]:
     """Field paths where two JSON trees differ, as ``path: a != b`` lines."""
     if isinstance(a, dict) and isinstance(b, dict):

@@ -1,19 +1,31 @@
 """Running frame tasks: in process, on a spawn process pool, or on Dask distributed.
 
 A :class:`FrameTask` carries only the dataset path, the producer's import path, the
-scenario as canonical JSON and a few consecutive frame indices - never arrays. The worker
+scenario as canonical JSON, a few consecutive frame indices and the dataset holder's
+:class:`~lunarsim.datasets.atomic.WriteFence` - never arrays. The worker
 (:func:`run_task`) rebuilds the scenario, asks its per-process cached producer context for
-each frame and writes the frame's files and done marker itself (atomically), returning the
-small marker dicts. Bytes therefore depend on neither the worker count nor the order.
+each frame and writes the frame's files and done marker itself (atomically, each rename
+fenced), returning the small marker dicts. Bytes therefore depend on neither the worker
+count nor the order.
+
+The producer's *shared state* (``shared_state(scenario)``, e.g. the frame plan: a pure
+function of the scenario) is built once in the parent and handed to every worker (pool
+initialiser, Dask ``scatter``), so a worker does not rebuild it.
 
 Executors
 ---------
 - ``workers == 1`` and no scheduler: in this process (easy to debug, no start-up cost).
 - no scheduler: :class:`concurrent.futures.ProcessPoolExecutor` with the ``spawn`` start
-  method (drjit's thread pool does not survive ``fork``).
+  method (drjit's thread pool does not survive ``fork``). Its workers die with the parent
+  (``PR_SET_PDEATHSIG`` on Linux, plus a parent watchdog thread), ignore Ctrl-C (the parent
+  stops them after their current frame, so an interrupted run is one line and resumable),
+  and never write once the parent is gone (the fence).
 - ``scheduler="local"``: a Dask ``LocalCluster`` of ``workers`` processes, one thread each.
 - ``scheduler="tcp://host:port"``: an existing Dask cluster; its workers must import
   lunarsim and the producer, and see the dataset directory (shared file system).
+
+``workers=None`` chooses the count from the job (:func:`choose_workers`): a spawned worker
+costs :data:`WORKER_STARTUP_S` before its first frame, so small jobs run in this process.
 
 Each worker initialises itself lazily before its first frame: ``threads`` (drjit threads
 per worker) goes to ``lunarsim.render.backend.init(threads=...)`` when the producer says
@@ -22,23 +34,37 @@ per worker) goes to ``lunarsim.render.backend.init(threads=...)`` when the produ
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import math
+import os
+import signal
 import threading
+import time
 from collections.abc import Iterator
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 from typing import Any
 
 from lunarsim.errors import ConfigError, LunarsimError
 
 from . import manifest as mf
-from .producer import load_producer
+from .atomic import FencedOut, WriteFence
+from .producer import load_producer, prepare_context, shared_state
 
 log = logging.getLogger(__name__)
 
 MAX_CHUNK = 16
+#: Wall time a spawned worker needs before its first frame [s]: interpreter, imports (numpy,
+#: scipy, lunarsim, Mitsuba), unpickling the shared plan, renderer set-up. Measured on the
+#: 2-core reference machine (issue 12: 4-7 s); the default worker count weighs it.
+WORKER_STARTUP_S = 6.0
+#: Frame cost assumed for producers that give no ``frame_cost_s`` [s].
+DEFAULT_FRAME_COST_S = 1.0
+#: How often a pool worker checks that its parent is alive [s] (where PDEATHSIG is missing).
+WATCHDOG_PERIOD_S = 0.5
 
 
 @dataclass(frozen=True)
@@ -53,6 +79,8 @@ class FrameTask:
     threads: int | None = None
     uses_renderer: bool = False
     fsync: bool = True
+    fence: WriteFence | None = None
+    """Identity of the run holding the dataset; renames are refused once it no longer does."""
 
 
 # --------------------------------------------------------------------------- worker side
@@ -72,7 +100,45 @@ def init_worker(threads: int | None, uses_renderer: bool) -> None:
     _STATE["init"] = True
 
 
-def _context(task: FrameTask):
+def _set_parent_death_signal() -> None:
+    """Linux: have the kernel SIGKILL this process when its parent dies (prctl)."""
+    import ctypes
+    import ctypes.util
+
+    pr_set_pdeathsig = 1
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+        libc.prctl(pr_set_pdeathsig, signal.SIGKILL, 0, 0, 0)
+    except (OSError, AttributeError):  # pragma: no cover - not Linux: the watchdog remains
+        log.debug("prctl(PR_SET_PDEATHSIG) unavailable; relying on the parent watchdog")
+
+
+def _watch_parent(parent_pid: int) -> None:
+    while True:
+        if os.getppid() != parent_pid:
+            os._exit(70)  # orphaned: never keep writing without the parent
+        time.sleep(WATCHDOG_PERIOD_S)
+
+
+def _init_pool_worker(parent_pid: int, stop, threads: int | None, uses_renderer: bool, shared) -> None:
+    """Initialiser of a pool worker (runs before its first task).
+
+    Ctrl-C is the parent's to handle: the worker ignores SIGINT (it was born with SIGINT
+    blocked, see :func:`_sigint_deferred`, so a Ctrl-C during its start-up is dropped too).
+    It dies with its parent: PDEATHSIG, and a watchdog thread where the kernel has none.
+    """
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
+    _set_parent_death_signal()
+    if os.getppid() != parent_pid:  # the parent died before prctl took effect
+        os._exit(70)
+    threading.Thread(target=_watch_parent, args=(parent_pid,), name="lunarsim-parent-watchdog",
+                     daemon=True).start()
+    _STATE.update(pool_worker=True, stop=stop, shared=shared)
+    init_worker(threads, uses_renderer)
+
+
+def _context(task: FrameTask, shared: Any):
     """(producer, scenario, context) for a task, cached per process (the last scenario)."""
     key = (task.producer, task.scenario_json)
     cached = _STATE.get("ctx")
@@ -82,24 +148,42 @@ def _context(task: FrameTask):
 
     producer = load_producer(task.producer)
     scenario = validate(json.loads(task.scenario_json), source="<task scenario>")
-    value = (producer, scenario, producer.prepare(scenario))
+    value = (producer, scenario, prepare_context(producer, scenario, shared))
     _STATE["ctx"] = (key, value)
     return value
 
 
-def run_task(task: FrameTask) -> list[dict[str, Any]]:
-    """Produce and write the frames of a task; return their done markers."""
+def _stopping() -> bool:
+    stop = _STATE.get("stop")
+    return stop is not None and stop.is_set()
+
+
+def run_task(task: FrameTask, shared: Any = None) -> list[dict[str, Any]]:
+    """Produce and write the frames of a task; return their done markers.
+
+    ``shared`` is the producer's shared state (a pool worker got it from its initialiser).
+    A pool worker stops after the current frame when the parent asks (Ctrl-C), and exits at
+    once when the fence says it no longer holds the dataset.
+    """
     from .writer import GenerationError, write_frame
 
+    if shared is None:
+        shared = _STATE.get("shared")
     with _STATE_LOCK:  # a Dask worker may run several tasks in threads: one at a time
         init_worker(task.threads, task.uses_renderer)
-        producer, scenario, ctx = _context(task)
+        producer, scenario, ctx = _context(task, shared)
         root = Path(task.root)
         out = []
         for i in task.indices:
+            if _stopping():
+                break
             try:
                 frame = producer.produce(ctx, scenario, i)
-                out.append(write_frame(root, i, frame, scenario.output, fsync=task.fsync))
+                out.append(write_frame(root, i, frame, scenario.output, fsync=task.fsync, fence=task.fence))
+            except FencedOut:
+                if _STATE.get("pool_worker"):
+                    os._exit(75)  # orphan of a dead or replaced run: stop, write nothing
+                raise
             except LunarsimError as e:
                 if str(e).startswith(f"frame {i}:"):
                     raise
@@ -114,7 +198,7 @@ def run_task(task: FrameTask) -> list[dict[str, Any]]:
 
 
 def make_tasks(root: Path, spec: str, scenario, todo: list[int], *, chunk: int, threads: int | None,
-               uses_renderer: bool, fsync: bool) -> list[FrameTask]:
+               uses_renderer: bool, fsync: bool, fence: WriteFence | None = None) -> list[FrameTask]:
     """Split ``todo`` into runs of consecutive indices of at most ``chunk`` frames."""
     sj = mf.canonical_json(mf.scenario_tree(scenario))
     tasks, run = [], []
@@ -126,7 +210,7 @@ def make_tasks(root: Path, spec: str, scenario, todo: list[int], *, chunk: int, 
     if run:
         tasks.append(run)
     where = str(Path(root).resolve())  # workers may run elsewhere (another cwd)
-    return [FrameTask(where, spec, sj, tuple(r), threads, uses_renderer, fsync) for r in tasks]
+    return [FrameTask(where, spec, sj, tuple(r), threads, uses_renderer, fsync, fence) for r in tasks]
 
 
 def _chunk_size(producer, n_todo: int, workers: int) -> int:
@@ -136,6 +220,36 @@ def _chunk_size(producer, n_todo: int, workers: int) -> int:
             raise ConfigError(f"producer chunk_frames = {c!r}: expected an integer >= 1")
         return c
     return max(1, min(MAX_CHUNK, math.ceil(n_todo / (4 * workers))))
+
+
+def choose_workers(n_frames: int, cores: int, frame_cost_s: float, *,
+                   startup_s: float = WORKER_STARTUP_S) -> int:
+    """The worker count with the least estimated wall time for a job.
+
+    ``w = 1`` runs in this process: ``n * cost``. ``w >= 2`` spawns workers that each pay
+    ``startup_s`` first and share the cores: ``startup_s + ceil(n / w) * cost * max(1, w / cores)``.
+
+    Parameters
+    ----------
+    n_frames : int
+        Frames to produce.
+    cores : int
+        CPU cores available.
+    frame_cost_s : float
+        Wall time of one frame on one core [s].
+    """
+    best, best_t = 1, n_frames * frame_cost_s
+    for w in range(2, min(cores, n_frames) + 1):
+        t = startup_s + math.ceil(n_frames / w) * frame_cost_s * max(1.0, w / cores)
+        if t < 0.9 * best_t:  # parallel only for a clear gain
+            best, best_t = w, t
+    return best
+
+
+def _frame_cost(producer, scenario) -> float:
+    f = getattr(producer, "frame_cost_s", None)
+    cost = f(scenario) if callable(f) else DEFAULT_FRAME_COST_S
+    return float(cost) if cost and math.isfinite(cost) and cost > 0 else DEFAULT_FRAME_COST_S
 
 
 _SCHEMES = ("tcp://", "tls://", "inproc://", "ws://", "wss://", "ucx://")
@@ -156,32 +270,37 @@ def check_options(workers: int | None, threads: int | None, scheduler: str | Non
 
 def run_frames(root: Path, spec: str, scenario, todo: list[int], *, producer, workers: int | None,
                scheduler: str | None, threads: int | None, progress: bool | None, total: int,
-               initial: int, fsync: bool) -> Iterator[list[dict[str, Any]]]:
+               initial: int, fsync: bool, fence: WriteFence | None = None) -> Iterator[list[dict[str, Any]]]:
     """Run the frames ``todo``; yield the markers of each finished task (any order)."""
     from tqdm import tqdm
 
     from .writer import available_cores, progress_default
 
     check_options(workers, threads, scheduler)
-    cores = available_cores()
-    workers = workers or cores
-    threads = threads or max(1, cores // workers)
-    uses_renderer = bool(getattr(producer, "uses_renderer", False))
     if not todo:
         return
+    cores = available_cores()
+    if workers is None:
+        local = scheduler is None or scheduler == "local"
+        workers = choose_workers(len(todo), cores, _frame_cost(producer, scenario)) if local else cores
+        log.info("%d worker(s) for %d frames on %d cores", workers, len(todo), cores)
+    threads = threads or max(1, cores // workers)
+    uses_renderer = bool(getattr(producer, "uses_renderer", False))
     chunk = _chunk_size(producer, len(todo), workers)
     tasks = make_tasks(root, spec, scenario, todo, chunk=chunk, threads=threads,
-                       uses_renderer=uses_renderer, fsync=fsync)
+                       uses_renderer=uses_renderer, fsync=fsync, fence=fence)
+    shared = shared_state(producer, scenario)
     show = progress_default() if progress is None else progress
     bar = tqdm(total=total, initial=initial, unit="frame", desc=root.name, disable=not show,
                dynamic_ncols=True, smoothing=0.1)
     try:
         if scheduler is not None:
-            it = _run_dask(tasks, scheduler, workers)
+            it = _run_dask(tasks, scheduler, workers, shared)
         elif workers == 1 or len(tasks) == 1:
-            it = map(run_task, tasks)
+            it = map(partial(run_task, shared=shared), tasks)
         else:
-            it = _run_pool(tasks, min(workers, len(tasks)))
+            it = _run_pool(tasks, min(workers, len(tasks)), threads=threads,
+                           uses_renderer=uses_renderer, shared=shared)
         for entries in it:
             bar.update(len(entries))
             yield entries
@@ -189,17 +308,47 @@ def run_frames(root: Path, spec: str, scenario, todo: list[int], *, producer, wo
         bar.close()
 
 
-def _run_pool(tasks: list[FrameTask], workers: int) -> Iterator[list[dict[str, Any]]]:
+@contextlib.contextmanager
+def _sigint_deferred() -> Iterator[None]:
+    """Hold Ctrl-C while worker processes are being spawned.
+
+    SIGINT is blocked in this (main) thread, so the children are born with it blocked (a
+    Ctrl-C reaching the whole process group cannot interrupt their start-up with a
+    traceback); a Ctrl-C meanwhile is recorded and raised as KeyboardInterrupt on exit,
+    once the spawning is over and the pool can be shut down cleanly.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    got: list[int] = []
+    old = signal.signal(signal.SIGINT, lambda signum, frame: got.append(signum))
+    signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})  # a pending one lands in got
+        signal.signal(signal.SIGINT, old)
+    if got:
+        raise KeyboardInterrupt
+
+
+def _run_pool(tasks: list[FrameTask], workers: int, *, threads: int | None, uses_renderer: bool,
+              shared: Any) -> Iterator[list[dict[str, Any]]]:
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor, as_completed
     from concurrent.futures.process import BrokenProcessPool
 
     from .writer import GenerationError
 
-    ex = ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"))
+    ctx = mp.get_context("spawn")
+    stop = ctx.Event()
     ok = False
+    ex = None
     try:
-        futures = {ex.submit(run_task, t): t for t in tasks}
+        with _sigint_deferred():
+            ex = ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_init_pool_worker,
+                                     initargs=(os.getpid(), stop, threads, uses_renderer, shared))
+            futures = {ex.submit(run_task, t): t for t in tasks}
         for f in as_completed(futures):
             try:
                 res = f.result()
@@ -212,16 +361,49 @@ def _run_pool(tasks: list[FrameTask], workers: int) -> Iterator[list[dict[str, A
             yield res
         ok = True
     finally:
-        # on error or interruption: drop queued tasks, wait for the running ones (they
-        # write complete files or temp files the writer cleans), never leave orphans
-        ex.shutdown(wait=True, cancel_futures=not ok)
+        if ex is not None:
+            _shutdown_pool(ex, stop, ok)
 
 
-def _run_dask(tasks: list[FrameTask], scheduler: str, workers: int) -> Iterator[list[dict[str, Any]]]:
+def _shutdown_pool(ex, stop, ok: bool) -> None:
+    """Drop queued tasks and let the running ones finish their current frame (a frame is
+    written completely or not at all); a second Ctrl-C meanwhile terminates the workers."""
+    if not ok:
+        stop.set()
     try:
-        from distributed import Client, LocalCluster, as_completed
+        ex.shutdown(wait=True, cancel_futures=not ok)
+    except KeyboardInterrupt:
+        for p in list(getattr(ex, "_processes", {}).values()):
+            with contextlib.suppress(Exception):
+                p.terminate()
+        raise
+
+
+@contextlib.contextmanager
+def _quiet_distributed() -> Iterator[None]:
+    """Dask's INFO chatter (scheduler, nannies) only with ``-v``: stderr stays one line."""
+    dlog = logging.getLogger("distributed")
+    old = dlog.level
+    if not log.isEnabledFor(logging.INFO):
+        dlog.setLevel(logging.WARNING)
+    try:
+        yield
+    finally:
+        dlog.setLevel(old)
+
+
+def _run_dask(tasks: list[FrameTask], scheduler: str, workers: int, shared: Any) -> Iterator[list[dict[str, Any]]]:
+    try:
+        import distributed  # noqa: F401 - configures its loggers on import
     except ImportError as e:  # pragma: no cover - dask[distributed] is a dependency
         raise ConfigError(f"--scheduler {scheduler!r}: dask.distributed is not installed ({e})") from None
+    with _quiet_distributed():
+        yield from _dask_tasks(tasks, scheduler, workers, shared)
+
+
+def _dask_tasks(tasks: list[FrameTask], scheduler: str, workers: int, shared: Any) -> Iterator[list[dict[str, Any]]]:
+    from distributed import Client, LocalCluster, as_completed
+
     from .writer import GenerationError
 
     cluster = None
@@ -235,7 +417,8 @@ def _run_dask(tasks: list[FrameTask], scheduler: str, workers: int) -> Iterator[
         except OSError as e:
             raise ConfigError(f"--scheduler {scheduler!r}: cannot connect to the Dask scheduler ({e})") from None
     try:
-        futures = client.map(run_task, tasks, pure=False)
+        kwargs = {} if shared is None else {"shared": client.scatter(shared, broadcast=True)}
+        futures = client.map(run_task, tasks, pure=False, **kwargs)
         try:
             for _, res in as_completed(futures, with_results=True):
                 yield res

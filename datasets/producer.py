@@ -30,7 +30,21 @@ A producer is an object with
     ``poses``, which the writer builds from the per-frame records). A table is a mapping
     column name -> 1-D (or (N, k), expanded) array.
 
-and optionally the attributes
+and optionally
+
+``check(scenario)``
+    Refuse (ConfigError / InputError) what would fail only once frames are being made
+    (memory...). Called in the parent before ``n_frames`` and before anything is written;
+    ``n_frames`` itself should refuse what the plan shows impossible (an underground camera).
+``shared_state(scenario) -> object``
+    Picklable state that is a pure function of the scenario (e.g. the frame plan), built
+    once in the parent and handed to every worker's ``prepare(scenario, shared=state)``
+    instead of being rebuilt by each of them (it must not influence any byte either).
+``frame_cost_s(scenario) -> float``
+    Rough wall time of one frame on one core [s]; the default worker count weighs it
+    against the start-up cost of a worker process.
+
+and the attributes
 
 ``version: str``
     Recorded in the manifest; a resume refuses a dataset started by another version.
@@ -236,6 +250,19 @@ def catalog_table(catalog) -> dict[str, np.ndarray]:
         "b_m": catalog.b_m,
         "angle_rad": catalog.angle_rad,
     }
+
+
+def shared_state(producer: FrameProducer, scenario) -> Any:
+    """The producer's ``shared_state(scenario)``, or None when it has none."""
+    f = getattr(producer, "shared_state", None)
+    return f(scenario) if callable(f) else None
+
+
+def prepare_context(producer: FrameProducer, scenario, shared: Any = None) -> Any:
+    """``producer.prepare(scenario)``, handing it the parent's shared state when there is one."""
+    if shared is None:
+        return producer.prepare(scenario)
+    return producer.prepare(scenario, shared=shared)
 
 
 def producer_version(producer: FrameProducer) -> str:

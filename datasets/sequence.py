@@ -50,6 +50,47 @@ log = logging.getLogger(__name__)
 
 #: Image border samples used for the footprint (per side, corners included).
 _BORDER_SAMPLES = 9
+#: Peak memory of a frame: this many bytes per pixel (sensor maps, render and ground-truth
+#: buffers, layers; measured: +312 MiB from 512^2 to 1024^2, all layers) on top of
+#: FRAME_BASE_BYTES (interpreter, renderer, terrain patch).
+FRAME_BYTES_PER_PIXEL = 400
+FRAME_BASE_BYTES = 600 * 2**20
+#: One frame's single-core wall time: base + per pixel x (spp + 4) [s] (measured on the
+#: 2-core reference machine: 8 frames at 128^2 spp 4 ~ 0.5 s each, 512^2 ~ 3 s each).
+FRAME_COST_BASE_S = 0.3
+FRAME_COST_PER_PIXEL_SPP_S = 1.2e-6
+#: A camera this far below the site's terrain level [m] is underground (the footprint, patch
+#: schedule and rendering assume a camera above the surface).
+UNDERGROUND_TOLERANCE_M = 0.01
+
+
+def frame_memory_bytes(scenario) -> int:
+    """Estimated peak memory of one frame of ``scenario`` [bytes]."""
+    return FRAME_BASE_BYTES + FRAME_BYTES_PER_PIXEL * scenario.camera.width_px * scenario.camera.height_px
+
+
+def available_memory_bytes() -> int | None:
+    """Memory this process may still use [bytes]: MemAvailable, capped by a cgroup limit
+    (None when neither can be read)."""
+    have = None
+    try:
+        with open("/proc/meminfo", encoding="ascii") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    have = int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    try:
+        with open("/sys/fs/cgroup/memory.max", encoding="ascii") as f:
+            limit = f.read().strip()
+        with open("/sys/fs/cgroup/memory.current", encoding="ascii") as f:
+            used = int(f.read().strip())
+        if limit != "max":
+            room = int(limit) - used
+            have = room if have is None else min(have, room)
+    except (OSError, ValueError):
+        pass
+    return have
 
 
 @dataclass(frozen=True)
@@ -113,23 +154,48 @@ class SequenceProducer:
 
     # ------------------------------------------------------------------ plan
 
-    def _plan(self, scenario) -> dict[str, Any]:
-        """World, trajectory, times and patch schedule of a scenario (pure, cached per process)."""
+    def _plan(self, scenario, shared: dict[str, Any] | None = None) -> dict[str, Any]:
+        """World, trajectory, times and patch schedule of a scenario (pure, cached per process;
+        ``shared``: the plan the parent built, adopted instead of rebuilt)."""
         key = scenario.model_dump_json()
         cache = self.__dict__.setdefault("_plans", {})
         if key not in cache:
             cache.clear()
-            cache[key] = _build_plan(scenario)
+            cache[key] = shared if shared is not None else _build_plan(scenario)
         return cache[key]
 
     def n_frames(self, scenario) -> int:
         return len(self._plan(scenario)["times"])
 
-    def prepare(self, scenario) -> dict[str, Any]:
+    def shared_state(self, scenario) -> dict[str, Any]:
+        """The frame plan (picklable, ~1 MB): built once in the parent, not in every worker."""
+        return self._plan(scenario)
+
+    def check(self, scenario) -> None:
+        """Refuse, before anything is written (and before the plan is built), a job one frame
+        of which cannot fit in memory. (An underground trajectory is refused by the plan.)"""
+        need = frame_memory_bytes(scenario)
+        have = available_memory_bytes()
+        if have is not None and need > have:
+            cam = scenario.camera
+            raise ConfigError(
+                f"camera.width_px x camera.height_px = {cam.width_px} x {cam.height_px}: one frame "
+                f"needs about {need / 2**30:.1f} GiB of memory ({FRAME_BYTES_PER_PIXEL} bytes per "
+                f"pixel plus {FRAME_BASE_BYTES / 2**30:.1f} GiB), this machine has {have / 2**30:.1f} GiB "
+                "available: expected a smaller image"
+            )
+
+    def frame_cost_s(self, scenario) -> float:
+        """Rough single-core wall time of one frame [s] (render + ground truth + sensor)."""
+        cam = scenario.camera
+        spp = scenario.render.spp + 2 * (scenario.camera.sensor.exposure_mode == "auto")
+        return FRAME_COST_BASE_S + FRAME_COST_PER_PIXEL_SPP_S * cam.width_px * cam.height_px * (spp + 4)
+
+    def prepare(self, scenario, shared: dict[str, Any] | None = None) -> dict[str, Any]:
         from lunarsim.render.camera import Camera
         from lunarsim.render.sensor import Sensor
 
-        plan = self._plan(scenario)
+        plan = self._plan(scenario, shared)
         return {
             "plan": plan,
             "camera": Camera.from_config(scenario.camera),
@@ -302,11 +368,33 @@ def _build_plan(scenario) -> dict[str, Any]:
     site_h = float(world.height_at(np.array([lat]), np.array([lon]), 10.0)[0])
     traj = trajectory_from_scenario(scenario, site_height_m=site_h)
     times = image_times(scenario.trajectory.images, traj, exposure_s=scenario.max_exposure_s)
+    _check_above_ground(scenario, traj, times, body.radius_m + site_h)
     site = SiteFrame.at_latlon(lat, lon, 0.0, body=body)
     camera = Camera.from_config(scenario.camera)
     frames, patches = _schedule(scenario, traj, times, camera, body.radius_m + site_h)
     return {"world": world, "trajectory": traj, "times": times, "frames": frames,
             "patches": patches, "site": site, "body": body, "sun_dir_pf": _sun_dir_pf(scenario, site)}  # fmt: skip
+
+
+def _check_above_ground(scenario, traj, times, radius_m: float) -> None:
+    """Refuse a camera below the site's terrain level (the sphere of radius ``radius_m``) at
+    shutter open or close of any image: an underground trajectory has no footprint."""
+    expo = scenario.max_exposure_s
+    t = np.concatenate([times, times + expo])
+    pos, _ = traj.camera_pose(t)
+    alt = np.linalg.norm(pos, axis=1) - radius_m
+    bad = np.flatnonzero(alt < -UNDERGROUND_TOLERANCE_M)
+    if bad.size == 0:
+        return
+    j = int(bad[0])
+    motion = scenario.trajectory.motion
+    what = f"trajectory.motion.file = {motion.file!r}" if hasattr(motion, "file") else "trajectory.motion"
+    raise ConfigError(
+        f"{what}: the camera is {-alt[j]:.3g} m below the terrain level of the site at frame "
+        f"{j % len(times)} (t = {t[j]:.6g} s{', shutter close' if j >= len(times) else ''}; "
+        f"{np.unique(bad % len(times)).size} of {len(times)} frames underground): expected a "
+        "trajectory above the surface"
+    )
 
 
 def _schedule(scenario, traj, times, camera, radius_m: float):

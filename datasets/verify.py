@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from . import manifest as mf
+from .manifest import listed_files
 
 _BLOCK = 1 << 20
 
@@ -65,14 +66,6 @@ class VerifyReport:
             "missing": self.missing, "corrupt": self.corrupt, "extra": self.extra,
             "incomplete": self.incomplete,
         }
-
-
-def listed_files(manifest: dict[str, Any]) -> dict[str, dict[str, Any]]:
-    """Every file the manifest lists: relative path -> {"sha256", "bytes"}."""
-    files = dict(manifest.get("files", {}))
-    for e in manifest.get("frames", []):
-        files.update(e.get("files", {}))
-    return files
 
 
 def _marker_files(root: Path) -> set[str]:

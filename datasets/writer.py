@@ -41,7 +41,16 @@ from lunarsim.errors import ConfigError, InputError, LunarsimError, OutputError
 
 from . import formats
 from . import manifest as mf
-from .atomic import DirLock, fsync_dir, make_dirs, output_error, remove_temp_files, write_bytes
+from .atomic import (
+    DirLock,
+    FencedOut,
+    WriteFence,
+    fsync_dir,
+    make_dirs,
+    output_error,
+    remove_temp_files,
+    write_bytes,
+)
 from .producer import (
     DEFAULT_PRODUCER,
     POSES_TABLE,
@@ -202,20 +211,24 @@ def _file_info(data: bytes) -> dict[str, Any]:
     return {"bytes": len(data), "sha256": hashlib.sha256(data).hexdigest()}
 
 
-def write_files(root: Path, files: Mapping[str, bytes], *, fsync: bool) -> dict[str, Any]:
-    """Write several files atomically; on any failure remove the ones this call wrote."""
+def write_files(root: Path, files: Mapping[str, bytes], *, fsync: bool,
+                fence: WriteFence | None = None) -> dict[str, Any]:
+    """Write several files atomically (each rename fenced by ``fence``); on any failure
+    remove the ones this call wrote."""
     written: list[Path] = []
     info: dict[str, Any] = {}
     try:
         for rel, data in files.items():
             path = root / rel
             make_dirs(path.parent)
-            write_bytes(path, data, fsync=fsync, sync_dir=False)
+            write_bytes(path, data, fsync=fsync, sync_dir=False, fence=fence)
             written.append(path)
             info[rel] = _file_info(data)
         if fsync:
             for d in sorted({p.parent for p in written}):
                 fsync_dir(d)
+    except FencedOut:
+        raise  # the dataset is another run's now: touch nothing
     except BaseException:
         for p in written:
             with contextlib.suppress(OSError):
@@ -224,15 +237,27 @@ def write_files(root: Path, files: Mapping[str, bytes], *, fsync: bool) -> dict[
     return info
 
 
-def write_frame(root: Path, index: int, out: FrameOutput, output_cfg, *, fsync: bool = True) -> dict[str, Any]:
-    """Write all files of frame ``index``, then its done marker; return the marker content."""
+def write_frame(root: Path, index: int, out: FrameOutput, output_cfg, *, fsync: bool = True,
+                fence: WriteFence | None = None) -> dict[str, Any]:
+    """Write all files of frame ``index``, then its done marker; return the marker content.
+
+    With ``fence`` (the dataset holder's identity), nothing is renamed into the dataset
+    once that holder is gone or replaced (:class:`~lunarsim.datasets.atomic.FencedOut`)."""
     out = _check_output(out, index)
     record = canonical_record(out.record, f"frame {index}")
     seeds = {str(k): int(v) for k, v in sorted(out.seeds.items())}
     files, tables = encode_frame(out, index, output_cfg)
-    info = write_files(root, files, fsync=fsync)
+    info = write_files(root, files, fsync=fsync, fence=fence)
     entry = {"index": index, "files": info, "record": record, "seeds": seeds, "tables": tables}
-    write_bytes(root / marker_name(index), json.dumps(entry).encode(), fsync=fsync)
+    try:
+        write_bytes(root / marker_name(index), json.dumps(entry).encode(), fsync=fsync, fence=fence)
+    except FencedOut:
+        raise  # the dataset is another run's now: touch nothing
+    except BaseException:  # no marker: the frame's files must not stay behind either
+        for rel in info:
+            with contextlib.suppress(OSError):
+                (root / rel).unlink()
+        raise
     return entry
 
 
@@ -349,13 +374,42 @@ def assemble_manifest(
 
 
 def finalize(root: Path, head: Mapping[str, Any], indices: list[int], done: Mapping[int, dict[str, Any]],
-             static: Mapping[str, Any], *, fsync: bool) -> dict[str, Any]:
-    """Write ``tables/poses.csv`` and the complete manifest."""
+             static: Mapping[str, Any], *, fsync: bool, fence: WriteFence | None = None) -> dict[str, Any]:
+    """Write ``tables/poses.csv`` and complete the dataset in one atomic step.
+
+    The manifest listing every file is first written with status ``incomplete`` (a dataset
+    that ``--resume`` finishes from the manifest alone), the work folder is removed, and only
+    then does the rename of the manifest with status ``complete`` make the dataset complete:
+    a kill at any point leaves either a resumable dataset or a complete one with nothing extra.
+    """
     poses = records_table([(i, done[i]["record"]) for i in indices])
     info = write_files(root, {table_name(POSES_TABLE): formats.encode_csv(poses)}, fsync=fsync)
     m = assemble_manifest(head, indices, done, static, info, formats.table_schema(poses))
-    mf.write(root, m, fsync=fsync)
+    mf.write(root, {**m, "status": "incomplete"}, fsync=fsync)
+    _commit(root, m, fence=fence, fsync=fsync)
     return m
+
+
+def _commit(root: Path, m: Mapping[str, Any], *, fence: WriteFence | None, fsync: bool) -> None:
+    """Remove the work folder, then write the complete manifest (the commit point)."""
+    if fence is not None:
+        fence.retire()  # no helper may rename anything from here on
+    _remove_work_dir(root)
+    remove_temp_files(root)
+    mf.write(root, m, fsync=fsync)
+
+
+def completion_interrupted(root: Path, m: Mapping[str, Any]) -> bool:
+    """Whether ``m`` is the staged manifest of :func:`finalize` (every frame done, the poses
+    table listed, status still ``incomplete``) with all its files in place."""
+    frames = m.get("frames", [])
+    return (
+        m.get("status") == "incomplete"
+        and table_name(POSES_TABLE) in m.get("files", {})
+        and len(frames) == m.get("n_frames")
+        and all(e.get("status") == "done" for e in frames)
+        and _files_present(root, mf.listed_files(m))
+    )
 
 
 # --------------------------------------------------------------------------- checks
@@ -426,7 +480,8 @@ def _dir_state(root: Path) -> str:
 
 
 def check_resumable(m: Mapping[str, Any], head: Mapping[str, Any], root: Path) -> None:
-    """Refuse to resume a dataset started from another scenario / producer / environment."""
+    """Refuse to resume a dataset started from another scenario / producer / environment
+    (and, when ``head`` has a ``selection``, another frame selection)."""
     problems = []
     if m.get("scenario_sha256") != head["scenario_sha256"]:
         diff = mf.tree_diff(m.get("scenario"), head["scenario"])
@@ -434,7 +489,7 @@ def check_resumable(m: Mapping[str, Any], head: Mapping[str, Any], root: Path) -
         problems.append(f"a different scenario ({shown or 'unreadable scenario'})")
     if m.get("producer") != head["producer"]:
         problems.append(f"producer {m.get('producer')} (now {head['producer']})")
-    if m.get("selection") != head["selection"]:
+    if "selection" in head and m.get("selection") != head["selection"]:
         s = m.get("selection", {})
         problems.append(
             f"frames {s.get('start')}:{s.get('stop')} of {s.get('sequence_frames')} "
@@ -453,11 +508,8 @@ def check_resumable(m: Mapping[str, Any], head: Mapping[str, Any], root: Path) -
 
 
 def _clear_dataset(root: Path) -> None:
-    """Remove a lunarsim dataset's content (``--force``), keeping the directory itself."""
-    work = root / WORK_DIR
-    if work.is_dir():
-        with DirLock(work):
-            pass  # raises if another process is writing it
+    """Remove a lunarsim dataset's content (``--force``), keeping the directory itself (and
+    with it the :class:`DirLock` the caller holds)."""
     for entry in os.listdir(root):
         p = root / entry
         try:
@@ -542,16 +594,27 @@ def generate(
     check_options(workers, threads, scheduler)
     root = Path(out_dir)
     state = _dir_state(root)
-    existing = mf.read(root) if state == "dataset" else None
     if state == "foreign":
         raise OutputError(
             f"-o {root}: the directory is not empty and holds no lunarsim dataset "
             f"({mf.MANIFEST_NAME} missing); choose a new or empty directory"
         )
+    existing = mf.read(root) if state == "dataset" else None
+    _refuse_existing(root, existing, resume=resume, force=force)  # before any costly step
     if existing is not None and producer is None and resume:
         producer = existing.get("producer", {}).get("name")
     producer = producer or DEFAULT_PRODUCER
     prod = load_producer(producer)
+    if existing is not None and resume and not force:
+        check_resumable(existing, _identity(scenario, producer, prod), root)
+        if existing.get("status") == "complete":
+            log.info("%s: already complete", root)
+            n = int(existing.get("n_frames") or 0)
+            return GenerateResult(root, n, 0, n, True)
+    # Everything that can be checked or computed before writing is done before the first
+    # write: a refused scenario leaves the directory (and any dataset in it, even with
+    # --force) untouched.
+    check_producer(prod, scenario)
     n_seq = _n_frames(prod, scenario, producer)
     if frames is None and resume and existing is not None and existing.get("selection"):
         sel = existing["selection"]
@@ -561,26 +624,53 @@ def generate(
         scenario, producer_name=producer, producer_version=producer_version(prod),
         start=start, stop=stop, sequence_frames=n_seq,
     )
-    if existing is not None:
-        if force:
+    if existing is not None and resume and not force:
+        check_resumable(existing, head, root)
+    keep_static = existing is not None and not force and read_static_marker(root) is not None
+    tables = None if keep_static else static_tables(prod, scenario, start, stop)
+    make_dirs(root)
+    with DirLock(root):
+        now = _dir_state(root)
+        if now != state and not (state == "absent" and now == "empty") or (
+            existing is not None and mf.read(root) != existing
+        ):
+            raise OutputError(f"-o {root}: changed by another process while this run was preparing; run again")
+        fence = WriteFence.take_over(root / WORK_DIR, fsync=fsync)  # fence out any older writer
+        if force and existing is not None:
             _clear_dataset(root)
             existing = None
-        elif not resume:
-            if existing.get("status") == "complete":
-                raise OutputError(
-                    f"-o {root}: holds a finished dataset ({existing.get('n_frames')} frames); "
-                    "it is never overwritten: use --force to replace it"
-                )
-            raise OutputError(
-                f"-o {root}: holds an unfinished dataset; use --resume to finish it or --force "
-                "to start over"
-            )
-        else:
-            check_resumable(existing, head, root)
-    make_dirs(root / DONE_DIR)
-    with DirLock(root / WORK_DIR):
-        return _run(root, head, existing, prod, producer, scenario, start, stop,
-                    workers=workers, scheduler=scheduler, threads=threads, progress=progress, fsync=fsync)
+            fence = WriteFence.take_over(root / WORK_DIR, fsync=fsync)
+        return _run(root, head, existing, prod, producer, scenario, start, stop, fence=fence,
+                    tables=tables, workers=workers, scheduler=scheduler, threads=threads,
+                    progress=progress, fsync=fsync)
+
+
+def _refuse_existing(root: Path, existing: Mapping[str, Any] | None, *, resume: bool, force: bool) -> None:
+    if existing is None or force or resume:
+        return
+    if existing.get("status") == "complete":
+        raise OutputError(
+            f"-o {root}: holds a finished dataset ({existing.get('n_frames')} frames); "
+            "it is never overwritten: use --force to replace it"
+        )
+    raise OutputError(
+        f"-o {root}: holds an unfinished dataset; use --resume to finish it or --force to start over"
+    )
+
+
+def _identity(scenario, producer: str, prod) -> dict[str, Any]:
+    """The part of the manifest header a resume must match, known without the frame plan."""
+    return {"scenario": mf.scenario_tree(scenario), "scenario_sha256": mf.scenario_sha256(scenario),
+            "producer": {"name": producer, "version": producer_version(prod)},
+            "versions": mf.package_versions()}  # fmt: skip
+
+
+def check_producer(prod, scenario) -> None:
+    """The producer's own checks of a scenario (``check(scenario)``, optional): what would
+    fail only later, once files were written (memory...)."""
+    check = getattr(prod, "check", None)
+    if callable(check):
+        check(scenario)
 
 
 def static_tables(prod, scenario, start: int, stop: int):
@@ -594,28 +684,30 @@ def static_tables(prod, scenario, start: int, stop: int):
     return prod.produce_static(scenario, frames=(start, stop)) if takes else prod.produce_static(scenario)
 
 
-def _run(root, head, existing, prod, producer, scenario, start, stop, *, workers, scheduler,
-         threads, progress, fsync) -> GenerateResult:
+def _run(root, head, existing, prod, producer, scenario, start, stop, *, fence, tables, workers,
+         scheduler, threads, progress, fsync) -> GenerateResult:
     from . import parallel
 
     remove_temp_files(root)
     indices = list(range(start, stop))
-    if existing is not None and existing.get("status") == "complete":
-        _remove_work_dir(root)
-        log.info("%s: already complete", root)
+    if existing is not None and completion_interrupted(root, existing):
+        _commit(root, {**existing, "status": "complete"}, fence=fence, fsync=fsync)
+        log.info("%s: finished the interrupted completion", root)
         return GenerateResult(root, len(indices), 0, len(indices), True)
+    make_dirs(root / DONE_DIR)
     static = read_static_marker(root)
     done = read_markers(root, indices)
     reused = len(done)
     mf.write(root, assemble_manifest(head, indices, done, static), fsync=fsync)
     if static is None:
-        static = write_static(root, static_tables(prod, scenario, start, stop), fsync=fsync)
+        static = write_static(root, tables if tables is not None else static_tables(prod, scenario, start, stop),
+                              fsync=fsync)
     todo = [i for i in indices if i not in done]
     try:
         for entries in parallel.run_frames(
             root, producer_spec(producer), scenario, todo,
             producer=prod, workers=workers, scheduler=scheduler, threads=threads,
-            progress=progress, total=len(indices), initial=reused, fsync=fsync,
+            progress=progress, total=len(indices), initial=reused, fsync=fsync, fence=fence,
         ):
             for e in entries:
                 done[e["index"]] = e
@@ -628,8 +720,7 @@ def _run(root, head, existing, prod, producer, scenario, start, stop, *, workers
     missing = [i for i in indices if i not in done]
     if missing:
         raise GenerationError(f"{root}: frames {missing[:10]} have no done marker after the run")
-    finalize(root, head, indices, done, static, fsync=fsync)
-    _remove_work_dir(root)
+    finalize(root, head, indices, done, static, fsync=fsync, fence=fence)
     return GenerateResult(root, len(indices), len(todo), reused, True)
 
 

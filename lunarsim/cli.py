@@ -14,7 +14,7 @@ import json
 import logging
 import sys
 
-from .errors import ConfigError, LunarsimError
+from .errors import ConfigError, Interrupted, LunarsimError
 
 #: Modules that add subcommands (each defines ``add_parsers(subparsers)``).
 COMMAND_MODULES: tuple[str, ...] = (
@@ -27,6 +27,7 @@ COMMAND_MODULES: tuple[str, ...] = (
 )
 
 EXIT_USAGE = 2
+EXIT_INTERRUPTED = 130
 
 
 class _Parser(argparse.ArgumentParser):
@@ -87,6 +88,9 @@ def main(argv: list[str] | None = None) -> int:
             parser.print_help()
             return EXIT_USAGE
         return int(args.func(args) or 0)
+    except Interrupted as e:
+        print(f"lunarsim: {e}", file=sys.stderr)
+        return EXIT_INTERRUPTED
     except LunarsimError as e:
         if debug:
             raise
@@ -103,7 +107,7 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_USAGE
     except KeyboardInterrupt:
         print("lunarsim: interrupted", file=sys.stderr)
-        return 130
+        return EXIT_INTERRUPTED
 
 
 if __name__ == "__main__":  # pragma: no cover

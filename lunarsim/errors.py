@@ -31,6 +31,11 @@ class OutputError(LunarsimError, OSError):
     """An output cannot be written (unwritable directory, full disk, existing dataset)."""
 
 
+class Interrupted(LunarsimError):
+    """The user interrupted a run (Ctrl-C); the message says what was kept and how to go on.
+    The CLI prints it as one line and exits with status 130."""
+
+
 def bad_value(name: str, value: Any, allowed: str, *, cls: type[LunarsimError] = InputError):
     """Build the standard "<name> = <value>: expected <allowed>" error.
 

@@ -23,11 +23,12 @@ def require_smaller(lo_name: str, lo: float, hi_name: str, hi: float) -> None:
         raise ValueError(f"{lo_name} = {lo!r} must be smaller than {hi_name} = {hi!r}")
 
 
-def require_nonzero(name: str, vector: Sequence[float] | None) -> None:
-    """Raise ``ValueError`` unless ``vector`` (a direction or quaternion) has a finite, non-zero
-    length; ``None`` passes. For validators of fields such as ``boresight_body``."""
+def nonzero_vector(vector: Sequence[float] | None) -> Sequence[float] | None:
+    """Field validator of directions and quaternions (``boresight_body``...): ``ValueError``
+    unless the vector has a finite, non-zero length; ``None`` passes."""
     if vector is not None and not (0.0 < math.hypot(*vector) < math.inf):
-        raise ValueError(f"{name} = {list(vector)!r}: expected a non-zero vector (a direction)")
+        raise ValueError("expected a non-zero vector (a direction)")
+    return vector
 
 
 class Section(BaseModel):

@@ -137,7 +137,7 @@ def test_empty_file_warning_reaches_the_cli(tmp_path):
 def test_zero_boresight_is_a_config_error(section, field):
     with pytest.raises(ConfigError) as e:
         load_scenario(None, [f"{section}.{field}=[0, 0, 0]"])
-    assert f"{section}: {field} = [0.0, 0.0, 0.0]: expected a non-zero vector" in str(e.value)
+    assert f"{section}.{field} = [0, 0, 0]: expected a non-zero vector" in str(e.value)
 
 
 @pytest.mark.parametrize(

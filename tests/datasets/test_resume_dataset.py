@@ -170,5 +170,5 @@ def test_second_writer_is_locked_out(tmp_path, reference):
     cfg, _ = reference
     d = tmp_path / "ds"
     (d / ".lunarsim").mkdir(parents=True)
-    with DirLock(d / ".lunarsim"), pytest.raises(OutputError, match="another lunarsim process"):
+    with DirLock(d), pytest.raises(OutputError, match="another lunarsim process"):
         generate(load_scenario(cfg), d, producer=synth.SPEC, workers=1, progress=False)

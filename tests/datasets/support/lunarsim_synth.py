@@ -11,13 +11,17 @@ pure function of (scenario, k). Environment knobs (read at call time):
 - ``LUNARSIM_SYNTH_SHAPE``: image size ``HxW`` (default 12x16);
 - ``LUNARSIM_SYNTH_SLEEP``: seconds to sleep in each ``produce`` (to kill a run mid-way);
 - ``LUNARSIM_SYNTH_DIE_AT``: frame index at which the producing process dies (``os._exit``),
-  simulating a killed worker.
+  simulating a killed worker;
+- ``LUNARSIM_SYNTH_SIGINT_AT``: frame index at which the producing process sends SIGINT to
+  its whole process group, as a terminal does on Ctrl-C (the other worker may still be
+  starting up then).
 """
 
 from __future__ import annotations
 
 import hashlib
 import os
+import signal
 import time
 from pathlib import Path
 
@@ -52,6 +56,9 @@ class SynthProducer:
         die = os.environ.get("LUNARSIM_SYNTH_DIE_AT")
         if die is not None and int(die) == index:
             os._exit(17)
+        sigint = os.environ.get("LUNARSIM_SYNTH_SIGINT_AT")
+        if sigint is not None and int(sigint) == index:
+            os.killpg(os.getpgrp(), signal.SIGINT)
         h, w = context["shape"]
         rng = rng_for(scenario.seed, "render.mitsuba", index)
         image = rng.integers(0, 4096, size=(h, w), dtype=np.uint16)
