@@ -95,26 +95,50 @@ def encode_image(image: np.ndarray, fmt: str, *, level: int = 3) -> bytes:
     raise InputError(f"output.image_format = {fmt!r}: expected 'png' or 'tiff'")
 
 
-def decode_image(data: bytes | str | os.PathLike) -> np.ndarray:
+def read_file(path: str | os.PathLike, what: str = "file") -> bytes:
+    """The bytes of a file; a missing or unreadable one is an InputError naming it."""
+    try:
+        with open(path, "rb") as f:
+            return f.read()
+    except FileNotFoundError:
+        raise InputError(f"{os.fspath(path)}: {what} is missing") from None
+    except OSError as e:
+        raise InputError(f"{os.fspath(path)}: cannot read {what} ({e.strerror or e})") from None
+
+
+def _damaged(source: str, kind: str, e: BaseException) -> InputError:
+    return InputError(f"{source}: cannot decode the {kind} ({type(e).__name__}: {e}): the file is "
+                      "damaged, truncated or not what its name says; lunarsim verify checks a dataset")
+
+
+def decode_image(data: bytes | str | os.PathLike, *, source: str | None = None) -> np.ndarray:
     """Decode a PNG or TIFF image (bytes or a path) into a numpy array.
 
-    16-bit images come back as (H, W) uint16 in native byte order.
+    16-bit images come back as (H, W) uint16 in native byte order. A damaged file is an
+    :class:`InputError` naming ``source`` (default: the path), never a decoder's own error.
     """
     if not isinstance(data, bytes | bytearray):
-        with open(data, "rb") as f:
-            data = f.read()
+        source = source or os.fspath(data)
+        data = read_file(data, "image file")
+    source = source or "<image bytes>"
     if data[:8] == PNG_SIGNATURE:
         from PIL import Image
 
-        with Image.open(io.BytesIO(data)) as im:
-            mode = im.mode
-            arr = np.asarray(im)
+        try:
+            with Image.open(io.BytesIO(data)) as im:
+                mode = im.mode
+                arr = np.asarray(im)
+        except Exception as e:  # Pillow raises OSError, SyntaxError, ValueError, zlib.error...
+            raise _damaged(source, "PNG image", e) from None
         if mode.startswith("I") and arr.dtype != np.uint16:
             arr = arr.astype(np.uint16)
         return np.ascontiguousarray(arr, dtype=arr.dtype.newbyteorder("="))
     import tifffile
 
-    return tifffile.imread(io.BytesIO(data))
+    try:
+        return tifffile.imread(io.BytesIO(data))
+    except Exception as e:
+        raise _damaged(source, "PNG or TIFF image", e) from None
 
 
 # --------------------------------------------------------------------------- EXR layers
@@ -172,12 +196,19 @@ def encode_exr(layer: np.ndarray, *, compression: str = "zip", name: str = "laye
     return buf.getvalue()
 
 
-def decode_exr(path: str) -> np.ndarray:
-    """Read an EXR layer written by :func:`encode_exr` back into its (H, W[, C]) array."""
+def decode_exr(data: bytes | str | os.PathLike, *, source: str | None = None) -> np.ndarray:
+    """Read an EXR layer written by :func:`encode_exr` (bytes or a path) back into its
+    (H, W[, C]) array; a damaged file is an :class:`InputError` naming ``source``."""
     import OpenEXR
 
-    with OpenEXR.File(str(path), separate_channels=True) as f:
-        chans = {k: v.pixels for k, v in f.channels().items()}
+    if not isinstance(data, bytes | bytearray):
+        source = source or os.fspath(data)
+        data = read_file(data, "layer file")
+    try:
+        with OpenEXR.File(io.BytesIO(data), separate_channels=True) as f:
+            chans = {k: v.pixels for k, v in f.channels().items()}
+    except Exception as e:  # OpenEXR raises RuntimeError / ValueError
+        raise _damaged(source or "<EXR bytes>", "OpenEXR layer", e) from None
     if list(chans) == ["Y"]:
         return chans["Y"]
     for order in (["R", "G", "B", "A"], ["R", "G", "B"]):
@@ -335,11 +366,25 @@ def _infer(values: list[str]) -> np.ndarray:
 def decode_csv(
     data: bytes, *, schema: Mapping[str, str] | None = None, source: str = "<csv>"
 ) -> dict[str, np.ndarray]:
-    """Read CSV bytes into column arrays, typed by ``schema`` when given, else inferred."""
-    rows = list(csv.reader(io.StringIO(data.decode("utf-8"))))
+    """Read CSV bytes into column arrays, typed by ``schema`` when given, else inferred.
+
+    With a ``schema`` the header must list exactly its columns (in any order: the manifest
+    keeps them sorted). Every CSV this module writes ends with a line break, so a file that
+    does not was cut short.
+    """
+    try:
+        rows = list(csv.reader(io.StringIO(data.decode("utf-8"))))
+    except (UnicodeDecodeError, csv.Error) as e:
+        raise _damaged(source, "CSV table", e) from None
     if not rows:
         raise InputError(f"{source}: empty file: expected a header row")
+    if not data.endswith(b"\n"):
+        raise InputError(f"{source}: the last line has no line break: the file was cut short "
+                         "(truncated); lunarsim verify checks a dataset")
     header, body = rows[0], rows[1:]
+    if schema is not None and sorted(header) != sorted(schema):
+        raise InputError(f"{source}: header columns {header}: expected {sorted(schema)} (the manifest's "
+                         "schema of this table)")
     for lineno, r in enumerate(body, start=2):
         if len(r) != len(header):
             raise InputError(

@@ -11,10 +11,17 @@ object only). Tables (``ds.table("imu")``) are read once per Dataset and cached.
 >>> for image, target in ds.torch_style(): ...      # no torch import needed
 
 The files are plain PNG/TIFF, OpenEXR and CSV, so other tools read them as well.
+
+A damaged file is an :class:`~lunarsim.errors.InputError` naming it (never a Pillow, OpenEXR
+or csv error). ``open(path, check=True)`` trusts nothing: the manifest is checked against
+itself first (:func:`lunarsim.datasets.verify.manifest_problems`) and every file read is
+compared with the size and SHA-256 the manifest lists (off by default: hashing costs about as
+much as decoding; ``lunarsim verify`` checks every file at once).
 """
 
 from __future__ import annotations
 
+import hashlib
 from collections.abc import Iterator, Mapping, Sequence
 from functools import cached_property
 from pathlib import Path
@@ -22,7 +29,7 @@ from typing import Any, overload
 
 import numpy as np
 
-from lunarsim.errors import InputError
+from lunarsim.errors import InputError, LunarsimError
 
 from . import formats
 from . import manifest as mf
@@ -63,27 +70,22 @@ def _empty_table(columns: Mapping[str, str]) -> Table:
 def read_table(path: str | Path, columns: Mapping[str, str] | None = None) -> Table:
     """Read a CSV table (typed by ``columns`` name -> type, else inferred)."""
     path = Path(path)
-    try:
-        data = path.read_bytes()
-    except FileNotFoundError:
-        raise InputError(f"{path}: table file is missing") from None
-    except OSError as e:
-        raise InputError(f"{path}: cannot read ({e})") from None
-    return Table(formats.decode_csv(data, schema=columns, source=str(path)))
+    return Table(formats.decode_csv(formats.read_file(path, "table file"), schema=columns, source=str(path)))
 
 
 class Layers(Mapping):
     """Lazy mapping layer name -> (H, W) or (H, W, C) array, read from EXR on access."""
 
-    def __init__(self, files: Mapping[str, Path]):
-        self._files = dict(files)
+    def __init__(self, files: Mapping[str, str], load):
+        self._files = dict(files)  # layer name -> path relative to the dataset
+        self._load = load
         self._cache: dict[str, np.ndarray] = {}
 
     def __getitem__(self, name: str) -> np.ndarray:
         if name not in self._files:
             raise KeyError(f"layer {name!r}: this frame has {sorted(self._files)}")
         if name not in self._cache:
-            self._cache[name] = formats.decode_exr(str(self._files[name]))
+            self._cache[name] = self._load(self._files[name])
         return self._cache[name]
 
     def __iter__(self) -> Iterator[str]:
@@ -126,7 +128,8 @@ class Frame:
         imgs = self._by_prefix("frames/", "")
         if not imgs:
             raise InputError(f"{self.dataset.path}: frame {self.index} has no image file")
-        return formats.decode_image(next(iter(imgs.values())))
+        rel = next(iter(imgs))
+        return formats.decode_image(self.dataset.read_bytes(rel), source=str(imgs[rel]))
 
     @cached_property
     def record(self) -> dict[str, Any]:
@@ -142,7 +145,9 @@ class Frame:
     def layers(self) -> Layers:
         """Lazy float layers (``frame.layers["range"]``)."""
         pre = f"layers/{self.index:06d}_"
-        return Layers({rel[len(pre):-4]: p for rel, p in self._by_prefix(pre, ".exr").items()})
+        ds = self.dataset
+        return Layers({rel[len(pre):-4]: rel for rel in self._by_prefix(pre, ".exr")},
+                      lambda rel: formats.decode_exr(ds.read_bytes(rel), source=str(ds.path / rel)))
 
     def table(self, name: str) -> Table:
         """A per-frame table (empty, with its columns, if this frame has none)."""
@@ -152,7 +157,7 @@ class Frame:
             raise KeyError(f"per-frame table {name!r}: dataset has {self.dataset.frame_tables}")
         if rel not in self.files:
             return _empty_table(meta["columns"])
-        return read_table(self.files[rel], meta["columns"])
+        return self.dataset.read_table(rel, meta["columns"])
 
     @cached_property
     def labels(self) -> Table:
@@ -168,9 +173,12 @@ class Frame:
 class Dataset(Sequence):
     """A dataset directory opened for reading (see :func:`open_dataset`)."""
 
-    def __init__(self, path: str | Path, manifest: Mapping[str, Any]):
+    def __init__(self, path: str | Path, manifest: Mapping[str, Any], *, check: bool = False):
         self.path = Path(path)
         self.manifest: dict[str, Any] = dict(manifest)
+        self.check = bool(check)
+        """Compare every file read with the manifest's size and SHA-256."""
+        self._listed = mf.listed_files(self.manifest)
         self._entries = [e for e in self.manifest.get("frames", []) if e.get("status") == "done"]
         self._tables: dict[str, Table] = {}
         self._rows: dict[int, int] | None = None
@@ -207,6 +215,28 @@ class Dataset(Sequence):
                 return Frame(self, j, e)
         raise KeyError(f"frame index {index}: dataset holds {self.indices[:1]}..{self.indices[-1:]}")
 
+    # -- files
+    def read_bytes(self, rel: str) -> bytes:
+        """The bytes of the dataset file ``rel`` (checked against the manifest with ``check``)."""
+        p = self.path / rel
+        data = formats.read_file(p, "dataset file")
+        if self.check:
+            info = self._listed.get(rel)
+            if info is None:
+                raise InputError(f"{p}: not listed in {self.path / mf.MANIFEST_NAME}")
+            digest = hashlib.sha256(data).hexdigest()
+            if len(data) != info.get("bytes") or digest != info.get("sha256"):
+                raise InputError(
+                    f"{p}: corrupt: {len(data)} bytes with SHA-256 {digest[:16]}..., the manifest "
+                    f"lists {info.get('bytes')} bytes with {str(info.get('sha256'))[:16]}...; run "
+                    f"lunarsim verify {self.path}"
+                )
+        return data
+
+    def read_table(self, rel: str, columns: Mapping[str, str] | None = None) -> Table:
+        """A CSV table of the dataset (typed by ``columns``)."""
+        return Table(formats.decode_csv(self.read_bytes(rel), schema=columns, source=str(self.path / rel)))
+
     # -- metadata
     @cached_property
     def scenario(self):
@@ -235,7 +265,7 @@ class Dataset(Sequence):
             meta = self.manifest.get("tables", {}).get(name)
             if meta is None or "file" not in meta:
                 raise KeyError(f"table {name!r}: dataset {self.path} has {self.table_names}")
-            self._tables[name] = read_table(self.path / meta["file"], meta.get("columns"))
+            self._tables[name] = self.read_table(meta["file"], meta.get("columns"))
         return self._tables[name]
 
     @property
@@ -256,7 +286,13 @@ class Dataset(Sequence):
         meta = self.manifest.get("tables", {}).get("catalog")
         if meta is None or "file" not in meta:
             raise KeyError(f"table 'catalog': dataset {self.path} has {self.table_names}")
-        return CraterCatalog.from_csv(self.path / meta["file"])
+        self.read_table(meta["file"], meta.get("columns"))  # damage is reported as for any table
+        try:
+            return CraterCatalog.from_csv(self.path / meta["file"])
+        except LunarsimError:
+            raise
+        except Exception as e:
+            raise InputError(f"{self.path / meta['file']}: not a crater catalog ({type(e).__name__}: {e})") from None
 
     def _record(self, index: int) -> dict[str, Any]:
         if POSES_TABLE not in self.manifest.get("tables", {}):
@@ -310,7 +346,7 @@ class FrameDataset:
         return image, target
 
 
-def open_dataset(path: str | Path, *, allow_incomplete: bool = False) -> Dataset:
+def open_dataset(path: str | Path, *, allow_incomplete: bool = False, check: bool = False) -> Dataset:
     """Open a dataset directory lazily (``lunarsim.datasets.open``).
 
     Parameters
@@ -320,17 +356,31 @@ def open_dataset(path: str | Path, *, allow_incomplete: bool = False) -> Dataset
     allow_incomplete : bool
         Open an unfinished dataset (only the frames done when its manifest was last
         written are visible); by default that is an error.
+    check : bool
+        Integrity check: refuse a manifest that contradicts itself (edited scenario, frame
+        list, selection or counts) and compare every file read with the size and SHA-256 the
+        manifest lists. Off by default (hashing costs time); ``lunarsim verify`` does it for
+        every file.
 
     Raises
     ------
     InputError
-        Not a dataset, or unfinished (unless ``allow_incomplete``).
+        Not a dataset, or unfinished (unless ``allow_incomplete``); with ``check``, an
+        inconsistent manifest. Reading a damaged file later raises InputError naming it.
     """
     path = Path(path)
     m = mf.read(path)
+    if check:
+        from .verify import manifest_problems
+
+        problems = manifest_problems(m)
+        if problems:
+            more = f" (and {len(problems) - 1} more)" if len(problems) > 1 else ""
+            raise InputError(f"{path / mf.MANIFEST_NAME}: inconsistent: {problems[0]}{more}; run "
+                             f"lunarsim verify {path}")
     if m.get("status") != "complete" and not allow_incomplete:
         raise InputError(
             f"{path}: dataset is incomplete ({m.get('n_done', 0)} of {m.get('n_frames')} frames "
             "recorded); finish it with lunarsim generate --resume, or pass allow_incomplete=True"
         )
-    return Dataset(path, m)
+    return Dataset(path, m, check=check)

@@ -156,3 +156,78 @@ def test_catalog_table_matches_the_terrain_csv_contract(tmp_path):
     back = terrain.CraterCatalog.from_csv(tmp_path / "ours.csv")
     for name in ("id", "center_pf", "diameter_m", "angle_rad"):
         np.testing.assert_array_equal(getattr(back, name), getattr(cat, name))
+
+
+@pytest.fixture()
+def copy(made, tmp_path):
+    import shutil
+
+    d = tmp_path / "ds"
+    shutil.copytree(made[1], d)
+    return d
+
+
+def _damage(path: Path, how: str) -> None:
+    data = bytearray(path.read_bytes())
+    if how == "truncate":
+        path.write_bytes(bytes(data[: len(data) // 2]))
+    elif how == "garbage":
+        path.write_bytes(b"\x00\xff" * (len(data) // 2))
+    elif how == "digit":  # same size, one digit: still a valid table
+        i = next(j for j in range(len(data) // 2, len(data)) if chr(data[j]).isdigit())
+        data[i] = ord(str((int(chr(data[i])) + 1) % 10))
+        path.write_bytes(bytes(data))
+
+
+@pytest.mark.parametrize("how", ["truncate", "garbage"])
+@pytest.mark.parametrize("what", ["image", "layer"])
+def test_damaged_files_are_lunarsim_errors_naming_the_file(copy, what, how):
+    rel = "frames/000003.png" if what == "image" else "layers/000003_range.exr"
+    _damage(copy / rel, how)
+    f = lds.open(copy)[3]
+    with pytest.raises(InputError, match=rf"{rel}: cannot decode the .*(PNG|OpenEXR)") as e:
+        _ = f.image if what == "image" else f.layers["range"]
+    assert str(copy / rel) in str(e.value) and "damaged" in str(e.value)
+
+
+def test_missing_file_is_named(copy):
+    (copy / "layers" / "000002_normal.exr").unlink()
+    with pytest.raises(InputError, match=r"000002_normal\.exr: dataset file is missing"):
+        _ = lds.open(copy)[2].layers["normal"]
+
+
+@pytest.mark.parametrize("how, match", [
+    ("cut", "cut short"),  # truncated inside a number: was read silently
+    ("binary", "cannot decode the CSV table"),
+    ("header", "header columns"),
+])
+def test_damaged_csv_is_not_read_silently(copy, how, match):
+    p = copy / "tables" / "poses.csv"
+    data = p.read_bytes()
+    if how == "cut":
+        p.write_bytes(data[:-3])
+    elif how == "binary":
+        p.write_bytes(data[:40] + b"\xff\xfe" + data[42:])
+    else:
+        p.write_bytes(data.replace(b"t_s", b"t_x", 1))
+    with pytest.raises(InputError, match=match) as e:
+        _ = lds.open(copy).poses
+    assert str(p) in str(e.value)
+
+
+def test_integrity_check_on_open(copy):
+    _damage(copy / "labels" / "000004.csv", "digit")  # still parses: only the hash can tell
+    ds = lds.open(copy)
+    assert len(ds[4].labels["u_px"]) >= 0  # the default open trusts the files (speed)
+    checked = lds.open(copy, check=True)
+    assert checked[3].labels.columns
+    with pytest.raises(InputError, match=r"labels/000004\.csv: corrupt: .*lunarsim verify"):
+        _ = checked[4].labels
+    from lunarsim.datasets import manifest as mf
+
+    m = mf.read(copy)
+    m["scenario"]["seed"] = 6
+    mf.write(copy, m, fsync=False)
+    lds.open(copy)  # unchecked
+    with pytest.raises(InputError, match=r"manifest\.json: inconsistent: scenario_sha256"):
+        lds.open(copy, check=True)

@@ -69,3 +69,76 @@ def test_not_a_dataset_is_exit_2(tmp_path, capsys):
     f = tmp_path / "x.txt"
     f.write_text("x")
     assert main(["verify", str(f)]) == 2
+
+
+def _edit_manifest(ds, edit):
+    from lunarsim.datasets import manifest as mf
+
+    m = mf.read(ds)
+    edit(m)
+    mf.write(ds, m, fsync=False)
+
+
+def _drop_frame(m):
+    m["frames"].pop(3)
+    m["n_done"] -= 1
+
+
+def _retarget_file(m):
+    files = m["frames"][2]["files"]
+    files["frames/000005.png"] = files.pop("frames/000002.png")
+
+
+EDITS = {
+    "scenario.seed": (lambda m: m["scenario"].update(seed=4), ["scenario_sha256", "seeds"]),
+    "camera.fov_deg": (lambda m: m["scenario"]["camera"].update(fov_deg=45.0), ["scenario_sha256"]),
+    "n_frames": (lambda m: m.update(n_frames=9), ["n_frames = 9: expected 8"]),
+    "selection": (lambda m: m["selection"].update(stop=7), ["n_frames = 8: expected 7", "indices"]),
+    "sequence_frames": (lambda m: m["selection"].update(sequence_frames=5), ["selection"]),
+    "frame list": (_drop_frame, ["frames: indices", "tables.poses: frame column"]),
+    "n_done": (lambda m: m.update(n_done=7), ["n_done = 7"]),
+    "file of another frame": (_retarget_file, ["does not belong to frame 2"]),
+    "scenario_sha256": (lambda m: m.update(scenario_sha256="0" * 64), ["scenario_sha256"]),
+    "invalid scenario": (lambda m: m["scenario"]["camera"].update(fov_deg=-1), ["does not validate"]),
+}
+
+
+@pytest.mark.parametrize("what", sorted(EDITS))
+def test_an_edited_manifest_is_caught(ds, what, capsys):
+    edit, expect = EDITS[what]
+    _edit_manifest(ds, edit)
+    rep = verify(ds)
+    assert not rep.ok and rep.inconsistent, what
+    text = "\n".join(rep.inconsistent)
+    for e in expect:
+        assert e in text, text
+    assert main(["verify", str(ds)]) == 1
+    out = capsys.readouterr().out
+    assert "manifest " in out and "PROBLEMS" in out
+
+
+def test_scenario_edited_with_its_hash_recomputed_is_still_caught(ds):
+    from lunarsim.datasets import manifest as mf
+
+    def edit(m):
+        m["scenario"]["seed"] = 4
+        m["scenario_sha256"] = mf.scenario_sha256(load_scenario(None, ["seed=4"]))
+
+    _edit_manifest(ds, edit)
+    assert any(p.startswith("seeds = ") for p in verify(ds).inconsistent)
+
+
+def test_poses_table_replaced_with_its_hash_is_caught(ds):
+    import hashlib
+
+    p = ds / "tables" / "poses.csv"
+    lines = p.read_bytes().splitlines(keepends=True)
+    data = b"".join(lines[:4])  # header + 3 of 8 rows
+    p.write_bytes(data)
+
+    def edit(m):
+        m["files"]["tables/poses.csv"] = {"bytes": len(data), "sha256": hashlib.sha256(data).hexdigest()}
+
+    _edit_manifest(ds, edit)
+    rep = verify(ds)
+    assert rep.corrupt == [] and any("tables.poses: frame column [0, 1, 2]" in x for x in rep.inconsistent)
