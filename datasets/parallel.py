@@ -57,10 +57,10 @@ from .producer import load_producer, prepare_context, shared_state
 log = logging.getLogger(__name__)
 
 MAX_CHUNK = 16
-#: Wall time a spawned worker needs before its first frame [s]: interpreter, imports (numpy,
-#: scipy, lunarsim, Mitsuba), unpickling the shared plan, renderer set-up. Measured on the
-#: 2-core reference machine (issue 12: 4-7 s); the default worker count weighs it.
-WORKER_STARTUP_S = 6.0
+#: Wall time a spawned worker needs before it can start its first frame [s]: interpreter,
+#: imports (numpy, scipy, lunarsim, Mitsuba), backend initialisation, unpickling the shared
+#: plan. Measured on the 2-core reference machine: 4.4 s; the default worker count weighs it.
+WORKER_STARTUP_S = 5.0
 #: Frame cost assumed for producers that give no ``frame_cost_s`` [s].
 DEFAULT_FRAME_COST_S = 1.0
 #: How often a pool worker checks that its parent is alive [s] (where PDEATHSIG is missing).
@@ -198,12 +198,15 @@ def run_task(task: FrameTask, shared: Any = None) -> list[dict[str, Any]]:
 
 
 def make_tasks(root: Path, spec: str, scenario, todo: list[int], *, chunk: int, threads: int | None,
-               uses_renderer: bool, fsync: bool, fence: WriteFence | None = None) -> list[FrameTask]:
-    """Split ``todo`` into runs of consecutive indices of at most ``chunk`` frames."""
+               uses_renderer: bool, fsync: bool, fence: WriteFence | None = None,
+               key=None) -> list[FrameTask]:
+    """Split ``todo`` into runs of consecutive indices of at most ``chunk`` frames; with
+    ``key(index)`` (the producer's ``task_key``, e.g. the terrain patch) a run never spans
+    two keys, so a worker builds a patch only for the tasks that need it."""
     sj = mf.canonical_json(mf.scenario_tree(scenario))
     tasks, run = [], []
     for i in todo:
-        if run and (i != run[-1] + 1 or len(run) >= chunk):
+        if run and (i != run[-1] + 1 or len(run) >= chunk or (key is not None and key(i) != key(run[-1]))):
             tasks.append(run)
             run = []
         run.append(i)
@@ -268,44 +271,147 @@ def check_options(workers: int | None, threads: int | None, scheduler: str | Non
         )
 
 
+class FrameRunner:
+    """The executor of one generation job (in process, pool or Dask), chosen from its size.
+
+    Created once the frame plan is known and *started* before the parent's remaining
+    serial work (static tables), so that spawned workers import and initialise meanwhile;
+    :meth:`run` then feeds them the frame tasks. Use as a context manager (the pool is shut
+    down on exit, cleanly on Ctrl-C).
+
+    Parameters
+    ----------
+    producer, spec, scenario
+        The producer object, its import path (``module:attr``) and the scenario.
+    n_frames : int
+        Frames the job expects to produce (chooses the worker count when ``workers`` is None).
+    workers, scheduler, threads
+        As :func:`lunarsim.datasets.generate`.
+    """
+
+    def __init__(self, producer, spec: str, scenario, n_frames: int, *, workers: int | None = None,
+                 scheduler: str | None = None, threads: int | None = None):
+        from .writer import available_cores
+
+        check_options(workers, threads, scheduler)
+        self.producer, self.spec, self.scenario, self.scheduler = producer, spec, scenario, scheduler
+        cores = available_cores()
+        if workers is None:
+            local = scheduler is None or scheduler == "local"
+            cost = _frame_cost(producer, scenario)
+            workers = choose_workers(max(n_frames, 1), cores, cost) if local else cores
+            log.info("%d worker(s) for %d frames (~%.2g s each) on %d cores", workers, n_frames, cost, cores)
+        self.workers = workers
+        self.threads = threads or max(1, cores // workers)
+        self.uses_renderer = bool(getattr(producer, "uses_renderer", False))
+        self.shared = shared_state(producer, scenario)
+        self._pool = None
+        self._stop = None
+        self._busy = False  # frame tasks were sent to the pool
+
+    @property
+    def uses_pool(self) -> bool:
+        return self.scheduler is None and self.workers > 1
+
+    def start(self) -> FrameRunner:
+        """Spawn the pool workers now (no-op for the other executors)."""
+        if self.uses_pool and self._pool is None:
+            import multiprocessing as mp
+            from concurrent.futures import ProcessPoolExecutor
+
+            ctx = mp.get_context("spawn")
+            self._stop = ctx.Event()
+            with _sigint_deferred():
+                self._pool = ProcessPoolExecutor(
+                    max_workers=self.workers, mp_context=ctx, initializer=_init_pool_worker,
+                    initargs=(os.getpid(), self._stop, self.threads, self.uses_renderer, self.shared),
+                )
+                for _ in range(self.workers):  # a submit spawns a worker while none is idle
+                    self._pool.submit(_warm_up)
+        return self
+
+    def close(self, *, ok: bool = True) -> None:
+        """Shut the pool down: wait for the workers; on an error or Ctrl-C they stop after
+        their current frame (and are terminated at once if no frame task was sent yet)."""
+        if self._pool is not None:
+            pool, self._pool = self._pool, None
+            _shutdown_pool(pool, self._stop, ok, terminate=not ok and not self._busy)
+
+    def __enter__(self) -> FrameRunner:
+        return self.start()
+
+    def __exit__(self, exc_type, *exc) -> None:
+        self.close(ok=exc_type is None)
+
+    def run(self, root: Path, todo: list[int], *, progress: bool | None, total: int, initial: int,
+            fsync: bool, fence: WriteFence | None = None) -> Iterator[list[dict[str, Any]]]:
+        """Produce the frames ``todo``; yield the markers of each finished task (any order)."""
+        from tqdm import tqdm
+
+        from .writer import progress_default
+
+        if not todo:
+            return
+        key = getattr(self.producer, "task_key", None)
+        tasks = make_tasks(root, self.spec, self.scenario, todo,
+                           chunk=_chunk_size(self.producer, len(todo), self.workers), threads=self.threads,
+                           uses_renderer=self.uses_renderer, fsync=fsync, fence=fence,
+                           key=partial(key, self.scenario) if callable(key) else None)
+        show = progress_default() if progress is None else progress
+        bar = tqdm(total=total, initial=initial, unit="frame", desc=root.name, disable=not show,
+                   dynamic_ncols=True, smoothing=0.1)
+        try:
+            if self.scheduler is not None:
+                it = _run_dask(tasks, self.scheduler, self.workers, self.shared)
+            elif not self.uses_pool:
+                it = map(partial(run_task, shared=self.shared), tasks)
+            else:
+                it = self._run_pool(tasks)
+            for entries in it:
+                bar.update(len(entries))
+                yield entries
+        finally:
+            bar.close()
+
+    def _run_pool(self, tasks: list[FrameTask]) -> Iterator[list[dict[str, Any]]]:
+        from concurrent.futures import as_completed
+        from concurrent.futures.process import BrokenProcessPool
+
+        from .writer import GenerationError
+
+        self.start()
+        self._busy = True
+        try:
+            with _sigint_deferred():
+                futures = {self._pool.submit(run_task, t): t for t in tasks}
+        except BrokenProcessPool:
+            raise GenerationError("a worker process died while starting; nothing was produced: rerun") from None
+        for f in as_completed(futures):
+            try:
+                res = f.result()
+            except BrokenProcessPool:
+                t = futures[f]
+                raise GenerationError(
+                    f"a worker process died (frames {t.indices[0]}..{t.indices[-1]} or "
+                    "others in flight); the frames finished so far are kept: rerun with --resume"
+                ) from None
+            yield res
+
+
 def run_frames(root: Path, spec: str, scenario, todo: list[int], *, producer, workers: int | None,
                scheduler: str | None, threads: int | None, progress: bool | None, total: int,
                initial: int, fsync: bool, fence: WriteFence | None = None) -> Iterator[list[dict[str, Any]]]:
-    """Run the frames ``todo``; yield the markers of each finished task (any order)."""
-    from tqdm import tqdm
+    """Run the frames ``todo`` on a :class:`FrameRunner` of their own; yield the markers of
+    each finished task (any order)."""
+    with FrameRunner(producer, spec, scenario, len(todo), workers=workers, scheduler=scheduler,
+                     threads=threads) as runner:
+        yield from runner.run(root, todo, progress=progress, total=total, initial=initial,
+                              fsync=fsync, fence=fence)
 
-    from .writer import available_cores, progress_default
 
-    check_options(workers, threads, scheduler)
-    if not todo:
-        return
-    cores = available_cores()
-    if workers is None:
-        local = scheduler is None or scheduler == "local"
-        workers = choose_workers(len(todo), cores, _frame_cost(producer, scenario)) if local else cores
-        log.info("%d worker(s) for %d frames on %d cores", workers, len(todo), cores)
-    threads = threads or max(1, cores // workers)
-    uses_renderer = bool(getattr(producer, "uses_renderer", False))
-    chunk = _chunk_size(producer, len(todo), workers)
-    tasks = make_tasks(root, spec, scenario, todo, chunk=chunk, threads=threads,
-                       uses_renderer=uses_renderer, fsync=fsync, fence=fence)
-    shared = shared_state(producer, scenario)
-    show = progress_default() if progress is None else progress
-    bar = tqdm(total=total, initial=initial, unit="frame", desc=root.name, disable=not show,
-               dynamic_ncols=True, smoothing=0.1)
-    try:
-        if scheduler is not None:
-            it = _run_dask(tasks, scheduler, workers, shared)
-        elif workers == 1 or len(tasks) == 1:
-            it = map(partial(run_task, shared=shared), tasks)
-        else:
-            it = _run_pool(tasks, min(workers, len(tasks)), threads=threads,
-                           uses_renderer=uses_renderer, shared=shared)
-        for entries in it:
-            bar.update(len(entries))
-            yield entries
-    finally:
-        bar.close()
+def _warm_up() -> int:
+    """A pool worker's first task: it only makes the pool spawn the worker early."""
+    return os.getpid()
 
 
 @contextlib.contextmanager
@@ -332,51 +438,27 @@ def _sigint_deferred() -> Iterator[None]:
         raise KeyboardInterrupt
 
 
-def _run_pool(tasks: list[FrameTask], workers: int, *, threads: int | None, uses_renderer: bool,
-              shared: Any) -> Iterator[list[dict[str, Any]]]:
-    import multiprocessing as mp
-    from concurrent.futures import ProcessPoolExecutor, as_completed
-    from concurrent.futures.process import BrokenProcessPool
-
-    from .writer import GenerationError
-
-    ctx = mp.get_context("spawn")
-    stop = ctx.Event()
-    ok = False
-    ex = None
-    try:
-        with _sigint_deferred():
-            ex = ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_init_pool_worker,
-                                     initargs=(os.getpid(), stop, threads, uses_renderer, shared))
-            futures = {ex.submit(run_task, t): t for t in tasks}
-        for f in as_completed(futures):
-            try:
-                res = f.result()
-            except BrokenProcessPool:
-                t = futures[f]
-                raise GenerationError(
-                    f"a worker process died (frames {t.indices[0]}..{t.indices[-1]} or "
-                    "others in flight); the frames finished so far are kept: rerun with --resume"
-                ) from None
-            yield res
-        ok = True
-    finally:
-        if ex is not None:
-            _shutdown_pool(ex, stop, ok)
-
-
-def _shutdown_pool(ex, stop, ok: bool) -> None:
+def _shutdown_pool(ex, stop, ok: bool, *, terminate: bool = False) -> None:
     """Drop queued tasks and let the running ones finish their current frame (a frame is
-    written completely or not at all); a second Ctrl-C meanwhile terminates the workers."""
+    written completely or not at all); with ``terminate`` (nothing written yet) or on a
+    second Ctrl-C meanwhile the workers are terminated instead."""
     if not ok:
         stop.set()
+    if terminate:
+        _terminate(ex)
     try:
         ex.shutdown(wait=True, cancel_futures=not ok)
     except KeyboardInterrupt:
-        for p in list(getattr(ex, "_processes", {}).values()):
-            with contextlib.suppress(Exception):
-                p.terminate()
+        _terminate(ex)
         raise
+
+
+def _terminate(ex) -> None:
+    """Terminate a ProcessPoolExecutor's workers (its private process table; Python < 3.14
+    has no public way)."""
+    for p in list((getattr(ex, "_processes", None) or {}).values()):
+        with contextlib.suppress(Exception):
+            p.terminate()
 
 
 @contextlib.contextmanager

@@ -40,6 +40,9 @@ and optionally
     Picklable state that is a pure function of the scenario (e.g. the frame plan), built
     once in the parent and handed to every worker's ``prepare(scenario, shared=state)``
     instead of being rebuilt by each of them (it must not influence any byte either).
+``task_key(scenario, index) -> hashable``
+    Frames with different keys are never put in one task (e.g. the terrain patch: a worker
+    then builds a patch only for tasks that render it).
 ``frame_cost_s(scenario) -> float``
     Rough wall time of one frame on one core [s]; the default worker count weighs it
     against the start-up cost of a worker process.

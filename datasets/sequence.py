@@ -56,9 +56,10 @@ _BORDER_SAMPLES = 9
 FRAME_BYTES_PER_PIXEL = 400
 FRAME_BASE_BYTES = 600 * 2**20
 #: One frame's single-core wall time: base + per pixel x (spp + 4) [s] (measured on the
-#: 2-core reference machine: 8 frames at 128^2 spp 4 ~ 0.5 s each, 512^2 ~ 3 s each).
-FRAME_COST_BASE_S = 0.3
-FRAME_COST_PER_PIXEL_SPP_S = 1.2e-6
+#: 2-core reference machine, the demo scenario after its first frame: 0.19 s at 128^2,
+#: 1.85 s at 512^2, spp 4).
+FRAME_COST_BASE_S = 0.1
+FRAME_COST_PER_PIXEL_SPP_S = 8.5e-7
 #: A camera this far below the site's terrain level [m] is underground (the footprint, patch
 #: schedule and rendering assume a camera above the surface).
 UNDERGROUND_TOLERANCE_M = 0.01
@@ -184,6 +185,11 @@ class SequenceProducer:
                 f"pixel plus {FRAME_BASE_BYTES / 2**30:.1f} GiB), this machine has {have / 2**30:.1f} GiB "
                 "available: expected a smaller image"
             )
+
+    def task_key(self, scenario, index: int) -> int:
+        """Frames of different terrain patches never share a task (a worker builds a patch
+        only for the tasks that render it)."""
+        return self._plan(scenario)["frames"][index].patch
 
     def frame_cost_s(self, scenario) -> float:
         """Rough single-core wall time of one frame [s] (render + ground truth + sensor)."""

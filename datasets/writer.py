@@ -589,7 +589,7 @@ def generate(
     GenerationError
         A frame failed; frames already done are kept for ``--resume``.
     """
-    from .parallel import check_options
+    from .parallel import FrameRunner, check_options
 
     check_options(workers, threads, scheduler)
     root = Path(out_dir)
@@ -626,8 +626,27 @@ def generate(
     )
     if existing is not None and resume and not force:
         check_resumable(existing, head, root)
-    keep_static = existing is not None and not force and read_static_marker(root) is not None
-    tables = None if keep_static else static_tables(prod, scenario, start, stop)
+    with FrameRunner(prod, producer_spec(producer), scenario, _todo_estimate(root, start, stop, existing, force),
+                     workers=workers, scheduler=scheduler, threads=threads) as runner:
+        # (pool workers start up now, while this process computes the static tables)
+        keep_static = existing is not None and not force and read_static_marker(root) is not None
+        tables = None if keep_static else static_tables(prod, scenario, start, stop)
+        return _locked(root, state, existing, head, prod, scenario, start, stop, runner=runner,
+                       tables=tables, force=force, progress=progress, fsync=fsync)
+
+
+def _todo_estimate(root: Path, start: int, stop: int, existing, force: bool) -> int:
+    """Frames a run will produce (for the worker count): the selection minus done markers."""
+    if existing is None or force:
+        return stop - start
+    if completion_interrupted(root, existing):
+        return 0
+    return max(0, stop - start - len(list((root / DONE_DIR).glob("0*.json"))))
+
+
+def _locked(root, state, existing, head, prod, scenario, start, stop, *, runner, tables, force,
+            progress, fsync) -> GenerateResult:
+    """Take the dataset (lock, fence, --force clearing) and run."""
     make_dirs(root)
     with DirLock(root):
         now = _dir_state(root)
@@ -640,9 +659,8 @@ def generate(
             _clear_dataset(root)
             existing = None
             fence = WriteFence.take_over(root / WORK_DIR, fsync=fsync)
-        return _run(root, head, existing, prod, producer, scenario, start, stop, fence=fence,
-                    tables=tables, workers=workers, scheduler=scheduler, threads=threads,
-                    progress=progress, fsync=fsync)
+        return _run(root, head, existing, prod, scenario, start, stop, fence=fence, tables=tables,
+                    runner=runner, progress=progress, fsync=fsync)
 
 
 def _refuse_existing(root: Path, existing: Mapping[str, Any] | None, *, resume: bool, force: bool) -> None:
@@ -684,10 +702,8 @@ def static_tables(prod, scenario, start: int, stop: int):
     return prod.produce_static(scenario, frames=(start, stop)) if takes else prod.produce_static(scenario)
 
 
-def _run(root, head, existing, prod, producer, scenario, start, stop, *, fence, tables, workers,
-         scheduler, threads, progress, fsync) -> GenerateResult:
-    from . import parallel
-
+def _run(root, head, existing, prod, scenario, start, stop, *, fence, tables, runner, progress,
+         fsync) -> GenerateResult:
     remove_temp_files(root)
     indices = list(range(start, stop))
     if existing is not None and completion_interrupted(root, existing):
@@ -704,11 +720,8 @@ def _run(root, head, existing, prod, producer, scenario, start, stop, *, fence, 
                               fsync=fsync)
     todo = [i for i in indices if i not in done]
     try:
-        for entries in parallel.run_frames(
-            root, producer_spec(producer), scenario, todo,
-            producer=prod, workers=workers, scheduler=scheduler, threads=threads,
-            progress=progress, total=len(indices), initial=reused, fsync=fsync, fence=fence,
-        ):
+        for entries in runner.run(root, todo, progress=progress, total=len(indices), initial=reused,
+                                  fsync=fsync, fence=fence):
             for e in entries:
                 done[e["index"]] = e
     except BaseException:

@@ -103,14 +103,31 @@ def pf_to_latlon(
     return np.arctan2(z, rxy), np.arctan2(y, x), np.hypot(rxy, z) - radius_m
 
 
+def enu_axes_pf(lat_rad: ArrayLike, lon_rad: ArrayLike) -> NDArray[np.float64]:
+    """East, North and Up unit vectors (planet-fixed) at many points at once.
+
+    Parameters
+    ----------
+    lat_rad, lon_rad : (N,) float
+        Latitudes and longitudes [rad].
+
+    Returns
+    -------
+    (N, 3, 3) float64
+        Matrices whose columns are (east, north, up): ``pf_from_enu`` of each point.
+    """
+    lat = np.asarray(lat_rad, dtype=np.float64)
+    lon = np.asarray(lon_rad, dtype=np.float64)
+    sl, cl, so, co = np.sin(lat), np.cos(lat), np.sin(lon), np.cos(lon)
+    east = np.stack([-so, co, np.zeros_like(so)], axis=-1)
+    north = np.stack([-sl * co, -sl * so, cl], axis=-1)
+    up = np.stack([cl * co, cl * so, sl], axis=-1)
+    return np.stack([east, north, up], axis=-1)
+
+
 def pf_from_enu(lat_rad: float, lon_rad: float) -> Rotation:
     """Rotation taking East-North-Up site vectors to planet-fixed vectors at (lat, lon)."""
-    sl, cl = np.sin(lat_rad), np.cos(lat_rad)
-    so, co = np.sin(lon_rad), np.cos(lon_rad)
-    east = np.array([-so, co, 0.0])
-    north = np.array([-sl * co, -sl * so, cl])
-    up = np.array([cl * co, cl * so, sl])
-    return Rotation.from_matrix(np.column_stack([east, north, up]))
+    return Rotation.from_matrix(enu_axes_pf(lat_rad, lon_rad))
 
 
 @dataclass(frozen=True)

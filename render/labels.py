@@ -80,7 +80,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from lunarsim.errors import InputError, OutputError
-from lunarsim.frames import SiteFrame, pf_from_enu
+from lunarsim.frames import SiteFrame, enu_axes_pf
 
 from . import tolerances as tol
 from .camera import Camera, Pose
@@ -147,10 +147,7 @@ class CraterGeometry:
         norm = np.linalg.norm(c_pf, axis=1)
         lat = np.arcsin(np.clip(c_pf[:, 2] / np.where(norm > 0, norm, 1.0), -1, 1))
         lon = np.arctan2(c_pf[:, 1], c_pf[:, 0])
-        if len(ids):
-            enu = np.stack([pf_from_enu(la, lo).as_matrix() for la, lo in zip(lat, lon, strict=True)])
-        else:
-            enu = np.zeros((0, 3, 3))
+        enu = enu_axes_pf(lat, lon)  # vectorised: one Rotation per crater took ~10 s per patch
         east = site.vector_from_pf(enu[:, :, 0])
         north = site.vector_from_pf(enu[:, :, 1])
         up = site.vector_from_pf(enu[:, :, 2])
