@@ -308,26 +308,34 @@ class FrameRunner:
         self._pool = None
         self._stop = None
         self._busy = False  # frame tasks were sent to the pool
+        self._dask: _Dask | None = None
 
     @property
     def uses_pool(self) -> bool:
         return self.scheduler is None and self.workers > 1
 
     def start(self) -> FrameRunner:
-        """Spawn the pool workers now (no-op for the other executors)."""
+        """Spawn the pool workers, or start the Dask cluster, now (in process: nothing)."""
+        if self.scheduler is not None and self._dask is None:
+            self._dask = _Dask(self.scheduler, self.workers)
+            self._dask.warm_up(self.spec, self.threads, self.uses_renderer)
         if self.uses_pool and self._pool is None:
             import multiprocessing as mp
             from concurrent.futures import ProcessPoolExecutor
 
             ctx = mp.get_context("spawn")
             self._stop = ctx.Event()
-            with _sigint_deferred():
-                self._pool = ProcessPoolExecutor(
-                    max_workers=self.workers, mp_context=ctx, initializer=_init_pool_worker,
-                    initargs=(os.getpid(), self._stop, self.threads, self.uses_renderer, self.shared),
-                )
-                for _ in range(self.workers):  # a submit spawns a worker while none is idle
-                    self._pool.submit(_warm_up)
+            try:
+                with _sigint_deferred():
+                    self._pool = ProcessPoolExecutor(
+                        max_workers=self.workers, mp_context=ctx, initializer=_init_pool_worker,
+                        initargs=(os.getpid(), self._stop, self.threads, self.uses_renderer, self.shared),
+                    )
+                    for _ in range(self.workers):  # a submit spawns a worker while none is idle
+                        self._pool.submit(_warm_up, self.spec, self.threads, self.uses_renderer)
+            except BaseException:  # Ctrl-C while spawning (raised once they all are)
+                self.close(ok=False)
+                raise
         return self
 
     def close(self, *, ok: bool = True) -> None:
@@ -336,6 +344,9 @@ class FrameRunner:
         if self._pool is not None:
             pool, self._pool = self._pool, None
             _shutdown_pool(pool, self._stop, ok, terminate=not ok and not self._busy)
+        if self._dask is not None:
+            dask, self._dask = self._dask, None
+            dask.close()
 
     def __enter__(self) -> FrameRunner:
         return self.start()
@@ -362,7 +373,7 @@ class FrameRunner:
                    dynamic_ncols=True, smoothing=0.1)
         try:
             if self.scheduler is not None:
-                it = _run_dask(tasks, self.scheduler, self.workers, self.shared)
+                it = self.start()._dask.run(tasks, self.shared)
             elif not self.uses_pool:
                 it = map(partial(run_task, shared=self.shared), tasks)
             else:
@@ -409,8 +420,11 @@ def run_frames(root: Path, spec: str, scenario, todo: list[int], *, producer, wo
                               fsync=fsync, fence=fence)
 
 
-def _warm_up() -> int:
-    """A pool worker's first task: it only makes the pool spawn the worker early."""
+def _warm_up(spec: str, threads: int | None, uses_renderer: bool) -> int:
+    """A worker's first task, sent while the parent still works: initialise the backend and
+    import the producer (and, in a pool, have the worker spawned at all)."""
+    init_worker(threads, uses_renderer)
+    load_producer(spec)
     return os.getpid()
 
 
@@ -474,31 +488,50 @@ def _quiet_distributed() -> Iterator[None]:
         dlog.setLevel(old)
 
 
-def _run_dask(tasks: list[FrameTask], scheduler: str, workers: int, shared: Any) -> Iterator[list[dict[str, Any]]]:
-    try:
-        import distributed  # noqa: F401 - configures its loggers on import
-    except ImportError as e:  # pragma: no cover - dask[distributed] is a dependency
-        raise ConfigError(f"--scheduler {scheduler!r}: dask.distributed is not installed ({e})") from None
-    with _quiet_distributed():
-        yield from _dask_tasks(tasks, scheduler, workers, shared)
+class _Dask:
+    """A Dask client (and for ``"local"`` its LocalCluster of ``workers`` processes), opened by
+    :meth:`FrameRunner.start` so that the cluster starts while the parent still works."""
 
-
-def _dask_tasks(tasks: list[FrameTask], scheduler: str, workers: int, shared: Any) -> Iterator[list[dict[str, Any]]]:
-    from distributed import Client, LocalCluster, as_completed
-
-    from .writer import GenerationError
-
-    cluster = None
-    if scheduler == "local":
-        cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
-                               dashboard_address=None, host="127.0.0.1")
-        client = Client(cluster)
-    else:
+    def __init__(self, scheduler: str, workers: int):
         try:
-            client = Client(scheduler, timeout="20s")
-        except OSError as e:
-            raise ConfigError(f"--scheduler {scheduler!r}: cannot connect to the Dask scheduler ({e})") from None
-    try:
+            from distributed import Client, LocalCluster
+        except ImportError as e:  # pragma: no cover - dask[distributed] is a dependency
+            raise ConfigError(f"--scheduler {scheduler!r}: dask.distributed is not installed ({e})") from None
+        self.scheduler = scheduler
+        self._stack = contextlib.ExitStack()
+        self._stack.enter_context(_quiet_distributed())
+        try:
+            if scheduler == "local":
+                cluster = self._stack.enter_context(LocalCluster(
+                    n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None,
+                    host="127.0.0.1"))
+                self.client = self._stack.enter_context(Client(cluster))
+            else:
+                try:
+                    self.client = self._stack.enter_context(Client(scheduler, timeout="20s"))
+                except OSError as e:
+                    raise ConfigError(f"--scheduler {scheduler!r}: cannot connect to the Dask scheduler ({e})") from None
+        except BaseException:
+            self._stack.close()
+            raise
+
+    def close(self) -> None:
+        self._stack.close()
+
+    def warm_up(self, spec: str, threads: int | None, uses_renderer: bool) -> None:
+        """Have every worker initialise itself now (results are not awaited)."""
+        self._warm = [  # kept: Dask forgets (cancels) a task whose future is dropped
+            self.client.submit(_warm_up, spec, threads, uses_renderer, pure=False, workers=[w],
+                               allow_other_workers=False)
+            for w in self.client.scheduler_info().get("workers", {})
+        ]
+
+    def run(self, tasks: list[FrameTask], shared: Any) -> Iterator[list[dict[str, Any]]]:
+        from distributed import as_completed
+
+        from .writer import GenerationError
+
+        client = self.client
         kwargs = {} if shared is None else {"shared": client.scatter(shared, broadcast=True)}
         futures = client.map(run_task, tasks, pure=False, **kwargs)
         try:
@@ -513,7 +546,3 @@ def _dask_tasks(tasks: list[FrameTask], scheduler: str, workers: int, shared: An
             ) from e
         finally:
             client.cancel(futures)
-    finally:
-        client.close()
-        if cluster is not None:
-            cluster.close()

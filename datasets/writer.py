@@ -561,7 +561,8 @@ def generate(
         Generate only frames [start, stop) of the sequence (file names keep the sequence
         index). On resume the dataset's own selection is the default.
     workers : int, optional
-        Parallel workers (default: the cores). 1 runs in this process.
+        Parallel workers (default: chosen from the job size and the producer's frame cost,
+        :func:`~lunarsim.datasets.parallel.choose_workers`). 1 runs in this process.
     scheduler : str, optional
         ``None``: a local process pool (spawn); ``"local"``: a Dask LocalCluster of
         ``workers`` processes; ``"tcp://host:port"``: an existing Dask cluster (its
@@ -584,12 +585,23 @@ def generate(
     Raises
     ------
     OutputError
-        Existing dataset without ``resume``/``force``, mismatched resume, unwritable
-        directory, full disk (no partial file is left behind).
+        Existing dataset without ``resume``/``force``, mismatched resume, another process
+        writing the dataset, unwritable directory, full disk (no partial file is left
+        behind). The refusals that need no frame plan come before it.
+    ConfigError
+        The producer refuses the scenario (memory, an underground camera...): raised before
+        anything is written, so even with ``force`` an existing dataset stays as it was.
     GenerationError
         A frame failed; frames already done are kept for ``--resume``.
+
+    Notes
+    -----
+    One process holds the dataset (:class:`~lunarsim.datasets.atomic.DirLock`) and every
+    rename into it is fenced by that process' identity
+    (:class:`~lunarsim.datasets.atomic.WriteFence`). The dataset becomes complete in one
+    atomic step (:func:`finalize`).
     """
-    from .parallel import FrameRunner, check_options
+    from .parallel import check_options
 
     check_options(workers, threads, scheduler)
     root = Path(out_dir)
@@ -599,6 +611,18 @@ def generate(
             f"-o {root}: the directory is not empty and holds no lunarsim dataset "
             f"({mf.MANIFEST_NAME} missing); choose a new or empty directory"
         )
+    with contextlib.ExitStack() as held:
+        if state != "absent":  # a dataset another run is writing is refused before any work
+            held.enter_context(DirLock(root))
+        return _generate(root, state, scenario, held, producer=producer, frames=frames, workers=workers,
+                         scheduler=scheduler, threads=threads, resume=resume, force=force,
+                         progress=progress, fsync=fsync)
+
+
+def _generate(root: Path, state: str, scenario, held: contextlib.ExitStack, *, producer, frames, workers,
+              scheduler, threads, resume, force, progress, fsync) -> GenerateResult:
+    from .parallel import FrameRunner
+
     existing = mf.read(root) if state == "dataset" else None
     _refuse_existing(root, existing, resume=resume, force=force)  # before any costly step
     if existing is not None and producer is None and resume:
@@ -631,7 +655,7 @@ def generate(
         # (pool workers start up now, while this process computes the static tables)
         keep_static = existing is not None and not force and read_static_marker(root) is not None
         tables = None if keep_static else static_tables(prod, scenario, start, stop)
-        return _locked(root, state, existing, head, prod, scenario, start, stop, runner=runner,
+        return _locked(root, state, existing, head, prod, scenario, start, stop, held=held, runner=runner,
                        tables=tables, force=force, progress=progress, fsync=fsync)
 
 
@@ -644,23 +668,21 @@ def _todo_estimate(root: Path, start: int, stop: int, existing, force: bool) -> 
     return max(0, stop - start - len(list((root / DONE_DIR).glob("0*.json"))))
 
 
-def _locked(root, state, existing, head, prod, scenario, start, stop, *, runner, tables, force,
+def _locked(root, state, existing, head, prod, scenario, start, stop, *, held, runner, tables, force,
             progress, fsync) -> GenerateResult:
-    """Take the dataset (lock, fence, --force clearing) and run."""
-    make_dirs(root)
-    with DirLock(root):
-        now = _dir_state(root)
-        if now != state and not (state == "absent" and now == "empty") or (
-            existing is not None and mf.read(root) != existing
-        ):
-            raise OutputError(f"-o {root}: changed by another process while this run was preparing; run again")
-        fence = WriteFence.take_over(root / WORK_DIR, fsync=fsync)  # fence out any older writer
-        if force and existing is not None:
-            _clear_dataset(root)
-            existing = None
-            fence = WriteFence.take_over(root / WORK_DIR, fsync=fsync)
-        return _run(root, head, existing, prod, scenario, start, stop, fence=fence, tables=tables,
-                    runner=runner, progress=progress, fsync=fsync)
+    """Take the dataset (lock unless held since the start, fence, --force clearing) and run."""
+    if state == "absent":
+        make_dirs(root)
+        held.enter_context(DirLock(root))
+        if _dir_state(root) != "empty":
+            raise OutputError(f"-o {root}: filled by another process while this run was preparing; run again")
+    fence = WriteFence.take_over(root / WORK_DIR, fsync=fsync)  # fence out any older writer
+    if force and existing is not None:
+        _clear_dataset(root)
+        existing = None
+        fence = WriteFence.take_over(root / WORK_DIR, fsync=fsync)
+    return _run(root, head, existing, prod, scenario, start, stop, fence=fence, tables=tables,
+                runner=runner, progress=progress, fsync=fsync)
 
 
 def _refuse_existing(root: Path, existing: Mapping[str, Any] | None, *, resume: bool, force: bool) -> None:

@@ -177,3 +177,15 @@ def test_finished_dataset_is_refused_before_the_plan(tmp_path, scenario, monkeyp
     with pytest.raises(OutputError, match="different scenario"):
         _gen(load_scenario(None, ["seed=9", "output.layers=[range]"]), d, resume=True)
     assert synth.tree_digest(d) == before
+
+
+def test_dataset_held_by_another_run_is_refused_before_the_plan(tmp_path, scenario, monkeypatch):
+    from lunarsim.datasets.atomic import DirLock
+
+    d = tmp_path / "ds"
+    _gen(scenario, d)
+    monkeypatch.setattr(synth.SynthProducer, "n_frames", NoPlan.n_frames)
+    with DirLock(d):
+        for kw in ({"force": True}, {"resume": True}):
+            with pytest.raises(OutputError, match="another lunarsim process is writing"):
+                _gen(scenario, d, **kw)

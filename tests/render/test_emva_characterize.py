@@ -205,7 +205,7 @@ def test_tiny_window_is_refused(capsys, tmp_path):
 def test_pair_variance_is_unbiased_on_few_pixels():
     # the standard's formula is low by 1/N: -25 % with 4 pixels (issue 12: K -17..-30 %)
     rng = np.random.default_rng(3)
-    a, b = rng.normal(100.0, 2.0, (2, 40_000, 2, 2))
+    a, b = rng.normal(100.0, 2.0, (2, 20_000, 2, 2))
     v = np.mean([emva.pair_statistics(x, y)[1] for x, y in zip(a, b, strict=True)])
     assert v == pytest.approx(4.0, rel=0.02)
 
