@@ -27,12 +27,8 @@ YAML = "seed: 13\nname: orphans\noutput:\n  layers: [range]\n"
 
 @pytest.fixture(scope="module")
 def reference(tmp_path_factory):
-    base = tmp_path_factory.mktemp("orph")
-    cfg = base / "scenario.yaml"
-    cfg.write_text(YAML)
-    d = base / "ref"
-    generate(load_scenario(cfg), d, producer=synth.SPEC, workers=1, progress=False, fsync=False)
-    return cfg, synth.tree_digest(d)
+    """An uninterrupted run of the scenario in YAML."""
+    return synth.reference_run(tmp_path_factory.mktemp("orph"), YAML)
 
 
 def _start(cfg: Path, d: Path, **env: str) -> subprocess.Popen:

@@ -29,12 +29,7 @@ YAML = "seed: 11\nname: resume\noutput:\n  layers: [range, normal]\n"
 @pytest.fixture(scope="module")
 def reference(tmp_path_factory):
     """An uninterrupted run of the scenario in YAML."""
-    base = tmp_path_factory.mktemp("ref")
-    cfg = base / "scenario.yaml"
-    cfg.write_text(YAML)
-    d = base / "ds"
-    generate(load_scenario(cfg), d, producer=synth.SPEC, workers=1, progress=False, fsync=False)
-    return cfg, synth.tree_digest(d)
+    return synth.reference_run(tmp_path_factory.mktemp("ref"), YAML)
 
 
 def _markers(d: Path) -> set[int]:

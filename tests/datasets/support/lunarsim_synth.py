@@ -124,6 +124,19 @@ def tree_digest(root: str | os.PathLike) -> dict[str, str]:
     }
 
 
+def reference_run(base: Path, yaml_text: str) -> tuple[Path, dict[str, str]]:
+    """Write ``yaml_text`` to ``base/scenario.yaml`` and generate it uninterrupted (1 worker)
+    into ``base/ref``; return the config path and the digest of the dataset."""
+    from lunarsim.config import load_scenario
+    from lunarsim.datasets import generate
+
+    cfg = Path(base) / "scenario.yaml"
+    cfg.write_text(yaml_text)
+    d = Path(base) / "ref"
+    generate(load_scenario(cfg), d, producer=SPEC, workers=1, progress=False, fsync=False)
+    return cfg, tree_digest(d)
+
+
 def subprocess_env(**extra: str) -> dict[str, str]:
     """Environment for a child process that must import this module."""
     env = dict(os.environ)
