@@ -747,6 +747,7 @@ def _run(root, head, existing, prod, scenario, start, stop, *, fence, tables, ru
             for e in entries:
                 done[e["index"]] = e
     except BaseException:
+        runner.close(ok=False)  # the workers stop (after their current frame) before the clean-up
         with contextlib.suppress(Exception):
             remove_temp_files(root)
             mf.write(root, assemble_manifest(head, indices, read_markers(root, indices), static), fsync=fsync)
