@@ -149,7 +149,9 @@ def ground_points(
 class SequenceProducer:
     """Frame producer of lunarsim scenarios (see the module documentation)."""
 
-    version = "1"
+    #: Recorded in the manifest; a resume refuses a dataset begun by another version. "2":
+    #: issue 12 changed the bytes (sensor fixed pattern per serial and pixel, float64 PSF).
+    version = "2"
     uses_renderer = True
     chunk_frames = 4
 
