@@ -29,12 +29,7 @@ YAML = "seed: 11\nname: resume\noutput:\n  layers: [range, normal]\n"
 @pytest.fixture(scope="module")
 def reference(tmp_path_factory):
     """An uninterrupted run of the scenario in YAML."""
-    base = tmp_path_factory.mktemp("ref")
-    cfg = base / "scenario.yaml"
-    cfg.write_text(YAML)
-    d = base / "ds"
-    generate(load_scenario(cfg), d, producer=synth.SPEC, workers=1, progress=False, fsync=False)
-    return cfg, synth.tree_digest(d)
+    return synth.reference_run(tmp_path_factory.mktemp("ref"), YAML)
 
 
 def _markers(d: Path) -> set[int]:
@@ -170,5 +165,5 @@ def test_second_writer_is_locked_out(tmp_path, reference):
     cfg, _ = reference
     d = tmp_path / "ds"
     (d / ".lunarsim").mkdir(parents=True)
-    with DirLock(d / ".lunarsim"), pytest.raises(OutputError, match="another lunarsim process"):
+    with DirLock(d), pytest.raises(OutputError, match="another lunarsim process"):
         generate(load_scenario(cfg), d, producer=synth.SPEC, workers=1, progress=False)

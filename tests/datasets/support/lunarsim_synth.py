@@ -11,13 +11,17 @@ pure function of (scenario, k). Environment knobs (read at call time):
 - ``LUNARSIM_SYNTH_SHAPE``: image size ``HxW`` (default 12x16);
 - ``LUNARSIM_SYNTH_SLEEP``: seconds to sleep in each ``produce`` (to kill a run mid-way);
 - ``LUNARSIM_SYNTH_DIE_AT``: frame index at which the producing process dies (``os._exit``),
-  simulating a killed worker.
+  simulating a killed worker;
+- ``LUNARSIM_SYNTH_SIGINT_AT``: frame index at which the producing process sends SIGINT to
+  its whole process group, as a terminal does on Ctrl-C (the other worker may still be
+  starting up then).
 """
 
 from __future__ import annotations
 
 import hashlib
 import os
+import signal
 import time
 from pathlib import Path
 
@@ -52,6 +56,9 @@ class SynthProducer:
         die = os.environ.get("LUNARSIM_SYNTH_DIE_AT")
         if die is not None and int(die) == index:
             os._exit(17)
+        sigint = os.environ.get("LUNARSIM_SYNTH_SIGINT_AT")
+        if sigint is not None and int(sigint) == index:
+            os.killpg(os.getpgrp(), signal.SIGINT)
         h, w = context["shape"]
         rng = rng_for(scenario.seed, "render.mitsuba", index)
         image = rng.integers(0, 4096, size=(h, w), dtype=np.uint16)
@@ -115,6 +122,19 @@ def tree_digest(root: str | os.PathLike) -> dict[str, str]:
         for p in sorted(root.rglob("*"))
         if p.is_file()
     }
+
+
+def reference_run(base: Path, yaml_text: str) -> tuple[Path, dict[str, str]]:
+    """Write ``yaml_text`` to ``base/scenario.yaml`` and generate it uninterrupted (1 worker)
+    into ``base/ref``; return the config path and the digest of the dataset."""
+    from lunarsim.config import load_scenario
+    from lunarsim.datasets import generate
+
+    cfg = Path(base) / "scenario.yaml"
+    cfg.write_text(yaml_text)
+    d = Path(base) / "ref"
+    generate(load_scenario(cfg), d, producer=SPEC, workers=1, progress=False, fsync=False)
+    return cfg, tree_digest(d)
 
 
 def subprocess_env(**extra: str) -> dict[str, str]:
