@@ -120,9 +120,54 @@ def build_clipmap(world, center: ArrayLike, resolution_m: float, cells: int, ext
     return Clipmap(levels)
 
 
+#: Relief above the site level assumed beyond the horizon [m]: terrain that high stays visible
+#: sqrt(2 R h) past the geometric horizon (500 m: 42 km on the Moon), so a clipmap reaching
+#: to the horizon reaches that much further.
+HORIZON_RELIEF_M = 500.0
+
+
+def view_reach(position_pf: ArrayLike, dirs_pf: ArrayLike, center_pf: ArrayLike, radius_m: float,
+               *, relief_m: float = HORIZON_RELIEF_M) -> tuple[float, NDArray[np.bool_]]:
+    """Ground distance [m] from ``center_pf`` to the farthest terrain the rays may see, and
+    which rays hit the sphere of ``radius_m`` (the site level).
+
+    A ray that hits is followed to its ground point; a ray that misses (above the horizon)
+    may see terrain up to the geometric horizon plus ``sqrt(2 R relief_m)`` beyond it.
+    """
+    o = np.asarray(position_pf, dtype=np.float64).reshape(3)
+    d = np.asarray(dirs_pf, dtype=np.float64).reshape(-1, 3)
+    d = d / np.linalg.norm(d, axis=1, keepdims=True)
+    c = np.asarray(center_pf, dtype=np.float64).reshape(3)
+    b = d @ o
+    q = float(o @ o) - radius_m**2
+    disc = b * b - q
+    t_hit = -b - np.sqrt(np.maximum(disc, 0.0))
+    hit = (disc >= 0) & (t_hit > 0)
+    # a miss: the horizon point (tangent of the sphere) in the ray's vertical plane
+    u = o / np.linalg.norm(o)
+    dh = d - (d @ u)[:, None] * u
+    flat = np.linalg.norm(dh, axis=1) < 1e-12  # straight up: any azimuth
+    dh[flat] = np.cross(u, [0.0, 0.0, 1.0] if abs(u[2]) < 0.9 else [1.0, 0.0, 0.0])
+    dh /= np.linalg.norm(dh, axis=1, keepdims=True)
+    phi = math.acos(min(radius_m / float(np.linalg.norm(o)), 1.0))
+    horizon = radius_m * (math.cos(phi) * u + math.sin(phi) * dh)
+    p = np.where(hit[:, None], o + t_hit[:, None] * d, horizon)
+    cos = np.clip((p @ c) / (np.linalg.norm(p, axis=1) * np.linalg.norm(c)), -1.0, 1.0)
+    dist = radius_m * np.arccos(cos)
+    extra = np.where(hit, 0.0, math.sqrt(2.0 * radius_m * max(relief_m, 0.0)))
+    return float(np.max(dist + extra)), hit
+
+
+def levels_for(reach_m: float, resolution_m: float, cells: int) -> int:
+    """Levels of a clipmap (cell ``resolution_m`` doubling, ``cells`` across) whose coarsest
+    level reaches ``reach_m`` from the centre (side >= 2 reach_m)."""
+    side0 = float(cells) * float(resolution_m)
+    return 1 + max(0, math.ceil(math.log2(max(2.0 * reach_m / side0, 1.0)) - 1e-12))
+
+
 def _mesh_of(levels: list[HeightPatch]) -> tuple[Mesh, NDArray[np.float32] | None]:
     """One conforming mesh of the nested levels (see the module docstring)."""
-    verts, alb, faces = [], [], []
+    verts, alb, faces, normals = [], [], [], []
     count = 0
     index_prev = None  # node index map of the previous (finer) level: (ny, nx) -> vertex or -1
     for k, lv in enumerate(levels):
@@ -146,6 +191,10 @@ def _mesh_of(levels: list[HeightPatch]) -> tuple[Mesh, NDArray[np.float32] | Non
         idx[oi, oj] = count + np.arange(oi.size)
         count += oi.size
         verts.append(np.column_stack([lv.x_m[oj], lv.y_m[oi], lv.heights[oi, oj].astype(np.float64)]))
+        h = lv.heights.astype(np.float64)  # normals of the level's own grid, as HeightPatch.to_mesh
+        gy, gx = np.gradient(h, lv.y_m, lv.x_m)
+        nrm = np.stack([-gx[oi, oj], -gy[oi, oj], np.ones(oi.size)], axis=-1)
+        normals.append((nrm / np.linalg.norm(nrm, axis=-1, keepdims=True)).astype(np.float32))
         if lv.albedo is not None:
             alb.append(lv.albedo[oi, oj])
         faces.append(_level_faces(idx, None if k == 0 else index_prev))
@@ -158,9 +207,8 @@ def _mesh_of(levels: list[HeightPatch]) -> tuple[Mesh, NDArray[np.float32] | Non
     flip = e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0] < 0
     f[flip] = f[flip][:, [0, 2, 1]]
     f = f.astype(np.int32)
-    normals = _vertex_normals(v, f)
     albedo = np.concatenate(alb).astype(np.float32) if len(alb) == len(levels) else None
-    return Mesh(vertices=v, faces=f, vertex_normals=normals), albedo
+    return Mesh(vertices=v, faces=f, vertex_normals=np.concatenate(normals)), albedo
 
 
 def _level_faces(idx: NDArray[np.int64], finer: NDArray[np.int64] | None) -> NDArray[np.int64]:
@@ -217,15 +265,3 @@ def _level_faces(idx: NDArray[np.int64], finer: NDArray[np.int64] | None) -> NDA
     out = np.concatenate([np.stack([a[plain], b[plain], d[plain]], -1), np.stack([b[plain], c[plain], d[plain]], -1),
                           np.asarray(seam, dtype=np.int64).reshape(-1, 3)])
     return out
-
-
-def _vertex_normals(v: NDArray, f: NDArray) -> NDArray[np.float32]:
-    """Area-weighted vertex normals (up)."""
-    e1 = v[f[:, 1]] - v[f[:, 0]]
-    e2 = v[f[:, 2]] - v[f[:, 0]]
-    fn = np.cross(e1, e2)
-    n = np.zeros_like(v)
-    for k in range(3):
-        np.add.at(n, f[:, k], fn)
-    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-30)
-    return n.astype(np.float32)
