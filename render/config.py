@@ -144,3 +144,8 @@ class RenderConfig(Section):
     """Side of the terrain patch ``lunarsim render`` builds around the view target [m]."""
     patch_resolution_m: float = Field(8.0, gt=0.0)
     """Grid spacing of that patch [m]."""
+    terrain_lod: Literal["auto", "patch", "clipmap"] = "auto"
+    """Terrain of ``lunarsim render``: one patch; a clipmap (that patch as the finest level, the
+    cell doubling per level, out to the farthest ground the image border sees, to the horizon
+    for a near-horizon view: lunarsim.terrain.clipmap); auto: the clipmap when the view reaches
+    beyond the patch (oblique views), else the patch."""

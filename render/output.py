@@ -1,4 +1,4 @@
-"""Single-scenario rendering for ``lunarsim render``: world patch, pose, files.
+"""Single-scenario rendering for ``lunarsim render``: world patch (or clipmap), pose, files.
 
 Files per frame ``k`` (in the output directory):
 
@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 
 from lunarsim.errors import OutputError
+from lunarsim.frames import SiteFrame
 
 from .camera import Pose
 from .labels import write_labels_csv
@@ -124,18 +125,17 @@ def render_scenario(scenario: Any, out_dir: Path, *, frames: int = 1) -> dict:
     lon = math.radians(view.target_lon_deg if view.target_lon_deg is not None else tc.site_lon_deg)
     t0 = time.perf_counter()
     world = World(tc, scenario.seed, body=scenario.body.body())
-    patch = world.patch((lat, lon), rc.patch_extent_m, rc.patch_resolution_m)
+    ground = float(world.height_at(np.array([lat]), np.array([lon]), rc.patch_resolution_m)[0])
+    horiz = np.array([math.sin(view.azimuth), math.cos(view.azimuth), 0.0])
+    poses = [Pose.from_view(np.array([0.0, 0.0, ground]) + k * view.step_m * horiz, view.altitude_m,
+                            view.off_nadir, view.azimuth) for k in range(frames)]  # fmt: skip
+    patch = _terrain(world, (lat, lon), poses, scenario, site_height_m=ground)
     catalog = world.patch_catalog(patch)
     t_terrain = time.perf_counter() - t0
     renderer = Renderer(scenario, patch, catalog=catalog)
     t_build = time.perf_counter() - t0 - t_terrain
-    ny, nx = patch.heights.shape
-    ground = float(patch.heights[ny // 2, nx // 2])
-    horiz = np.array([math.sin(view.azimuth), math.cos(view.azimuth), 0.0])
     files, seeds, times = [], [], []
-    for k in range(frames):
-        target = np.array([0.0, 0.0, ground]) + k * view.step_m * horiz
-        pose = Pose.from_view(target, view.altitude_m, view.off_nadir, view.azimuth)
+    for k, pose in enumerate(poses):
         t1 = time.perf_counter()
         fr = renderer.render_frame(pose, frame=k)
         times.append(time.perf_counter() - t1)
@@ -163,4 +163,45 @@ def render_scenario(scenario: Any, out_dir: Path, *, frames: int = 1) -> dict:
         "terrain_s": round(t_terrain, 3), "scene_build_s": round(t_build, 3),
         "frame_s": [round(t, 3) for t in times],
         "craters_in_catalog": len(catalog), "triangles": int(len(renderer.mesh.faces)),
+        "terrain_levels": len(getattr(patch, "levels", [patch])),
     }  # fmt: skip
+
+
+def _terrain(world, center, poses, scenario, *, site_height_m: float = 0.0):
+    """The terrain of ``lunarsim render``: the patch ``render.patch_extent_m`` x
+    ``render.patch_resolution_m`` around the target, or, when the views reach beyond it
+    (``render.terrain_lod``: auto) or always (clipmap), a clipmap of such patches with the
+    cell doubling per level out to the farthest ground the image border sees (to the
+    horizon and beyond it by terrain.clipmap.HORIZON_RELIEF_M of relief)."""
+    from lunarsim.terrain.clipmap import build_clipmap, view_reach
+
+    from .camera import Camera
+
+    rc = scenario.render
+    res, extent = rc.patch_resolution_m, rc.patch_extent_m
+    if rc.terrain_lod == "patch":
+        return world.patch(center, extent, res)
+    site = SiteFrame.at_latlon(*center, body=world.body)
+    cam = Camera.from_config(scenario.camera)
+    rays_cam = cam.unproject(_border_pixels(cam.width, cam.height))
+    reach = 0.0
+    for pose in poses:
+        pf_from_cam = pose.pf_from_cam(site)
+        r, _ = view_reach(pose.position_pf(site), pf_from_cam.apply(rays_cam), site.origin_pf,
+                              world.radius_m + site_height_m)
+        reach = max(reach, r)
+    if rc.terrain_lod == "auto" and reach <= 0.5 * extent:
+        return world.patch(center, extent, res)
+    cells = max(8, 4 * math.ceil(extent / res / 4))
+    clip = build_clipmap(world, center, res, cells, 2.0 * reach)
+    log.info("terrain: clipmap of %d levels (%d cells at %.3g m doubling), reach %.0f m",
+             len(clip.levels), cells, res, reach)
+    return clip
+
+
+def _border_pixels(width: int, height: int, n: int = 17) -> np.ndarray:
+    """Pixel positions along the image border (outer pixel edges)."""
+    u = np.linspace(-0.5, width - 0.5, n)
+    v = np.linspace(-0.5, height - 0.5, n)
+    return np.concatenate([np.column_stack([u, np.full(n, -0.5)]), np.column_stack([u, np.full(n, height - 0.5)]),
+                           np.column_stack([np.full(n, -0.5), v]), np.column_stack([np.full(n, width - 0.5), v])])
