@@ -413,7 +413,26 @@ class PatchScheduleConfig(Section):
     min_resolution_m: float = Field(0.0625, gt=0.0)
     """Finest cell ever used [m] (the last metres of a descent), rounded up to a power of two."""
     horizon_range_factor: float = Field(3.0, ge=1.0, le=100.0)
-    """Rays above the horizon are clipped at this many times the boresight range."""
+    """Single patches: rays above the horizon are clipped at this many times the boresight
+    range (a clipmap reaches the horizon instead)."""
+    lod: Literal["auto", "patch", "clipmap"] = "auto"
+    """Terrain of a frame: one patch; a clipmap (lunarsim.terrain.clipmap: the patch cell at the
+    boresight's ground point as the finest level, ``clipmap_cells`` across, the cell doubling
+    per level out to the farthest ground the image border sees, the horizon included); auto: a
+    clipmap for oblique views (slant ranges across the image border differ by more than
+    ``clipmap_range_ratio``, or part of it sees the sky), else a patch."""
+    clipmap_cells: int = Field(1024, ge=16, le=8192)
+    """Cells across each clipmap level (a multiple of 4)."""
+    clipmap_range_ratio: float = Field(2.0, gt=1.0)
+    """auto: longest / shortest slant range to the ground across the image border beyond which
+    a frame gets a clipmap."""
+
+    @field_validator("clipmap_cells")
+    @classmethod
+    def _multiple_of_4(cls, v: int) -> int:
+        if v % 4:
+            raise ValueError(f"clipmap_cells = {v}: expected a multiple of 4")
+        return v
 
 
 class OutputConfig(Section):

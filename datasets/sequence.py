@@ -6,15 +6,19 @@ image time ``t_k`` (:func:`~lunarsim.datasets.trajectory.image_times`):
 1. the camera poses at shutter open (``t_k``) and close (``t_k + exposure``) come from the
    truth trajectory (motion blur integrates between them in the renderer's Python sensor);
 2. the frame's footprint is the ground seen through the image border from both poses, on
-   the reference sphere at the site height; rays above the horizon are clipped at
-   ``horizon_range_factor`` x the boresight range (the patch then ends there: black space
-   beyond);
+   the reference sphere at the site height; for a single patch, rays above the horizon are
+   clipped at ``horizon_range_factor`` x the boresight range;
 3. the **patch schedule** (computed once from the whole trajectory, so frame k's patch is a
    function of the scenario and k alone — any worker, any order): the cell size is
    ``resolution_factor`` x the ground pixel size at the image centre, rounded *down* to a
-   power of two metres (coarsened when the side would exceed ``max_cells``); a patch is
-   reused while it covers the footprint at the same level, else a new one is centred on the
-   footprint;
+   power of two metres. A near-nadir frame gets one patch (coarsened when the side would
+   exceed ``max_cells``), reused while it covers the footprint at the same level, else a new
+   one is centred on the footprint. An oblique frame (``patches.lod``: slant ranges across
+   the image border differ by more than ``clipmap_range_ratio``, or the border sees the sky)
+   gets a clipmap (:mod:`lunarsim.terrain.clipmap`): that cell at the boresight's ground
+   point, ``clipmap_cells`` across, the cell doubling per level out to the farthest ground
+   the border sees (to the horizon and the relief beyond it), reused while the boresight
+   stays in the central half of its finest level and the view within its coarsest;
 4. the patch (from the deterministic :class:`~lunarsim.terrain.World`) is rendered with the
    Sun fixed in the planet-fixed frame (the illumination section, at the terrain site);
 5. the sensor turns radiance into DN (temporal noise seeded by frame index; auto-exposure
@@ -96,12 +100,30 @@ def available_memory_bytes() -> int | None:
 
 @dataclass(frozen=True)
 class PatchSpec:
-    """One terrain patch of the schedule."""
+    """One terrain patch of the schedule: a single patch (``levels`` 1) or a clipmap whose
+    finest level is ``extent_m`` x ``resolution_m`` (``levels`` of ``cells`` cells, the cell
+    doubling per level)."""
 
     index: int
     center_pf: tuple[float, float, float]
     extent_m: float
     resolution_m: float
+    levels: int = 1
+    cells: int = 0
+
+    @property
+    def side_m(self) -> float:
+        """Side of the whole terrain (the coarsest level) [m]."""
+        return self.extent_m * 2 ** (self.levels - 1)
+
+    def build(self, world):
+        """The patch (HeightPatch) or clipmap (Clipmap) of this spec."""
+        center = np.asarray(self.center_pf)
+        if self.levels == 1:
+            return world.patch(center, self.extent_m, self.resolution_m)
+        from lunarsim.terrain.clipmap import build_clipmap
+
+        return build_clipmap(world, center, self.resolution_m, self.cells, self.side_m)
 
 
 @dataclass(frozen=True)
@@ -114,6 +136,11 @@ class FramePlan:
     footprint_radius_m: float
     ground_pixel_m: float
     patch: int
+
+
+def patch_shape(patch) -> tuple[int, int]:
+    """Nodes (ny, nx) of a patch, or of each level of a clipmap."""
+    return getattr(patch, "levels", [patch])[0].heights.shape
 
 
 def _unit(v: NDArray) -> NDArray:
@@ -223,14 +250,14 @@ class SequenceProducer:
         if cached is None or cached[0] != spec.index:
             ctx["renderer"] = None  # free the old scene first
             world = plan["world"]
-            patch = world.patch(np.asarray(spec.center_pf), spec.extent_m, spec.resolution_m)
+            patch = spec.build(world)
             catalog = world.patch_catalog(patch)
             il = scenario.illumination
             sun = Sun.from_pf(plan["sun_dir_pf"], patch.site, distance_au=il.sun_distance_au,
                               model=il.sun_model)  # fmt: skip
             r = Renderer(scenario, patch, camera=ctx["camera"], sun=sun, catalog=catalog)
-            log.info("patch %d: %.0f m at %.3g m (%d x %d nodes, %d craters)", spec.index,
-                     spec.extent_m, spec.resolution_m, *patch.heights.shape, len(catalog))  # fmt: skip
+            log.info("patch %d: %.0f m from %.3g m (%d level(s) of %d x %d nodes, %d craters)", spec.index,
+                     spec.side_m, spec.resolution_m, spec.levels, *patch_shape(patch), len(catalog))  # fmt: skip
             ctx["renderer"] = (spec.index, r, catalog, patch)
         return ctx["renderer"]
 
@@ -347,9 +374,10 @@ def _sequence_catalog(scenario, plan):
     parts = []
     for spec in (plan["patches"][i] for i in sorted({f.patch for f in frames})):
         g = min(f.ground_pixel_m for f in frames if f.patch == spec.index)
-        d_min = max(scenario.render.label_min_diameter_px * g, scenario.terrain.craters.d_min_m)
-        parts.append(world.catalog(np.asarray(spec.center_pf), spec.extent_m / math.sqrt(2.0),
-                                   min_diameter_m=d_min))  # fmt: skip
+        for k in range(spec.levels):  # a clipmap level k is seen with pixels ~2^k coarser
+            d_min = max(scenario.render.label_min_diameter_px * g * 2**k, scenario.terrain.craters.d_min_m)
+            parts.append(world.catalog(np.asarray(spec.center_pf), spec.extent_m * 2**k / math.sqrt(2.0),
+                                       min_diameter_m=d_min))  # fmt: skip
     cat = CraterCatalog.concatenate(parts)
     _, first = np.unique(np.asarray(cat.id), return_index=True)
     return cat.subset(first)  # sorted by id
@@ -407,6 +435,8 @@ def _check_above_ground(scenario, traj, times, radius_m: float) -> None:
 
 def _schedule(scenario, traj, times, camera, radius_m: float):
     """Footprints and the greedy, deterministic patch schedule (module docstring, step 3)."""
+    from lunarsim.terrain.clipmap import levels_for, view_reach
+
     cfg = scenario.output.patches
     expo = scenario.max_exposure_s
     pix = border_pixels(camera.width, camera.height)
@@ -415,29 +445,52 @@ def _schedule(scenario, traj, times, camera, radius_m: float):
     n = len(times)
     frames: list[FramePlan] = []
     patches: list[PatchSpec] = []
+    finest = 2.0 ** math.ceil(math.log2(cfg.min_resolution_m))
     for k in range(n):
-        pts, ranges = [], []
+        pts, ranges, slant, missed = [], [], [], False
         for j in (k, k + n):
             dirs = rot[j].apply(rays_cam)
             bore = rot[j].apply([0.0, 0.0, 1.0])
             p_c, hit_c = ground_points(pos[j], bore[None], radius_m, np.inf)
             r_c = float(np.linalg.norm(p_c[0] - pos[j])) if hit_c[0] else float(np.linalg.norm(pos[j]) - radius_m)
             far = max(cfg.horizon_range_factor * r_c, 1.0)
-            p, _ = ground_points(pos[j], dirs, radius_m, far)
+            p, hit = ground_points(pos[j], dirs, radius_m, far)
             pts.append(p)
             ranges.append(r_c)
+            if j == k:
+                bore_pf = p_c[0] if hit_c[0] else None
+            missed |= not bool(hit.all())
+            slant.append(np.linalg.norm(p[hit] - pos[j], axis=1))
         pts = np.concatenate(pts)
-        center = _unit(pts.mean(axis=0)) * radius_m
-        radius = float(np.max(np.linalg.norm(pts - center, axis=1)))
+        slant = np.concatenate(slant)
         g = min(ranges) / max(camera.fx, camera.fy)
-        finest = 2.0 ** math.ceil(math.log2(cfg.min_resolution_m))
         res = max(2.0 ** math.floor(math.log2(max(g * cfg.resolution_factor, 1e-9))), finest)
-        extent = 2.0 * radius * cfg.margin
-        level = _level(res, extent, cfg)  # the cell this frame's own patch would have
+        oblique = missed or (slant.size > 0 and slant.max() > cfg.clipmap_range_ratio * slant.min())
         spec = patches[-1] if patches else None
-        if spec is None or spec.resolution_m != level or not _covers(spec, pts):
-            spec = PatchSpec(len(patches), tuple(center.tolist()), extent, level)
-            patches.append(spec)
+        if cfg.lod == "clipmap" or (cfg.lod == "auto" and oblique):
+            # centred on the boresight's ground point (the nearest ground seen when it misses)
+            center = bore_pf if bore_pf is not None else pts[int(np.argmin(np.linalg.norm(pts - pos[k], axis=1)))]
+            center = _unit(center) * radius_m
+            radius = float(np.max(np.linalg.norm(pts - center, axis=1)))
+
+            def reach(c, k=k):
+                return max(view_reach(pos[j], rot[j].apply(rays_cam), c, radius_m)[0] for j in (k, k + n))
+
+            cells = min(cfg.clipmap_cells, 4 * ((cfg.max_cells - 1) // 4))
+            if (spec is None or spec.levels == 1 or spec.resolution_m != res or spec.cells != cells
+                    or not _covers(spec, center[None], half=0.25)
+                    or reach(np.asarray(spec.center_pf)) * cfg.margin > 0.5 * spec.side_m):
+                levels = levels_for(reach(center) * cfg.margin, res, cells)
+                spec = PatchSpec(len(patches), tuple(center.tolist()), cells * res, res, levels, cells)
+                patches.append(spec)
+        else:
+            center = _unit(pts.mean(axis=0)) * radius_m
+            radius = float(np.max(np.linalg.norm(pts - center, axis=1)))
+            extent = 2.0 * radius * cfg.margin
+            level = _level(res, extent, cfg)  # the cell this frame's own patch would have
+            if spec is None or spec.levels != 1 or spec.resolution_m != level or not _covers(spec, pts):
+                spec = PatchSpec(len(patches), tuple(center.tolist()), extent, level)
+                patches.append(spec)
         frames.append(FramePlan(float(times[k]), expo, center, radius, g, spec.index))
     return frames, patches
 
@@ -449,10 +502,11 @@ def _level(res: float, extent: float, cfg) -> float:
     return res
 
 
-def _covers(spec: PatchSpec, pts: NDArray) -> bool:
+def _covers(spec: PatchSpec, pts: NDArray, half: float = 0.5) -> bool:
+    """Whether the points lie within ``half`` x the (finest level's) side of the centre."""
     site = SiteFrame.at_pf(np.asarray(spec.center_pf))
     local = site.from_pf(pts)
-    return bool(np.all(np.abs(local[:, :2]) <= 0.5 * spec.extent_m))
+    return bool(np.all(np.abs(local[:, :2]) <= half * spec.extent_m))
 
 
 #: output.layers name -> GroundTruth attribute written masked (NaN where the ray misses).
@@ -518,7 +572,8 @@ def _record(fp, exposure, p_open, p_close, site, patch, plan, renderer, pidx) ->
         "ground_pixel_m": fp.ground_pixel_m,
         "patch": int(pidx),
         "patch_resolution_m": spec.resolution_m,
-        "patch_extent_m": spec.extent_m,
+        "patch_extent_m": spec.side_m,
+        "patch_levels": spec.levels,
         "patch_origin_pf_m": site.origin_pf,
         "q_pf_from_site": _quat(site.pf_from_site),
     }

@@ -151,3 +151,24 @@ def test_auto_exposure_meters_the_previous_frame(tmp_path):
     # 0.1 s later the scene is nearly the same: frame 1's percentile lands near the target.
     p = np.percentile(ds[1].image, cfg.auto_exposure.target_percentile) - cfg.black_level_dn
     assert p == pytest.approx(target_dn(cfg) - cfg.black_level_dn, rel=0.1)
+
+
+def test_oblique_frame_gets_a_clipmap_to_the_horizon_at_the_frame_resolution(tmp_path):
+    # The demo camera pointed at the site (attitude target) 48 deg off-nadir from 1.7 km: the
+    # border's slant ranges differ by more than clipmap_range_ratio, so the frame gets nested
+    # levels, fine at the boresight and out to everything the border sees. Before: one patch
+    # covering the whole footprint, coarsened to fit max_cells (64 m cells for a 17 m pixel)
+    # or, at full size, minutes of terrain.
+    sets = ["trajectory.attitude.kind=target", "trajectory.images.start_s=714.3", "trajectory.images.count=1",
+            "camera.width_px=48", "camera.height_px=48", "render.spp=1", "output.layers=[radiance,range]",
+            "output.patches.max_cells=129", "terrain.craters.d_min_m=20", "trajectory.sensors.altimeter.enabled=false"]
+    sc = load_scenario(DEMO_SCENARIO, sets)
+    generate(sc, tmp_path / "obl", workers=1, progress=False)
+    fr = open_dataset(tmp_path / "obl")[0]
+    rec, cfg = fr.record, sc.output.patches
+    assert rec["patch_levels"] >= 2
+    # the finest cell follows the boresight ground pixel, not the far edge of the footprint
+    assert cfg.resolution_factor * rec["ground_pixel_m"] / 2 < rec["patch_resolution_m"]
+    assert rec["patch_resolution_m"] <= cfg.resolution_factor * rec["ground_pixel_m"]
+    assert rec["patch_extent_m"] == rec["patch_resolution_m"] * 128 * 2 ** (rec["patch_levels"] - 1)
+    assert np.isfinite(fr.layers["range"]).all()  # terrain in every pixel: no patch edge in view
