@@ -326,12 +326,15 @@ def score_frame(detections: CraterDetections, labels, *, setting: str = "strict"
     # identification
     cid = d.catalog_id
     ided = cid >= 0
-    truth_id = np.where(dlab >= 0, lab["crater_id"][lord][np.maximum(dlab, 0)], -1)
+    truth_id = np.full(len(d), -1, np.int64)  # no labels: nothing to index (issue 11 item 2)
+    truth_id[dlab >= 0] = lab["crater_id"][lord][dlab[dlab >= 0]]
     correct = ided & (dlab >= 0) & (truth_id == cid)
     # back to the callers' order
     inv_d = np.empty_like(dord)
     inv_d[dord] = np.arange(dord.size)
-    st_out, dl_out = status[inv_d], np.where(dlab[inv_d] >= 0, lord[np.maximum(dlab[inv_d], 0)], -1)
+    st_out, dl_out = status[inv_d], np.full(len(d), -1, np.int64)
+    hit_out = dlab[inv_d] >= 0
+    dl_out[hit_out] = lord[dlab[inv_d][hit_out]]
     care_out = np.empty(len(lab), bool)
     care_out[lord] = care
     found_out = np.empty(len(lab), bool)

@@ -208,3 +208,15 @@ def test_order_invariance(scene):
     np.testing.assert_array_equal(cid0, cid1)
     assert s0.tp + s0.fp + s0.ignored == len(d)
     assert s0.tp + s0.fn == int(lab["visible"][lab["diameter_px"] >= 10].sum())
+
+
+@pytest.mark.parametrize("catalog_id", [-1, 7])
+def test_frame_without_labels_scores_every_detection_as_fp(catalog_id):
+    # issue 11 item 2: zero labels and any detection raised IndexError in score_frame
+    empty = labels([], [], [])
+    s = score_frame(dets([50, 80], [50, 90], [10, 6], catalog_id=catalog_id), empty)
+    assert (s.tp, s.fp, s.fn, s.ignored, s.n_labels) == (0, 2, 0, 0, 0)
+    np.testing.assert_array_equal(s.det_label, [-1, -1])
+    assert s.rates()["false_detection_rate"] == 1.0 and math.isnan(s.rates()["detection_rate"])
+    out = summarise([s])
+    assert out["fp"] == 2 and sum(b["fp"] for b in out["by_diameter_px"]) == 2
