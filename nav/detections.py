@@ -18,7 +18,7 @@ column / key     type      required   meaning
 ``angle_rad``    float     no (0)     major-axis direction from +u towards +v [rad]; any
                                       value, stored modulo pi in [0, pi)
 ``confidence``   float     no (1)     detector score, finite (higher = more confident)
-``catalog_id``   int       no (-1)    catalog crater id assigned by an identification step
+``catalog_id``   int64     no (-1)    catalog crater id assigned by an identification step
                                       (-1: not identified)
 ===============  ========  =========  ===================================================
 
@@ -30,7 +30,9 @@ line; empty lines and lines starting with ``#`` are skipped. JSON::
                      "angle_rad": 0.3, "confidence": 0.9}, ...]}
 
 (``schema``, ``version`` and ``frame`` are optional; a bare list of detection objects is also
-accepted.) A malformed file raises :class:`~lunarsim.errors.InputError` naming the file, the
+accepted.) ``frame``, when present, must name the frame the file is scored for (``lunarsim score``
+reads ``000012.json`` for frame 12): the integer 12 or a decimal string such as ``"000012"``;
+another value is an error. ``catalog_id`` must fit int64. A malformed file raises :class:`~lunarsim.errors.InputError` naming the file, the
 line and the field.
 """
 
@@ -109,8 +111,10 @@ class CraterDetections:
             "angle_rad": _f64(self.angle_rad, n),
             "confidence": _f64(1.0 if self.confidence is None else self.confidence, n),
         }
-        cid = -1 if self.catalog_id is None else self.catalog_id
-        cols["catalog_id"] = np.broadcast_to(np.asarray(cid, dtype=np.int64).reshape(-1), (n,)).copy()
+        cid = _int64_ids(-1 if self.catalog_id is None else self.catalog_id, "catalog_id")
+        if cid.size not in (1, n):
+            raise InputError(f"catalog_id: expected {n} values, got {cid.size}")
+        cols["catalog_id"] = np.broadcast_to(cid, (n,)).copy()
         for name, col in cols.items():
             if col.shape != (n,):
                 raise InputError(f"{name}: expected {n} values, got shape {col.shape}")
@@ -239,8 +243,12 @@ class CraterDetections:
         return _from_rows(path, rows)
 
     @classmethod
-    def from_json(cls, path: str | Path) -> CraterDetections:
-        """Read the JSON form (see the module docstring); errors name file, line and field."""
+    def from_json(cls, path: str | Path, *, frame: int | None = None) -> CraterDetections:
+        """Read the JSON form (see the module docstring); errors name file, line and field.
+
+        ``frame``: the frame index the file is read for; a ``frame`` key naming another
+        frame is an error.
+        """
         path = Path(path)
         text = _read_text(path)
         try:
@@ -258,23 +266,29 @@ class CraterDetections:
         else:
             dets = doc
         if not isinstance(dets, list):
-            raise InputError(f"{path}: detections = {type(dets).__name__}: expected a list of objects")
+            raise InputError(f"{path}: detections is {_json_kind(dets)}: expected a list of detection objects")
         rows = []
         for i, rec in enumerate(dets):
             line = getattr(rec, "line", None)
             if not isinstance(rec, dict):
-                raise InputError(f"{path}: detections[{i}] = {rec!r}: expected an object with {', '.join(REQUIRED)}")
+                raise InputError(f"{path}: detections[{i}] is {_json_kind(rec)}: expected an object with "
+                                 f"{', '.join(REQUIRED)}")
             rows.append((line, {k: v for k, v in rec.items()}))
+        if frame is not None and isinstance(doc, dict) and "frame" in doc:
+            _check_frame(path, doc["frame"], frame)
         return _from_rows(path, rows, json_mode=True)
 
     @classmethod
-    def read(cls, path: str | Path) -> CraterDetections:
-        """Read a ``.csv`` or ``.json`` detection file (chosen by the suffix)."""
+    def read(cls, path: str | Path, *, frame: int | None = None) -> CraterDetections:
+        """Read a ``.csv`` or ``.json`` detection file (chosen by the suffix).
+
+        ``frame``: the frame index the file is read for (checked against a JSON ``frame``).
+        """
         suffix = Path(path).suffix.lower()
         if suffix == ".csv":
             return cls.from_csv(path)
         if suffix == ".json":
-            return cls.from_json(path)
+            return cls.from_json(path, frame=frame)
         raise bad_value_at_file(path)
 
     def write(self, path: str | Path) -> None:
@@ -286,6 +300,38 @@ class CraterDetections:
             self.to_json(path)
         else:
             raise bad_value_at_file(path)
+
+
+INT64_MIN, INT64_MAX = -(2**63), 2**63 - 1
+INT64_RANGE = f"an integer in the int64 range [{INT64_MIN}, {INT64_MAX}]"
+FLOAT_EXACT_INT = 2**53  # float64 holds every integer up to this exactly
+
+
+def _int64_ids(x, name: str) -> np.ndarray:
+    """(K,) int64 from integer-valued input, exactly, or InputError naming the first bad value.
+
+    Lists are inspected element by element (numpy would turn ``[7, 2**63]`` into float64 and
+    ``[7, 2**64]`` into objects); floats must be integral and below 2**53 in magnitude.
+    """
+    a = np.asarray(x) if isinstance(x, np.ndarray) else np.asarray(x, dtype=object)
+    a = a.reshape(-1)
+    if a.dtype.kind in "ib" or (a.dtype.kind == "u" and a.dtype.itemsize < 8):
+        return a.astype(np.int64)
+    out = np.empty(a.size, np.int64)
+    for i, v in enumerate(a.tolist()):
+        if isinstance(v, float):
+            if not (math.isfinite(v) and v.is_integer()):
+                raise bad_value_at(name, i, v, "an integer")
+            if abs(v) > FLOAT_EXACT_INT:
+                raise bad_value_at(name, i, v, f"{INT64_RANGE}, given as an integer (a float holds integers "
+                                   f"exactly only up to 2**53)")
+            v = int(v)
+        if isinstance(v, bool) or not isinstance(v, int):
+            raise bad_value_at(name, i, v, "an integer")
+        if not INT64_MIN <= v <= INT64_MAX:
+            raise bad_value_at(name, i, v, INT64_RANGE)
+        out[i] = v
+    return out
 
 
 def bad_value_at(name: str, index: int, value, allowed: str) -> InputError:
@@ -313,6 +359,30 @@ def _write_text(path: str | Path, text: str) -> None:
         tmp.replace(path)
     except OSError as e:
         raise OutputError(f"{path}: cannot write detections: {e}") from None
+
+
+def _json_kind(x) -> str:
+    """What a decoded JSON value is, in JSON's terms (never a Python class name)."""
+    if x is None:
+        return "null"
+    if isinstance(x, bool):
+        return f"a boolean ({'true' if x else 'false'})"
+    if isinstance(x, int | float):
+        return f"a number ({x!r})"
+    if isinstance(x, str):
+        return f"a string ({x!r})"
+    if isinstance(x, list):
+        return "a list"
+    return "an object"
+
+
+def _check_frame(path: Path, value, index: int) -> None:
+    """A JSON ``frame`` must name frame ``index``: that integer or its decimal string ('000012')."""
+    ok = (isinstance(value, int) and not isinstance(value, bool) and value == index) or (
+        isinstance(value, str) and value.strip().isdecimal() and int(value) == int(index))
+    if not ok:
+        raise InputError(f"{path}: frame = {value!r} contradicts the file, which is read for frame {index}: "
+                         f"expected {index} (or {index:06d}) or no 'frame' key")
 
 
 class _LineDict(dict):
@@ -349,7 +419,12 @@ def _number(path: Path, line, where: str, key: str, value, *, integer: bool = Fa
     if integer and isinstance(x, float):
         if not float(x).is_integer():
             raise InputError(f"{loc}: {where}{key} = {value!r}: expected an integer")
+        if abs(x) > FLOAT_EXACT_INT:
+            raise InputError(f"{loc}: {where}{key} = {value!r}: expected {INT64_RANGE} written as an integer "
+                             "(a float holds integers exactly only up to 2**53)")
         x = int(x)
+    if integer and not INT64_MIN <= x <= INT64_MAX:
+        raise InputError(f"{loc}: {where}{key} = {value!r}: expected {INT64_RANGE}")
     if not integer and not math.isfinite(x):
         raise InputError(f"{loc}: {where}{key} = {value!r}: expected a finite number")
     if key in ("a_px", "b_px") and not x > 0:

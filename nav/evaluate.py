@@ -236,7 +236,7 @@ def score_dataset(path: str | Path, *, detector: str = "baseline", config: NavCo
             dets = base.detect(frame.image, frame_meta(frame.record, ds.scenario))
             dt = time.perf_counter() - t0
         else:
-            dets, dt = CraterDetections.read(detection_file(ext, frame.index)), math.nan
+            dets, dt = CraterDetections.read(detection_file(ext, frame.index), frame=frame.index), math.nan
         extra: dict[str, Any] = {}
         res = None
         if match:

@@ -140,3 +140,65 @@ def test_sun_direction_in_image():
 
 def test_detector_protocol():
     assert isinstance(BaselineDetector(), Detector)
+
+
+# -- issue 11 item 5: interface defects -------------------------------------------------------
+
+
+def test_json_frame_must_agree_with_the_frame_it_is_read_for(tmp_path):
+    doc = '{"frame": "%s", "detections": [{"u_px": 1, "v_px": 2, "a_px": 3, "b_px": 3}]}'
+    p = _write(tmp_path / "000012.json", doc % "000013")
+    with pytest.raises(InputError) as e:
+        CraterDetections.read(p, frame=12)
+    msg = str(e.value)
+    assert "000012.json" in msg and "'000013'" in msg and "12" in msg
+    for ok in ("000012", "12"):
+        assert len(CraterDetections.read(_write(p, doc % ok), frame=12)) == 1
+    assert len(CraterDetections.read(_write(p, doc.replace('"frame": "%s", ', "")), frame=12)) == 1
+    with pytest.raises(InputError, match="frame = 'img'"):
+        CraterDetections.read(_write(p, doc % "img"), frame=12)
+    assert len(CraterDetections.read(_write(p, doc % "img"))) == 1  # no frame asked for: not checked
+    # CSV carries no frame: nothing to check
+    assert len(CraterDetections.read(_write(tmp_path / "000012.csv", "u_px,v_px,a_px,b_px\n1,2,3,3\n"), frame=12)) == 1
+
+
+@pytest.mark.parametrize("value", [2**63, 2**64, -(2**63) - 1, 10**30])
+@pytest.mark.parametrize("suffix", [".csv", ".json"])
+def test_catalog_id_beyond_int64_is_an_input_error(tmp_path, suffix, value):
+    if suffix == ".csv":
+        p = _write(tmp_path / "f.csv", f"u_px,v_px,a_px,b_px,catalog_id\n1,2,3,3,7\n1,2,3,3,{value}\n")
+    else:
+        p = _write(tmp_path / "f.json", '{"detections": [\n{"u_px": 1, "v_px": 2, "a_px": 3, "b_px": 3, "catalog_id": 7},\n'
+                   '{"u_px": 1, "v_px": 2, "a_px": 3, "b_px": 3, "catalog_id": ' + str(value) + "}]}")
+    with pytest.raises(InputError) as e:
+        CraterDetections.read(p)
+    msg = str(e.value)
+    assert "f" + suffix in msg and "line 3" in msg and f"catalog_id = {value}" in msg.replace("'", "") and "int64" in msg
+    with pytest.raises(InputError, match=r"catalog_id\[1\].*int64"):
+        CraterDetections.from_arrays([1, 2], [1, 2], [1, 1], [1, 1], catalog_id=[7, value])
+    # the extremes of int64 are kept exactly
+    big = 2**63 - 1
+    d = CraterDetections.from_arrays([1, 2], [1, 2], [1, 1], [1, 1], catalog_id=[big, -(2**63)])
+    assert d.catalog_id.tolist() == [big, -(2**63)]
+
+
+def test_catalog_id_array_must_hold_integers():
+    with pytest.raises(InputError, match=r"catalog_id\[0\] = 4.5"):
+        CraterDetections.from_arrays([1], [1], [1], [1], catalog_id=[4.5])
+    assert CraterDetections.from_arrays([1], [1], [1], [1], catalog_id=[4.0]).catalog_id.tolist() == [4]
+
+
+@pytest.mark.parametrize("value, shown", [('{"u_px": 1}', "an object"), ('"abc"', "a string"), ("3", "a number"),
+                                          ("null", "null")])
+def test_json_type_errors_use_json_terms(tmp_path, value, shown):
+    p = _write(tmp_path / "d.json", '{"detections": ' + value + "}")
+    with pytest.raises(InputError) as e:
+        CraterDetections.read(p)
+    msg = str(e.value)
+    assert "_LineDict" not in msg and "dict" not in msg and f"detections is {shown}" in msg and "list" in msg
+    p = _write(tmp_path / "d.json", '{"detections": [' + value + "]}")
+    if value.startswith("{"):
+        return
+    with pytest.raises(InputError) as e:
+        CraterDetections.read(p)
+    assert f"detections[0] is {shown}" in str(e.value) and "object" in str(e.value)

@@ -78,3 +78,17 @@ def test_detect_cli(tmp_path, capsys):
     assert ov.shape == (160, 160, 3) and (ov[..., 0] == 255).any()
     assert main(["detect", str(tmp_path / "missing.png")]) == 2
     assert "missing.png" in capsys.readouterr().err
+
+
+def test_detection_file_naming_another_frame_is_an_error(dataset, tmp_path, capsys):
+    # issue 11 item 5: a JSON 'frame' contradicting the file name scored silently
+    ds = lds.open(dataset)
+    ext = tmp_path / "dets"
+    ext.mkdir()
+    for f in ds:
+        lab = f.labels
+        d = CraterDetections.from_arrays(lab["u_px"], lab["v_px"], lab["a_px"], lab["b_px"])
+        d.to_json(ext / f"{f.index:06d}.json", frame=f"{(f.index + 1) % len(ds):06d}" if f.index == 1 else str(f.index))
+    assert main(["score", str(dataset), "--detector", str(ext), "-o", str(tmp_path / "r"), "--no-plots"]) == 2
+    err = capsys.readouterr().err
+    assert "000001.json" in err and "frame = '000002'" in err and "frame 1" in err and "Traceback" not in err
