@@ -111,7 +111,7 @@ class CraterDetections:
             "angle_rad": _f64(self.angle_rad, n),
             "confidence": _f64(1.0 if self.confidence is None else self.confidence, n),
         }
-        cid = _int64_ids(-1 if self.catalog_id is None else self.catalog_id, "catalog_id")
+        cid = as_int64_ids(-1 if self.catalog_id is None else self.catalog_id, "catalog_id")
         if cid.size not in (1, n):
             raise InputError(f"catalog_id: expected {n} values, got {cid.size}")
         cols["catalog_id"] = np.broadcast_to(cid, (n,)).copy()
@@ -307,7 +307,7 @@ INT64_RANGE = f"an integer in the int64 range [{INT64_MIN}, {INT64_MAX}]"
 FLOAT_EXACT_INT = 2**53  # float64 holds every integer up to this exactly
 
 
-def _int64_ids(x, name: str) -> np.ndarray:
+def as_int64_ids(x, name: str) -> np.ndarray:
     """(K,) int64 from integer-valued input, exactly, or InputError naming the first bad value.
 
     Lists are inspected element by element (numpy would turn ``[7, 2**63]`` into float64 and

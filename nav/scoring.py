@@ -51,7 +51,7 @@ from scipy.optimize import linear_sum_assignment
 from lunarsim.errors import InputError
 
 from .config import MatchThresholds, NavConfig
-from .detections import CraterDetections
+from .detections import INT64_MAX, INT64_MIN, INT64_RANGE, CraterDetections, as_int64_ids
 
 LABEL_COLUMNS = ("crater_id", "u_px", "v_px", "a_px", "b_px", "angle_rad", "diameter_px",
                  "rim_visible_fraction", "shadow_fraction", "incidence_deg", "range_m", "visible",
@@ -95,7 +95,10 @@ class CraterLabels:
         cols["a_px"], cols["b_px"] = a.astype(np.float64), b.astype(np.float64)
         cols["diameter_px"] = (2.0 * np.sqrt(cols["a_px"] * cols["b_px"]) if d is None else d.astype(np.float64))
         cid = get("crater_id")
-        cols["crater_id"] = np.arange(n, dtype=np.int64) if cid is None else cid.astype(np.int64)
+        try:
+            cols["crater_id"] = np.arange(n, dtype=np.int64) if cid is None else as_int64_ids(cid, "crater_id")
+        except InputError as e:
+            raise InputError(f"{source}: {e}") from None
         vis = get("visible")
         cols["visible"] = np.ones(n, bool) if vis is None else _as_bool(vis, source)
         for k in ("angle_rad", "incidence_deg", "rim_visible_fraction", "shadow_fraction", "range_m",
@@ -118,7 +121,11 @@ class CraterLabels:
         path = Path(path)
         try:
             with path.open(newline="", encoding="utf-8") as f:
-                rows = list(csv.DictReader(f))
+                reader = csv.DictReader(f)
+                rows, lines = [], []
+                for r in reader:
+                    rows.append(r)
+                    lines.append(reader.line_num)
         except OSError as e:
             raise InputError(f"{path}: cannot read crater labels: {e}") from None
         names = rows[0].keys() if rows else []
@@ -127,11 +134,15 @@ class CraterLabels:
             vals = [r[k] for r in rows]
             if k == "visible":
                 table[k] = np.array([str(x).strip().lower() in ("1", "true", "yes") for x in vals])
-                continue
-            try:
-                table[k] = np.array([float(x) for x in vals])
-            except ValueError:
-                continue
+            elif k == "crater_id":  # int64, exactly: float64 merges ids above 2**53
+                table[k] = np.array([_csv_int(path, ln, k, x) for ln, x in zip(lines, vals, strict=True)], dtype=np.int64)
+            elif k in LABEL_COLUMNS:
+                table[k] = np.array([_csv_float(path, ln, k, x) for ln, x in zip(lines, vals, strict=True)])
+            else:  # extra columns (c00.., u_center_px, ...) are kept when numeric
+                try:
+                    table[k] = np.array([float(x) for x in vals])
+                except (TypeError, ValueError):
+                    continue
         if not rows:
             table = {"u_px": np.zeros(0), "v_px": np.zeros(0), "diameter_px": np.zeros(0)}
         return cls.from_table(table, source=str(path))
@@ -153,6 +164,26 @@ class CraterLabels:
     def canonical_order(self) -> np.ndarray:
         c = self.columns
         return np.lexsort((c["b_px"], c["a_px"], c["v_px"], c["u_px"], c["crater_id"]))
+
+
+def _csv_int(path: Path, line: int, key: str, text) -> int:
+    try:
+        v = int(str(text).strip())
+    except ValueError:
+        raise InputError(f"{path}, line {line}: {key} = {text!r}: expected {INT64_RANGE}") from None
+    if not INT64_MIN <= v <= INT64_MAX:
+        raise InputError(f"{path}, line {line}: {key} = {text!r}: expected {INT64_RANGE}")
+    return v
+
+
+def _csv_float(path: Path, line: int, key: str, text) -> float:
+    s = str(text).strip()
+    if s == "":
+        return math.nan
+    try:
+        return float(s)
+    except ValueError:
+        raise InputError(f"{path}, line {line}: {key} = {text!r}: expected a number") from None
 
 
 def _as_bool(x: np.ndarray, source: str) -> np.ndarray:

@@ -220,3 +220,29 @@ def test_frame_without_labels_scores_every_detection_as_fp(catalog_id):
     assert s.rates()["false_detection_rate"] == 1.0 and math.isnan(s.rates()["detection_rate"])
     out = summarise([s])
     assert out["fp"] == 2 and sum(b["fp"] for b in out["by_diameter_px"]) == 2
+
+
+def test_labels_from_csv_keep_int64_ids_exactly(tmp_path):
+    # issue 11 item 5: ids were parsed as float64, so 4,213 distinct large ids collapsed to 43
+    ids = (2**62 + 3 + np.arange(4213) * 5).astype(np.int64)
+    p = tmp_path / "labels.csv"
+    rows = [f"{i},{k % 100},{k // 100},5,5,10,1" for k, i in enumerate(ids.tolist())]
+    p.write_text("crater_id,u_px,v_px,a_px,b_px,diameter_px,visible\n" + "\n".join(rows) + "\n")
+    lab = CraterLabels.from_csv(p)
+    assert lab["crater_id"].dtype == np.int64 and np.array_equal(lab["crater_id"], ids)
+    assert np.unique(lab["crater_id"]).size == 4213
+    # an identification of one of them is checked against the exact id
+    d = dets([7.0], [3.0], [5.0], catalog_id=[int(ids[307])])
+    assert score_frame(d, lab).tp == 1
+    # ids that are not integers are an error naming the file, line and value
+    p.write_text("crater_id,u_px,v_px,diameter_px\n5,1,1,10\n5.5,1,1,10\n")
+    with pytest.raises(InputError, match=r"labels.csv, line 3: crater_id = '5.5'"):
+        CraterLabels.from_csv(p)
+    p.write_text(f"crater_id,u_px,v_px,diameter_px\n5,1,1,10\n{2**63},1,1,10\n")
+    with pytest.raises(InputError, match=r"line 3: crater_id = '9223372036854775808'.*int64"):
+        CraterLabels.from_csv(p)
+    p.write_text("crater_id,u_px,v_px,diameter_px\n5,1,x,10\n")
+    with pytest.raises(InputError, match=r"line 2: v_px = 'x'"):
+        CraterLabels.from_csv(p)
+    with pytest.raises(InputError, match=r"crater_id\[0\] = 1.5"):
+        CraterLabels.from_table({"crater_id": [1.5], "u_px": [1.0], "v_px": [1.0], "diameter_px": [3.0]})
