@@ -93,13 +93,9 @@ def _detect(args: argparse.Namespace) -> int:
 
 
 def _score(args: argparse.Namespace) -> int:
-    from .evaluate import score_dataset, summary_table, write_results
+    from .evaluate import nav_config, score_dataset, summary_table, write_results
 
-    cfg = None
-    if args.config:
-        from lunarsim.config import load_scenario
-
-        cfg = load_scenario(args.config, args.sets).nav
+    cfg = nav_config(args.dataset, args.config, args.sets)
     if args.max_frames is not None and args.max_frames < 1:
         raise InputError(f"--max-frames = {args.max_frames!r}: expected a positive number of frames")
     match = args.match or args.pose_error_m is not None or args.attitude_error_deg is not None
@@ -134,8 +130,9 @@ def add_parsers(sub) -> None:
     q.add_argument("-o", "--output", required=True, metavar="RESULTS", help="results directory")
     q.add_argument("--config", metavar="CONFIG", default=None,
                    help="scenario YAML whose nav section replaces the dataset's (thresholds, detector)")
-    q.add_argument("--set", dest="sets", action="append", default=[], metavar="PATH=VALUE",
-                   help="override a field of --config, e.g. --set nav.strict.centre_t=0.4")
+    q.add_argument("--set", dest="sets", action="append", default=[], metavar="nav.PATH=VALUE",
+                   help="override a nav field of the dataset's scenario (or of --config), e.g. "
+                   "--set nav.strict.centre_t=0.4 (repeatable)")
     q.add_argument("--max-frames", type=int, default=None, metavar="N", help="score the first N frames only")
     q.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     q.add_argument("--match", action="store_true",

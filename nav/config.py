@@ -193,13 +193,30 @@ class ScoringConfig(Section):
     """Edges of the rim_visible_fraction bins."""
 
 
+#: Defaults of the two settings of REFERENCE.md (strict; lenient = DeepMoon).
+THRESHOLD_DEFAULTS = {"strict": {"centre_t": 0.5, "radius_t": 0.25}, "lenient": {"centre_t": 1.8, "radius_t": 1.0}}
+
+
 class NavConfig(Section):
     """Scoring settings (REFERENCE.md, crater detection / matching metrics) and the detector."""
 
-    strict: MatchThresholds = Field(default_factory=lambda: MatchThresholds(centre_t=0.5, radius_t=0.25))
-    lenient: MatchThresholds = Field(default_factory=lambda: MatchThresholds(centre_t=1.8, radius_t=1.0))
+    strict: MatchThresholds = Field(default_factory=lambda: MatchThresholds(**THRESHOLD_DEFAULTS["strict"]))
+    """Strict match thresholds (default 0.5 / 0.25); a threshold left out keeps its default."""
+    lenient: MatchThresholds = Field(default_factory=lambda: MatchThresholds(**THRESHOLD_DEFAULTS["lenient"]))
+    """Lenient match thresholds (default DeepMoon's 1.8 / 1.0); a threshold left out keeps its default."""
     min_diameter_px: float = Field(10.0, ge=0.0)
     """Labels with diameter_px below this are "don't care" in scoring."""
     detector: DetectorConfig = Field(default_factory=DetectorConfig)
     matching: MatchConfig = Field(default_factory=MatchConfig)
     scoring: ScoringConfig = Field(default_factory=ScoringConfig)
+
+    @model_validator(mode="before")
+    @classmethod
+    def _partial_thresholds(cls, data):
+        """``nav.strict.centre_t=0.4`` alone keeps strict's radius_t (and lenient its own)."""
+        if isinstance(data, dict):
+            for name, default in THRESHOLD_DEFAULTS.items():
+                given = data.get(name)
+                if isinstance(given, dict):
+                    data = {**data, name: {**default, **given}}
+        return data

@@ -180,6 +180,31 @@ def match_frame(dets: CraterDetections, record: dict[str, Any], catalog_pf: _Cat
     return res, truth.position_site
 
 
+def nav_config(dataset: str | Path, config: str | Path | None = None, sets=()) -> NavConfig | None:
+    """The ``nav`` section to score ``dataset`` with (``lunarsim score --config/--set``).
+
+    The scenario is ``config`` (a YAML file) when given, else the dataset's own resolved
+    scenario; ``sets`` (``nav.PATH=VALUE``) override it. Only ``nav.*`` paths are accepted:
+    scoring uses nothing else.
+    """
+    from lunarsim.config import apply_overrides, load_scenario, validate
+
+    for item in sets:
+        path = item.split("=", 1)[0].strip()
+        if not path.startswith("nav."):
+            raise InputError(f"--set {item!r}: {path} is not a nav field; score reads only the nav section "
+                             "of the scenario: expected nav.PATH=VALUE, e.g. nav.strict.centre_t=0.4")
+    if config is not None:
+        return load_scenario(config, sets).nav
+    if not sets:
+        return None
+    import lunarsim.datasets as lds
+
+    ds = lds.open(dataset)
+    tree = apply_overrides(ds.manifest["scenario"], sets)
+    return validate(tree, source=f"{ds.path / 'manifest.json'} scenario with --set").nav
+
+
 def score_dataset(path: str | Path, *, detector: str = "baseline", config: NavConfig | None = None,
                   max_frames: int | None = None, match: bool = False, pose_error_m: float | None = None,
                   attitude_error_deg: float | None = None) -> dict[str, Any]:
@@ -252,6 +277,7 @@ def score_dataset(path: str | Path, *, detector: str = "baseline", config: NavCo
         log.info("frame %d: %d detections, %d labels%s", frame.index, len(dets), len(labels),
                  "" if res is None else f", {res.n_matches} matches ({res.reason or 'fix'})")
     out = {"dataset": str(path), "detector": detector, "frames": scores,
+           "thresholds": {s: getattr(cfg, s).model_dump() for s in SETTINGS},
            "summary": {s: summarise(scores[s], cfg) for s in SETTINGS}}
     if match:
         out["matching"] = {"pose_error_m": pe, "attitude_error_deg": ae}
@@ -276,7 +302,8 @@ def write_results(result: dict[str, Any], out: str | Path, *, plots: bool = True
             w.writerow({k: ("" if isinstance(v, float) and not math.isfinite(v) else v) for k, v in r.items()})
     written.append(p)
     p = out / "summary.json"
-    doc = {"dataset": result["dataset"], "detector": result["detector"], "summary": result["summary"]}
+    doc = {"dataset": result["dataset"], "detector": result["detector"], "thresholds": result["thresholds"],
+           "summary": result["summary"]}
     if "matching" in result:
         doc["matching"] = result["matching"]
     p.write_text(json.dumps(jsonable(doc), indent=1) + "\n", encoding="utf-8")

@@ -92,3 +92,58 @@ def test_detection_file_naming_another_frame_is_an_error(dataset, tmp_path, caps
     assert main(["score", str(dataset), "--detector", str(ext), "-o", str(tmp_path / "r"), "--no-plots"]) == 2
     err = capsys.readouterr().err
     assert "000001.json" in err and "frame = '000002'" in err and "frame 1" in err and "Traceback" not in err
+
+
+def _shifted_detections(dataset, root, shift_frac):
+    """The labels moved by shift_frac * r along u (d^2 / r^2 = shift_frac^2)."""
+    ds = lds.open(dataset)
+    root.mkdir()
+    for f in ds:
+        lab = f.labels
+        r = np.sqrt(lab["a_px"] * lab["b_px"])
+        CraterDetections.from_arrays(lab["u_px"] + shift_frac * r, lab["v_px"], lab["a_px"], lab["b_px"]).write(
+            root / f"{f.index:06d}.csv")
+    return root
+
+
+def test_score_set_overrides_the_dataset_scenario(dataset, tmp_path):
+    # issue 11 item 5: --set was ignored without --config, and the help's own example failed
+    # (nav.strict.radius_t: required field is missing)
+    import re
+
+    from lunarsim.cli import build_parser
+
+    ext = _shifted_detections(dataset, tmp_path / "dets", 0.67)  # d^2/r^2 = 0.45: strict TP at 0.5, not at 0.4
+    help_text = build_parser()._subparsers._group_actions[0].choices["score"].format_help()
+    example = re.search(r"e\.g\.\s+--set\s+(nav\.\S+=\S+)", help_text).group(1)
+    assert example == "nav.strict.centre_t=0.4"
+    runs = {}
+    for name, extra in [("default", []), ("set", ["--set", example]),
+                        ("config", ["--config", str(_yaml(tmp_path)), "--set", example])]:
+        out = tmp_path / name
+        assert main(["score", str(dataset), "--detector", str(ext), "-o", str(out), "--no-plots", *extra]) == 0
+        runs[name] = json.loads((out / "summary.json").read_text())
+    assert runs["default"]["summary"]["strict"]["detection_rate"] == 1.0
+    for name in ("set", "config"):
+        assert runs[name]["summary"]["strict"]["tp"] == 0
+        assert runs[name]["thresholds"]["strict"] == {"centre_t": 0.4, "radius_t": 0.25}
+        assert runs[name]["thresholds"]["lenient"] == {"centre_t": 1.8, "radius_t": 1.0}
+    # a partial lenient override keeps the lenient default of the other threshold
+    cfg = load_scenario(None, ["nav.lenient.radius_t=0.5"]).nav
+    assert (cfg.lenient.centre_t, cfg.lenient.radius_t, cfg.strict.radius_t) == (1.8, 0.5, 0.25)
+
+
+def test_score_set_errors(dataset, tmp_path, capsys):
+    out = str(tmp_path / "r")
+    assert main(["score", str(dataset), "-o", out, "--set", "nav.strict.centre_t=-1"]) == 2
+    err = capsys.readouterr().err
+    assert "nav.strict.centre_t" in err and "-1" in err and "Traceback" not in err
+    assert main(["score", str(dataset), "-o", out, "--set", "camera.fov_deg=30"]) == 2
+    err = capsys.readouterr().err
+    assert "camera.fov_deg" in err and "nav." in err
+
+
+def _yaml(tmp_path):
+    p = tmp_path / "nav.yaml"
+    p.write_text("seed: 3\n")
+    return p
