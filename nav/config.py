@@ -185,8 +185,9 @@ class MatchConfig(Section):
 class ScoringConfig(Section):
     """Bins of the score breakdowns."""
 
-    size_bins_px: tuple[float, ...] = (10.0, 15.0, 20.0, 30.0, 50.0, 100.0, 1e9)
-    """Edges of the crater diameter bins [px] (label diameter_px; detections 2 sqrt(a b))."""
+    size_bins_px: tuple[float, ...] = (0.0, 10.0, 15.0, 20.0, 30.0, 50.0, 100.0, 1e9)
+    """Edges of the crater diameter bins [px] (label diameter_px; detections 2 sqrt(a b)).
+    Values outside the edges fall in open bins added below the first and above the last edge."""
     incidence_bins_deg: tuple[float, ...] = (0.0, 30.0, 45.0, 60.0, 75.0, 90.0)
     """Edges of the sun incidence bins [deg] (label incidence_deg)."""
     visibility_bins: tuple[float, ...] = (0.0, 0.5, 0.75, 0.9, 1.0000001)

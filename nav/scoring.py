@@ -295,7 +295,7 @@ class FrameScore:
         r.update(_err_stats(self.centre_err_px, "centre_err_px"))
         r.update(_err_stats(self.radius_err_px, "radius_err_px"))
         r.update({"identified": self.identified, "correct_ids": self.correct_ids, "wrong_ids": self.wrong_ids,
-                  "matching_rate": _ratio(self.correct_ids, self.n_detections) if self.identified else math.nan,
+                  "matching_rate": _ratio(self.correct_ids, self.n_detections),
                   "false_match_rate": _ratio(self.wrong_ids, self.identified),
                   "position_error_m": self.position_error_m, "n_matches": self.n_matches,
                   "time_s": self.time_s, "match_time_s": self.match_time_s})
@@ -412,9 +412,20 @@ def breakdown(scores: Sequence[FrameScore], column: str, edges: Sequence[float])
 
     Detection rate per bin counts cared-for labels in the bin; for ``diameter_px`` the false
     detection rate per bin uses the detections' own diameters (2 sqrt(a b)). Bins are
-    [lo, hi).
+    [lo, hi). Every value is counted: open bins are added below the first edge (from 0, or
+    -inf for negative values) and above the last (to inf, ``None`` in JSON) where values
+    fall outside; NaN values (unknown) are in no bin.
     """
     edges = np.asarray(edges, dtype=np.float64)
+    vals = [s.labels[column][s.label_care] for s in scores]
+    if column == "diameter_px":
+        vals += [s.det_diameter_px for s in scores]
+    vals = np.concatenate(vals) if vals else np.zeros(0)
+    vals = vals[np.isfinite(vals)]
+    if vals.size and vals.min() < edges[0]:
+        edges = np.r_[0.0 if vals.min() >= 0 else -np.inf, edges]
+    if vals.size and vals.max() >= edges[-1]:
+        edges = np.r_[edges, np.inf]
     out = []
     for lo, hi in zip(edges[:-1], edges[1:], strict=True):
         n_lab = n_found = n_det = n_fp = n_tp_det = 0
@@ -469,7 +480,7 @@ def summarise(scores: Sequence[FrameScore], config: NavConfig | None = None) -> 
     ided = sum(s.identified for s in scores)
     corr = sum(s.correct_ids for s in scores)
     out.update({"identified": ided, "correct_ids": corr, "wrong_ids": ided - corr,
-                "matching_rate": _ratio(corr, out["n_detections"]) if ided else math.nan,
+                "matching_rate": _ratio(corr, out["n_detections"]),
                 "false_match_rate": _ratio(ided - corr, ided)})
     pe = np.array([s.position_error_m for s in scores if np.isfinite(s.position_error_m)])
     out.update(_err_stats(pe, "position_error_m"))

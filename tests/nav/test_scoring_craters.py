@@ -246,3 +246,31 @@ def test_labels_from_csv_keep_int64_ids_exactly(tmp_path):
         CraterLabels.from_csv(p)
     with pytest.raises(InputError, match=r"crater_id\[0\] = 1.5"):
         CraterLabels.from_table({"crater_id": [1.5], "u_px": [1.0], "v_px": [1.0], "diameter_px": [3.0]})
+
+
+def test_size_breakdown_counts_every_detection_and_label():
+    # issue 11 item 5: the first size bin started at 10 px, so smaller detections were dropped
+    lab = labels([50, 150, 250], [50, 60, 70], [3, 20, 15])  # label 0: 6 px, don't care
+    d = dets([50, 150, 400, 300], [50, 60, 400, 300], [3, 20, 3, 2])  # 6 px ignored, TP, 6 px FP, 4 px FP
+    s = score_frame(d, lab)
+    assert (s.tp, s.fp, s.ignored) == (1, 2, 1)
+    out = summarise([s])
+    bins = out["by_diameter_px"]
+    assert sum(b["n_detections"] for b in bins) == s.tp + s.fp
+    assert sum(b["fp"] for b in bins) == s.fp
+    assert sum(b["n_labels"] for b in bins) == s.tp + s.fn
+    assert bins[0]["bin_lo"] == 0.0 and bins[0]["fp"] == 2
+    # edges that leave values out are extended with open bins (bin_hi None: no upper limit)
+    cfg = NavConfig.model_validate({"scoring": {"size_bins_px": [10.0, 30.0]}})
+    bins = summarise([s], cfg)["by_diameter_px"]
+    assert [(b["bin_lo"], b["bin_hi"]) for b in bins] == [(0.0, 10.0), (10.0, 30.0), (30.0, math.inf)]
+    assert sum(b["n_detections"] for b in bins) == s.tp + s.fp
+
+
+def test_matching_rate_is_zero_when_nothing_is_identified():
+    # issue 11 item 5: matching rate = correct ids / detections read NaN with no identification
+    s = score_frame(dets(LAB["u_px"], LAB["v_px"], LAB["a_px"]), LAB)
+    assert s.row()["matching_rate"] == 0.0 and math.isnan(s.row()["false_match_rate"])
+    assert summarise([s])["matching_rate"] == 0.0
+    # no detections at all: no rate
+    assert math.isnan(score_frame(CraterDetections.empty(), LAB).row()["matching_rate"])
