@@ -10,7 +10,9 @@ Outputs in the results directory:
 
 * ``frames.csv``: tidy table, one row per (frame, setting) with counts, rates, errors,
   identification counts and execution time (:meth:`FrameScore.row`);
-* ``summary.json``: pooled metrics per setting with breakdowns (:func:`summarise`);
+* ``summary.json``: the thresholds, the scoring rules in words (``rules``,
+  :func:`~lunarsim.nav.scoring.scoring_rules`) and the pooled metrics per setting with
+  breakdowns (:func:`summarise`); ``summary.txt``: the same as the printed text table;
 * ``rates_vs_size.png`` and ``errors.png``: detection / false detection rate per crater size
   bin, and histograms of the centre and radius errors of the true positives.
 
@@ -48,7 +50,7 @@ from lunarsim.errors import InputError, OutputError
 
 from .config import NavConfig
 from .detections import CraterDetections, DetectionMeta, sun_direction_in_image
-from .scoring import CraterLabels, FrameScore, jsonable, score_frame, summarise
+from .scoring import CraterLabels, FrameScore, jsonable, score_frame, scoring_rules, summarise
 
 log = logging.getLogger(__name__)
 
@@ -277,7 +279,7 @@ def score_dataset(path: str | Path, *, detector: str = "baseline", config: NavCo
         log.info("frame %d: %d detections, %d labels%s", frame.index, len(dets), len(labels),
                  "" if res is None else f", {res.n_matches} matches ({res.reason or 'fix'})")
     out = {"dataset": str(path), "detector": detector, "frames": scores,
-           "thresholds": {s: getattr(cfg, s).model_dump() for s in SETTINGS},
+           "thresholds": {s: getattr(cfg, s).model_dump() for s in SETTINGS}, "rules": scoring_rules(cfg),
            "summary": {s: summarise(scores[s], cfg) for s in SETTINGS}}
     if match:
         out["matching"] = {"pose_error_m": pe, "attitude_error_deg": ae}
@@ -303,10 +305,13 @@ def write_results(result: dict[str, Any], out: str | Path, *, plots: bool = True
     written.append(p)
     p = out / "summary.json"
     doc = {"dataset": result["dataset"], "detector": result["detector"], "thresholds": result["thresholds"],
-           "summary": result["summary"]}
+           "rules": result["rules"], "summary": result["summary"]}
     if "matching" in result:
         doc["matching"] = result["matching"]
     p.write_text(json.dumps(jsonable(doc), indent=1) + "\n", encoding="utf-8")
+    written.append(p)
+    p = out / "summary.txt"
+    p.write_text(f"{result['dataset']}: detector {result['detector']}\n{summary_table(result)}\n", encoding="utf-8")
     written.append(p)
     if plots:
         written += _plots(result, out)
@@ -315,7 +320,7 @@ def write_results(result: dict[str, Any], out: str | Path, *, plots: bool = True
 
 def summary_table(result: dict[str, Any]) -> str:
     """A small text table of the pooled metrics per setting."""
-    keys = [("frames", "d"), ("tp", "d"), ("fp", "d"), ("fn", "d"), ("ignored", "d"),
+    keys = [("frames", "d"), ("tp", "d"), ("fp", "d"), ("fn", "d"), ("ignored", "d"), ("duplicates", "d"),
             ("detection_rate", ".3f"), ("false_detection_rate", ".3f"), ("precision", ".3f"),
             ("f1", ".3f"), ("quality", ".3f"), ("centre_err_px_median", ".2f"), ("centre_err_px_p90", ".2f"),
             ("radius_err_px_median", ".2f"), ("radius_err_px_p90", ".2f"), ("matching_rate", ".3f"),
@@ -329,6 +334,12 @@ def summary_table(result: dict[str, Any]) -> str:
             ok = v is not None and not (isinstance(v, float) and not math.isfinite(v))
             cells.append(f"{format(v, fmt):>12s}" if ok else f"{'-':>12s}")
         lines.append(f"{k:<24s}" + "".join(cells))
+    if result.get("rules"):
+        import textwrap
+
+        lines.append("rules:")
+        for name, rule in result["rules"].items():
+            lines += textwrap.wrap(rule, 100, initial_indent=f"  {name}: ", subsequent_indent="    ")
     return "\n".join(lines)
 
 

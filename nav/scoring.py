@@ -22,9 +22,19 @@ A label is "don't care" when the truth says it cannot be expected: ``visible`` i
 (outside the image, rim_visible_fraction < 0.5, fully shadowed, occluded, below the
 renderer's minimum size, or too shallow to be seen: depth_to_diameter below
 ``render.label_min_depth_to_diameter``, see :mod:`lunarsim.render.labels`) or ``diameter_px < min_diameter_px`` (``NavConfig.min_diameter_px``).
-Detections are first assigned to the *cared-for* labels; a detection left over that passes the
-match test with any don't-care label is *ignored*: neither TP nor FP. Don't-care labels are
-never FN. Hence TP + FP + ignored = detections and TP + FN = cared-for labels.
+Detections are first assigned to the *cared-for* labels; the detections left over are then
+assigned the same way (one-to-one) to the don't-care labels, and those are *ignored*: neither
+TP nor FP. Don't-care labels are never FN. Hence TP + FP + ignored = detections and TP + FN =
+cared-for labels.
+
+Duplicates
+----------
+A detection still left over that passes the match test with some label - one already taken by
+a TP or by an ignored detection - is a *duplicate*: it counts as FP and is also counted in
+``duplicates``. So a second detection of a crater is penalised whether or not the crater is
+cared for. (Before issue 11 every detection on a don't-care label was ignored; at the lenient
+setting don't-care labels absorbed 18 % of random detections in the demo.) The rules, with
+the thresholds in use, are written into the results (:func:`scoring_rules`).
 
 Metrics
 -------
@@ -250,6 +260,10 @@ class FrameScore:
         1 TP, 0 FP, -1 ignored (matched to a don't-care label), in the caller's order.
     det_label : (N,) int64
         Index of the matched label (TP or ignored), -1 for FP.
+    det_duplicate : (N,) bool
+        FP that passes the match test with a label already taken by another detection (a
+        matched label or a don't-care label that already absorbed one); ``duplicates`` counts
+        them.
     label_care : (L,) bool
         False for don't-care labels.
     label_found : (L,) bool
@@ -264,6 +278,8 @@ class FrameScore:
     fp: int
     fn: int
     ignored: int
+    duplicates: int
+    det_duplicate: np.ndarray
     n_detections: int
     n_labels: int
     n_dont_care: int
@@ -290,7 +306,7 @@ class FrameScore:
         """One tidy row (frame, setting, counts, rates, errors, identification, time)."""
         r = {"frame": self.frame, "setting": self.setting, "n_detections": self.n_detections,
              "n_labels": self.n_labels, "n_dont_care": self.n_dont_care, "tp": self.tp, "fp": self.fp,
-             "fn": self.fn, "ignored": self.ignored}
+             "fn": self.fn, "ignored": self.ignored, "duplicates": self.duplicates}
         r.update(self.rates())
         r.update(_err_stats(self.centre_err_px, "centre_err_px"))
         r.update(_err_stats(self.radius_err_px, "radius_err_px"))
@@ -342,16 +358,17 @@ def score_frame(detections: CraterDetections, labels, *, setting: str = "strict"
     status[di], dlab[di] = TP, li
     found = np.zeros(len(lab), bool)
     found[li] = True
-    # leftover detections on don't-care labels are ignored
+    # leftover detections on don't-care labels are ignored, one per label (same assignment)
     rest, dc = np.flatnonzero(status == FP), np.flatnonzero(~care)
-    if rest.size and dc.size:
-        cost, ok = match_cost(du[rest, None] - lu[None, dc], dv[rest, None] - lv[None, dc],
-                              dr[rest, None], lr[None, dc], thresholds)
-        hit = ok.any(1)
-        best = np.argmin(np.where(ok, cost, np.inf), axis=1)
-        status[rest[hit]] = IGNORED
-        dlab[rest[hit]] = dc[best[hit]]
-        found[dc[best[hit]]] = True
+    ri, dj = assign(du[rest], dv[rest], dr[rest], lu[dc], lv[dc], lr[dc], thresholds)
+    status[rest[ri]], dlab[rest[ri]] = IGNORED, dc[dj]
+    found[dc[dj]] = True
+    # what is left and still matches a label (taken by another detection) is a duplicate: FP
+    rest = np.flatnonzero(status == FP)
+    dup = np.zeros(len(d), bool)
+    if rest.size and len(lab):
+        _, ok = match_cost(du[rest, None] - lu[None], dv[rest, None] - lv[None], dr[rest, None], lr[None], thresholds)
+        dup[rest] = ok.any(1)
     cerr = np.hypot(du[di] - lu[li], dv[di] - lv[li])
     rerr = np.abs(dr[di] - lr[li])
     # identification
@@ -363,7 +380,7 @@ def score_frame(detections: CraterDetections, labels, *, setting: str = "strict"
     # back to the callers' order
     inv_d = np.empty_like(dord)
     inv_d[dord] = np.arange(dord.size)
-    st_out, dl_out = status[inv_d], np.full(len(d), -1, np.int64)
+    st_out, dl_out, dup_out = status[inv_d], np.full(len(d), -1, np.int64), dup[inv_d]
     hit_out = dlab[inv_d] >= 0
     dl_out[hit_out] = lord[dlab[inv_d][hit_out]]
     care_out = np.empty(len(lab), bool)
@@ -376,13 +393,36 @@ def score_frame(detections: CraterDetections, labels, *, setting: str = "strict"
     tp, fp = int((status == TP).sum()), int((status == FP).sum())
     return FrameScore(
         frame=str(frame), setting=setting, tp=tp, fp=fp, fn=int(care.sum()) - tp,
-        ignored=int((status == IGNORED).sum()), n_detections=len(d), n_labels=len(lab),
+        ignored=int((status == IGNORED).sum()), duplicates=int(dup.sum()), det_duplicate=dup_out,
+        n_detections=len(d), n_labels=len(lab),
         n_dont_care=int((~care).sum()), det_status=st_out, det_label=dl_out, label_care=care_out,
         label_found=found_out, centre_err_px=np.sort(cerr), radius_err_px=np.sort(rerr),
         det_diameter_px=detections.diameter_px, labels=lab, identified=int(ided.sum()),
         correct_ids=int(correct.sum()), wrong_ids=int((ided & ~correct).sum()),
         position_error_m=pos_err, time_s=math.nan if time_s is None else float(time_s),
     )
+
+
+def scoring_rules(config: NavConfig | None = None) -> dict[str, str]:
+    """The scoring rules in words, with the thresholds of ``config`` (``rules`` in summary.json)."""
+    cfg = config if config is not None else NavConfig()
+    st, le = cfg.strict, cfg.lenient
+    return {
+        "match": ("a detection and a label match when d^2 / r_min^2 < centre_t and |r1 - r2| / r_min < radius_t "
+                  "(d: distance of the ellipse centres, r = sqrt(a b), r_min = min(r1, r2)); "
+                  f"strict: centre_t = {st.centre_t:g}, radius_t = {st.radius_t:g}; "
+                  f"lenient: centre_t = {le.centre_t:g}, radius_t = {le.radius_t:g}"),
+        "assignment": ("one-to-one between detections and cared-for labels, the most matches, then the least "
+                       "total cost (Hungarian); TP = matched detections, FN = cared-for labels left unmatched"),
+        "dont_care": (f"a label is don't care when it is not visible or its diameter_px < {cfg.min_diameter_px:g}; "
+                      "it is never a miss; the detections left over are assigned one-to-one to the don't-care "
+                      "labels and those are ignored (neither TP nor FP)"),
+        "duplicates": ("a detection left over after both assignments that matches an already matched label or an "
+                       "already used don't-care label is a duplicate; it counts as a false positive and in "
+                       "'duplicates'; every other left-over detection is a false positive too"),
+        "rates": ("detection_rate = recall = TP / (TP + FN); false_detection_rate = FP / (TP + FP); precision = "
+                  "TP / (TP + FP); quality = TP / (TP + FP + FN); a ratio with a zero denominator is null"),
+    }
 
 
 # -- aggregation -------------------------------------------------------------------------------------
@@ -471,7 +511,8 @@ def summarise(scores: Sequence[FrameScore], config: NavConfig | None = None) -> 
                            "n_detections": sum(s.n_detections for s in scores),
                            "n_labels": sum(s.n_labels for s in scores),
                            "n_dont_care": sum(s.n_dont_care for s in scores),
-                           "tp": tp, "fp": fp, "fn": fn, "ignored": sum(s.ignored for s in scores)}
+                           "tp": tp, "fp": fp, "fn": fn, "ignored": sum(s.ignored for s in scores),
+                           "duplicates": sum(s.duplicates for s in scores)}
     out.update(rates(tp, fp, fn))
     cerr = np.concatenate([s.centre_err_px for s in scores]) if scores else np.zeros(0)
     rerr = np.concatenate([s.radius_err_px for s in scores]) if scores else np.zeros(0)

@@ -147,3 +147,27 @@ def _yaml(tmp_path):
     p = tmp_path / "nav.yaml"
     p.write_text("seed: 3\n")
     return p
+
+
+def test_rules_and_duplicates_in_the_results(dataset, tmp_path, capsys):
+    # issue 11 item 5: the don't-care rule was undocumented in the output, duplicates uncounted
+    ds = lds.open(dataset)
+    ext = tmp_path / "dets"
+    ext.mkdir()
+    n_care = 0
+    for f in ds:
+        lab = f.labels
+        care = np.asarray(lab["diameter_px"]) >= 10
+        n_care += int(care.sum())
+        u, v, a, b = (np.r_[lab[k], lab[k][care]] for k in ("u_px", "v_px", "a_px", "b_px"))
+        CraterDetections.from_arrays(u + np.r_[np.zeros(len(lab["u_px"])), np.full(int(care.sum()), 0.5)], v, a, b).write(
+            ext / f"{f.index:06d}.json")
+    out = tmp_path / "r"
+    assert main(["score", str(dataset), "--detector", str(ext), "-o", str(out), "--no-plots"]) == 0
+    text = capsys.readouterr().out
+    doc = json.loads((out / "summary.json").read_text())
+    s = doc["summary"]["strict"]
+    assert s["tp"] == n_care and s["duplicates"] == n_care and s["fp"] == n_care
+    assert set(doc["rules"]) >= {"match", "assignment", "dont_care", "duplicates"}
+    assert "rules:" in text and "duplicate" in text and "don't care" in text
+    assert "dont_care" in (out / "summary.txt").read_text()

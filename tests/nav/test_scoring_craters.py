@@ -85,6 +85,7 @@ def test_duplicated_missing_extra_by_hand():
     # the exact detection wins A (minimum cost), the 1-px duplicate is the FP
     np.testing.assert_array_equal(s.det_status, [1, 0, 1, 0])
     np.testing.assert_array_equal(s.det_label, [0, -1, 2, -1])
+    assert s.duplicates == 1 and s.det_duplicate.tolist() == [False, True, False, False]
     np.testing.assert_allclose(np.sort(s.centre_err_px), [0.0, 3.0])
 
 
@@ -108,9 +109,11 @@ def test_dont_care_labels():
     d = dets([50, 150, 150.5, 250, 500], [50, 50, 50, 50, 50], [10, 20, 20, 4, 10])
     s = score_frame(d, lab, config=NavConfig())
     assert s.n_dont_care == 2
-    # detections on don't-care labels (incl. the duplicate on label 1) are ignored
-    assert (s.tp, s.fp, s.fn, s.ignored) == (1, 1, 1, 3)
-    np.testing.assert_array_equal(s.det_status, [1, -1, -1, -1, 0])
+    # one detection per don't-care label is ignored; the second one on label 1 is a duplicate
+    # (issue 11 item 5: it used to be ignored as well, so duplicates on don't-cares were free)
+    assert (s.tp, s.fp, s.fn, s.ignored, s.duplicates) == (1, 2, 1, 2, 1)
+    np.testing.assert_array_equal(s.det_status, [1, -1, 0, -1, 0])
+    np.testing.assert_array_equal(s.det_duplicate, [False, False, True, False, False])
     assert s.tp + s.fp + s.ignored == len(d)
     # nothing detected: don't-care labels are not misses
     s = score_frame(CraterDetections.empty(), lab)
@@ -274,3 +277,24 @@ def test_matching_rate_is_zero_when_nothing_is_identified():
     assert summarise([s])["matching_rate"] == 0.0
     # no detections at all: no rate
     assert math.isnan(score_frame(CraterDetections.empty(), LAB).row()["matching_rate"])
+
+
+def test_duplicates_on_dont_care_labels_are_false_positives_and_counted():
+    # issue 11 item 5: any number of detections on a don't-care label was ignored
+    lab = labels([100], [100], [20], visible=np.array([False]))
+    d = dets([100, 101, 99, 100], [100, 100, 101, 300], [20, 20, 21, 20])
+    s = score_frame(d, lab, setting="lenient")
+    assert (s.tp, s.fp, s.fn, s.ignored, s.duplicates) == (0, 3, 0, 1, 2)
+    out = summarise([s])
+    assert out["duplicates"] == 2 and out["fp"] == 3 and s.row()["duplicates"] == 2
+
+
+def test_scoring_rules_are_stated_with_the_thresholds_in_use():
+    from lunarsim.nav.scoring import scoring_rules
+
+    cfg = NavConfig.model_validate({"strict": {"centre_t": 0.4}, "min_diameter_px": 12})
+    rules = scoring_rules(cfg)
+    text = " ".join(rules.values())
+    assert set(rules) >= {"match", "assignment", "dont_care", "duplicates"}
+    assert "0.4" in text and "0.25" in text and "1.8" in text and "12" in text
+    assert "don't care" in rules["dont_care"] and "false positive" in rules["duplicates"]
