@@ -3,7 +3,8 @@
 Modules: :mod:`~lunarsim.nav.detections` (container, file schema, ``Detector`` protocol,
 ``DetectionMeta``), :mod:`~lunarsim.nav.detector` (baseline shaded/lit pairing detector),
 :mod:`~lunarsim.nav.matching` (catalog matching and pose fix), :mod:`~lunarsim.nav.scoring`
-(metrics), :mod:`~lunarsim.nav.evaluate` (scoring a dataset), :mod:`~lunarsim.nav.config`
+(detection metrics), :mod:`~lunarsim.nav.identification` (identification and position-fix
+metrics), :mod:`~lunarsim.nav.evaluate` (scoring a dataset), :mod:`~lunarsim.nav.config`
 (the ``nav`` section). Names below are imported lazily so ``import lunarsim.config`` stays light.
 """
 
@@ -16,7 +17,8 @@ _EXPORTS = {
     "sun_direction_in_image": "detections", "BaselineDetector": "detector", "detect": "detector",
     "match_craters": "matching", "MatchResult": "matching", "score_frame": "scoring",
     "summarise": "scoring", "CraterLabels": "scoring", "FrameScore": "scoring",
-    "score_dataset": "evaluate", "NavConfig": "config",
+    "score_identification": "identification", "summarise_identification": "identification",
+    "IdentificationScore": "identification", "score_dataset": "evaluate", "NavConfig": "config",
 }  # fmt: skip
 
 __all__ = sorted(_EXPORTS)

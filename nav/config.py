@@ -195,7 +195,8 @@ class ScoringConfig(Section):
 
 
 #: Defaults of the two settings of REFERENCE.md (strict; lenient = DeepMoon).
-THRESHOLD_DEFAULTS = {"strict": {"centre_t": 0.5, "radius_t": 0.25}, "lenient": {"centre_t": 1.8, "radius_t": 1.0}}
+THRESHOLD_DEFAULTS = {"strict": {"centre_t": 0.5, "radius_t": 0.25}, "lenient": {"centre_t": 1.8, "radius_t": 1.0},
+                      "identification": {"centre_t": 1.8, "radius_t": 1.0}}
 
 
 class NavConfig(Section):
@@ -205,6 +206,11 @@ class NavConfig(Section):
     """Strict match thresholds (default 0.5 / 0.25); a threshold left out keeps its default."""
     lenient: MatchThresholds = Field(default_factory=lambda: MatchThresholds(**THRESHOLD_DEFAULTS["lenient"]))
     """Lenient match thresholds (default DeepMoon's 1.8 / 1.0); a threshold left out keeps its default."""
+    identification: MatchThresholds = Field(
+        default_factory=lambda: MatchThresholds(**THRESHOLD_DEFAULTS["identification"]))
+    """Gate of identification scoring (:mod:`lunarsim.nav.identification`): an identified
+    detection images the nearest label (least match cost) passing this test. Its own setting,
+    independent of strict / lenient; default the lenient values 1.8 / 1.0."""
     min_diameter_px: float = Field(10.0, ge=0.0)
     """Labels with diameter_px below this are "don't care" in scoring."""
     detector: DetectorConfig = Field(default_factory=DetectorConfig)

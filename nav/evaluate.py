@@ -8,11 +8,16 @@ files (:mod:`lunarsim.nav.detections` schema), looked up for frame index k as ``
 
 Outputs in the results directory:
 
-* ``frames.csv``: tidy table, one row per (frame, setting) with counts, rates, errors,
-  identification counts and execution time (:meth:`FrameScore.row`);
+* ``frames.csv``: tidy table, one row per (frame, setting) with counts, rates, errors and
+  detector time (:meth:`FrameScore.row`);
+* ``identification.csv``: one row per frame: identifications (correct / wrong /
+  unverifiable, rates) and the position fix (matches, quality, error, NEES), scored once for
+  both settings (:mod:`lunarsim.nav.identification`);
 * ``summary.json``: the thresholds, the scoring rules in words (``rules``,
-  :func:`~lunarsim.nav.scoring.scoring_rules`) and the pooled metrics per setting with
-  breakdowns (:func:`summarise`); ``summary.txt``: the same as the printed text table;
+  :func:`~lunarsim.nav.scoring.scoring_rules`), the pooled metrics per setting with
+  breakdowns (``summary``, :func:`summarise`) and the pooled identification and position-fix
+  metrics (``identification``, :func:`~lunarsim.nav.identification.summarise_identification`);
+  ``summary.txt``: the printed text table;
 * ``rates_vs_size.png`` and ``errors.png``: detection / false detection rate per crater size
   bin, and histograms of the centre and radius errors of the true positives.
 
@@ -30,8 +35,9 @@ catalog (``Dataset.crater_catalog()``, without the craters shallower than
 ``render.label_min_depth_to_diameter``, which the camera cannot see either) and the camera
 model of the scenario. Its
 identifications are scored (matching rate = correct identifications / detections,
-false-match rate = wrong identifications / identifications, REFERENCE.md) and the position
-fix is compared with the true position (``position_error_m``, metres, site frame).
+false-match rate = wrong identifications / identifications, REFERENCE.md;
+:mod:`lunarsim.nav.identification`) and the position fix is compared with the true position
+(``position_error_m``, metres, site frame; ``nees`` with the fix covariance).
 """
 
 from __future__ import annotations
@@ -50,6 +56,12 @@ from lunarsim.errors import InputError, OutputError
 
 from .config import NavConfig
 from .detections import CraterDetections, DetectionMeta, sun_direction_in_image
+from .identification import (
+    IdentificationScore,
+    identification_rule,
+    score_identification,
+    summarise_identification,
+)
 from .scoring import CraterLabels, FrameScore, jsonable, score_frame, scoring_rules, summarise
 
 log = logging.getLogger(__name__)
@@ -254,6 +266,7 @@ def score_dataset(path: str | Path, *, detector: str = "baseline", config: NavCo
             raise InputError(f"--match: {e.args[0]}: expected a dataset with a crater catalog") from None
         camera = Camera.from_config(ds.scenario.camera)
     scores: dict[str, list[FrameScore]] = {s: [] for s in SETTINGS}
+    ids: list[IdentificationScore] = []
     n = len(ds) if max_frames is None else min(len(ds), max_frames)
     for pos in range(n):
         frame = ds[pos]
@@ -264,23 +277,26 @@ def score_dataset(path: str | Path, *, detector: str = "baseline", config: NavCo
             dt = time.perf_counter() - t0
         else:
             dets, dt = CraterDetections.read(detection_file(ext, frame.index), frame=frame.index), math.nan
-        extra: dict[str, Any] = {}
+        fix: dict[str, Any] = {}
         res = None
         if match:
             res, p_true = match_frame(dets, frame.record, catalog_pf, camera, cfg, ds.scenario.seed, frame.index,
                                       pose_error_m=pe, attitude_error_deg=ae)
             dets = res.identified(dets)
-            extra = {"position_fix_m": res.position_site if res.success else None, "true_position_m": p_true}
+            fix = {"n_matches": res.n_matches, "match_time_s": res.time_s}
+            if res.success:
+                fix.update(position_fix_m=res.position_site, true_position_m=p_true, covariance=res.covariance,
+                           fix_quality=getattr(res, "quality", ""))
         for s in SETTINGS:
-            fs = score_frame(dets, labels, setting=s, config=cfg, frame=str(frame.index), time_s=dt, **extra)
-            if res is not None:
-                fs.match_time_s, fs.n_matches = res.time_s, res.n_matches
-            scores[s].append(fs)
+            scores[s].append(score_frame(dets, labels, setting=s, config=cfg, frame=str(frame.index), time_s=dt))
+        ids.append(score_identification(dets, labels, config=cfg, frame=str(frame.index), **fix))
         log.info("frame %d: %d detections, %d labels%s", frame.index, len(dets), len(labels),
                  "" if res is None else f", {res.n_matches} matches ({res.reason or 'fix'})")
     out = {"dataset": str(path), "detector": detector, "frames": scores,
-           "thresholds": {s: getattr(cfg, s).model_dump() for s in SETTINGS}, "rules": scoring_rules(cfg),
-           "summary": {s: summarise(scores[s], cfg) for s in SETTINGS}}
+           "thresholds": {s: getattr(cfg, s).model_dump() for s in SETTINGS},
+           "rules": {**scoring_rules(cfg), "identification": identification_rule(cfg)},
+           "summary": {s: summarise(scores[s], cfg) for s in SETTINGS},
+           "identification": {"frames": ids, "summary": summarise_identification(ids, cfg)}}
     if match:
         out["matching"] = {"pose_error_m": pe, "attitude_error_deg": ae}
     return out
@@ -293,19 +309,14 @@ def write_results(result: dict[str, Any], out: str | Path, *, plots: bool = True
         out.mkdir(parents=True, exist_ok=True)
     except OSError as e:
         raise OutputError(f"-o {out}: cannot create the results directory: {e}") from None
-    rows = [fs.row() for s in SETTINGS for fs in result["frames"][s]]
-    written = []
-    p = out / "frames.csv"
-    cols = list(rows[0]) if rows else ["frame", "setting"]
-    with p.open("w", newline="", encoding="utf-8") as f:
-        w = csv.DictWriter(f, fieldnames=cols, lineterminator="\n")
-        w.writeheader()
-        for r in rows:
-            w.writerow({k: ("" if isinstance(v, float) and not math.isfinite(v) else v) for k, v in r.items()})
-    written.append(p)
+    written = [_write_rows(out / "frames.csv", [fs.row() for s in SETTINGS for fs in result["frames"][s]],
+                           ["frame", "setting"]),
+               _write_rows(out / "identification.csv", [s.row() for s in result["identification"]["frames"]],
+                           ["frame"])]
     p = out / "summary.json"
     doc = {"dataset": result["dataset"], "detector": result["detector"], "thresholds": result["thresholds"],
-           "rules": result["rules"], "summary": result["summary"]}
+           "rules": result["rules"], "summary": result["summary"],
+           "identification": result["identification"]["summary"]}
     if "matching" in result:
         doc["matching"] = result["matching"]
     p.write_text(json.dumps(jsonable(doc), indent=1) + "\n", encoding="utf-8")
@@ -318,22 +329,50 @@ def write_results(result: dict[str, Any], out: str | Path, *, plots: bool = True
     return written
 
 
+def _write_rows(p: Path, rows: list[dict[str, Any]], empty_cols: list[str]) -> Path:
+    cols = list(rows[0]) if rows else empty_cols
+    with p.open("w", newline="", encoding="utf-8") as f:
+        w = csv.DictWriter(f, fieldnames=cols, lineterminator="\n")
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: ("" if isinstance(v, float) and not math.isfinite(v) else v) for k, v in r.items()})
+    return p
+
+
+def _cell(v, fmt: str) -> str:
+    ok = v is not None and not (isinstance(v, float) and not math.isfinite(v))
+    return f"{format(v, fmt):>12s}" if ok else f"{'-':>12s}"
+
+
+#: Rows of the identification / position-fix block of the text summary.
+ID_KEYS = [("identified", "d"), ("correct", "d"), ("wrong", "d"), ("unverifiable", "d"), ("matching_rate", ".3f"),
+           ("false_match_rate", ".3f"), ("false_match_rate_max", ".3f"), ("fixes", "d"), ("weak_fixes", "d"),
+           ("position_error_m_median", ".2f"), ("position_error_m_p90", ".2f"), ("nees_mean", ".2f"),
+           ("within_3sigma", ".3f"), ("good_fixes", "d"), ("good_position_error_m_median", ".2f"),
+           ("good_nees_mean", ".2f"), ("good_within_3sigma", ".3f"), ("match_time_s_median", ".3f")]
+
+
 def summary_table(result: dict[str, Any]) -> str:
-    """A small text table of the pooled metrics per setting."""
+    """A small text table of the pooled metrics per setting, then identification and fixes."""
     keys = [("frames", "d"), ("tp", "d"), ("fp", "d"), ("fn", "d"), ("ignored", "d"), ("duplicates", "d"),
             ("detection_rate", ".3f"), ("false_detection_rate", ".3f"), ("precision", ".3f"),
             ("f1", ".3f"), ("quality", ".3f"), ("centre_err_px_median", ".2f"), ("centre_err_px_p90", ".2f"),
-            ("radius_err_px_median", ".2f"), ("radius_err_px_p90", ".2f"), ("matching_rate", ".3f"),
-            ("false_match_rate", ".3f"), ("position_fixes", "d"), ("position_error_m_median", ".2f"),
-            ("position_error_m_p90", ".2f"), ("time_s_median", ".3f"), ("match_time_s_median", ".3f")]
-    lines = [f"{'metric':<24s}" + "".join(f"{s:>12s}" for s in SETTINGS)]
+            ("radius_err_px_median", ".2f"), ("radius_err_px_p90", ".2f"), ("time_s_median", ".3f")]
+    lines = [f"{'metric':<28s}" + "".join(f"{s:>12s}" for s in SETTINGS)]
     for k, fmt in keys:
-        cells = []
-        for s in SETTINGS:
-            v = result["summary"][s].get(k)
-            ok = v is not None and not (isinstance(v, float) and not math.isfinite(v))
-            cells.append(f"{format(v, fmt):>12s}" if ok else f"{'-':>12s}")
-        lines.append(f"{k:<24s}" + "".join(cells))
+        lines.append(f"{k:<28s}" + "".join(_cell(result["summary"][s].get(k), fmt) for s in SETTINGS))
+    ident = result.get("identification", {}).get("summary")
+    if ident and (ident["identified"] or "matching" in result):
+        g = ident["gate"]
+        lines.append(f"identification (gate centre_t {g['centre_t']:g}, radius_t {g['radius_t']:g}; "
+                     "one score for both settings)")
+        for k, fmt in ID_KEYS:
+            if k in ident:
+                lines.append(f"{k:<28s}" + _cell(ident[k], fmt))
+        lo, hi = ident["nees_mean_bounds"]
+        if lo is not None and math.isfinite(lo):
+            lines.append(f"{'nees_mean 95% bounds':<28s}{lo:>12.2f}{hi:>12.2f}   (consistent covariance: inside; "
+                         f"within_3sigma ideally {ident['within_3sigma_ideal']:.3f})")
     if result.get("rules"):
         import textwrap
 

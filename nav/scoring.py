@@ -40,10 +40,8 @@ Metrics
 -------
 detection rate = recall = TP / (TP + FN); false detection rate = FP / (TP + FP);
 precision = TP / (TP + FP); F1 = 2 P R / (P + R); quality = TP / (TP + FP + FN). A ratio with
-a zero denominator is NaN (JSON: null). Identification (detections carrying a
-``catalog_id``): matching rate = correct identifications / detections, false-match rate = wrong
-identifications / identifications; an identification is correct when the detection is matched
-(TP, or ignored on a don't-care label) to a label whose ``crater_id`` equals it.
+a zero denominator is NaN (JSON: null). Identifications (``catalog_id``) are scored apart, once
+per frame and independently of the strict/lenient setting: :mod:`lunarsim.nav.identification`.
 """
 
 from __future__ import annotations
@@ -79,9 +77,12 @@ class CraterLabels:
     ``crater_id`` (0..L-1), ``diameter_px`` (2 sqrt(a b)), ``visible`` (True),
     ``incidence_deg``, ``rim_visible_fraction``, ``shadow_fraction``, ``range_m``,
     ``depth_to_diameter`` (NaN; label tables written before that column existed lack it).
+    ``ids_given`` is False when the table had no ``crater_id`` (identifications cannot be
+    checked against it).
     """
 
     columns: dict[str, np.ndarray]
+    ids_given: bool = True
 
     @classmethod
     def from_table(cls, table: Mapping[str, Any], *, source: str = "labels") -> CraterLabels:
@@ -123,7 +124,7 @@ class CraterLabels:
             if bad.any():
                 i = int(np.flatnonzero(bad)[0])
                 raise InputError(f"{source}: row {i}: {k} = {cols[k][i]!r}: expected a finite number")
-        return cls(cols)
+        return cls(cols, ids_given=cid is not None)
 
     @classmethod
     def from_csv(cls, path: str | Path) -> CraterLabels:
@@ -291,43 +292,33 @@ class FrameScore:
     radius_err_px: np.ndarray
     det_diameter_px: np.ndarray
     labels: CraterLabels = field(repr=False)
-    identified: int = 0
-    correct_ids: int = 0
-    wrong_ids: int = 0
-    position_error_m: float = math.nan
     time_s: float = math.nan
-    match_time_s: float = math.nan
-    n_matches: int = 0
 
     def rates(self) -> dict[str, float]:
         return rates(self.tp, self.fp, self.fn)
 
     def row(self) -> dict[str, Any]:
-        """One tidy row (frame, setting, counts, rates, errors, identification, time)."""
+        """One tidy row (frame, setting, counts, rates, errors, detector time)."""
         r = {"frame": self.frame, "setting": self.setting, "n_detections": self.n_detections,
              "n_labels": self.n_labels, "n_dont_care": self.n_dont_care, "tp": self.tp, "fp": self.fp,
              "fn": self.fn, "ignored": self.ignored, "duplicates": self.duplicates}
         r.update(self.rates())
         r.update(_err_stats(self.centre_err_px, "centre_err_px"))
         r.update(_err_stats(self.radius_err_px, "radius_err_px"))
-        r.update({"identified": self.identified, "correct_ids": self.correct_ids, "wrong_ids": self.wrong_ids,
-                  "matching_rate": _ratio(self.correct_ids, self.n_detections),
-                  "false_match_rate": _ratio(self.wrong_ids, self.identified),
-                  "position_error_m": self.position_error_m, "n_matches": self.n_matches,
-                  "time_s": self.time_s, "match_time_s": self.match_time_s})
+        r["time_s"] = self.time_s
         return r
 
 
 def score_frame(detections: CraterDetections, labels, *, setting: str = "strict",
                 thresholds: MatchThresholds | None = None, config: NavConfig | None = None,
-                frame: str = "", time_s: float | None = None, position_fix_m=None,
-                true_position_m=None) -> FrameScore:
+                frame: str = "", time_s: float | None = None) -> FrameScore:
     """Score one frame's detections against its labels (see the module docstring).
 
     Parameters
     ----------
     detections : CraterDetections
-        N detections; ``catalog_id >= 0`` marks identifications.
+        N detections (their ``catalog_id`` is scored by
+        :func:`lunarsim.nav.identification.score_identification`, not here).
     labels : CraterLabels or mapping of columns
         The frame's label table.
     setting : {"strict", "lenient"}
@@ -335,9 +326,7 @@ def score_frame(detections: CraterDetections, labels, *, setting: str = "strict"
     config : NavConfig, optional
         Thresholds and ``min_diameter_px``; default NavConfig().
     time_s : float, optional
-        Execution time of the detector (and matcher) on this frame [s].
-    position_fix_m, true_position_m : (3,) float, optional
-        Absolute position fix and the truth, same frame [m].
+        Execution time of the detector on this frame [s].
     """
     cfg = config if config is not None else NavConfig()
     if thresholds is None:
@@ -371,12 +360,6 @@ def score_frame(detections: CraterDetections, labels, *, setting: str = "strict"
         dup[rest] = ok.any(1)
     cerr = np.hypot(du[di] - lu[li], dv[di] - lv[li])
     rerr = np.abs(dr[di] - lr[li])
-    # identification
-    cid = d.catalog_id
-    ided = cid >= 0
-    truth_id = np.full(len(d), -1, np.int64)  # no labels: nothing to index (issue 11 item 2)
-    truth_id[dlab >= 0] = lab["crater_id"][lord][dlab[dlab >= 0]]
-    correct = ided & (dlab >= 0) & (truth_id == cid)
     # back to the callers' order
     inv_d = np.empty_like(dord)
     inv_d[dord] = np.arange(dord.size)
@@ -387,9 +370,6 @@ def score_frame(detections: CraterDetections, labels, *, setting: str = "strict"
     care_out[lord] = care
     found_out = np.empty(len(lab), bool)
     found_out[lord] = found
-    pos_err = math.nan
-    if position_fix_m is not None and true_position_m is not None:
-        pos_err = float(np.linalg.norm(np.asarray(position_fix_m, float) - np.asarray(true_position_m, float)))
     tp, fp = int((status == TP).sum()), int((status == FP).sum())
     return FrameScore(
         frame=str(frame), setting=setting, tp=tp, fp=fp, fn=int(care.sum()) - tp,
@@ -397,9 +377,7 @@ def score_frame(detections: CraterDetections, labels, *, setting: str = "strict"
         n_detections=len(d), n_labels=len(lab),
         n_dont_care=int((~care).sum()), det_status=st_out, det_label=dl_out, label_care=care_out,
         label_found=found_out, centre_err_px=np.sort(cerr), radius_err_px=np.sort(rerr),
-        det_diameter_px=detections.diameter_px, labels=lab, identified=int(ided.sum()),
-        correct_ids=int(correct.sum()), wrong_ids=int((ided & ~correct).sum()),
-        position_error_m=pos_err, time_s=math.nan if time_s is None else float(time_s),
+        det_diameter_px=detections.diameter_px, labels=lab, time_s=math.nan if time_s is None else float(time_s),
     )
 
 
@@ -518,19 +496,9 @@ def summarise(scores: Sequence[FrameScore], config: NavConfig | None = None) -> 
     rerr = np.concatenate([s.radius_err_px for s in scores]) if scores else np.zeros(0)
     out.update(_err_stats(cerr, "centre_err_px"))
     out.update(_err_stats(rerr, "radius_err_px"))
-    ided = sum(s.identified for s in scores)
-    corr = sum(s.correct_ids for s in scores)
-    out.update({"identified": ided, "correct_ids": corr, "wrong_ids": ided - corr,
-                "matching_rate": _ratio(corr, out["n_detections"]),
-                "false_match_rate": _ratio(ided - corr, ided)})
-    pe = np.array([s.position_error_m for s in scores if np.isfinite(s.position_error_m)])
-    out.update(_err_stats(pe, "position_error_m"))
     ts = np.array([s.time_s for s in scores if np.isfinite(s.time_s)])
     out["time_s_median"] = float(np.median(ts)) if ts.size else math.nan
     out["time_s_mean"] = float(np.mean(ts)) if ts.size else math.nan
-    mt = np.array([s.match_time_s for s in scores if np.isfinite(s.match_time_s)])
-    out["match_time_s_median"] = float(np.median(mt)) if mt.size else math.nan
-    out["position_fixes"] = int(pe.size)
     sc = cfg.scoring
     out["by_diameter_px"] = breakdown(scores, "diameter_px", sc.size_bins_px)
     out["by_incidence_deg"] = breakdown(scores, "incidence_deg", sc.incidence_bins_deg)

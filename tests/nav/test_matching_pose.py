@@ -10,8 +10,8 @@ from scipy.spatial.transform import Rotation
 
 from lunarsim.nav.config import MatchConfig
 from lunarsim.nav.detections import CraterDetections
+from lunarsim.nav.identification import score_identification
 from lunarsim.nav.matching import match_craters
-from lunarsim.nav.scoring import score_frame
 from lunarsim.render.camera import Camera, Pose
 from lunarsim.render.labels import CraterGeometry, ellipse_from_conic, image_conics
 
@@ -64,7 +64,8 @@ def test_position_recovered_within_a_few_ground_pixels(seed, alt_m, off_nadir_de
                         rng=np.random.default_rng(seed))
     assert res.success, res.reason
     gsd = alt_m / math.cos(math.radians(off_nadir_deg)) / camera.fx
-    err = np.linalg.norm(res.position_site - truth.position_site)
+    e = res.position_site - truth.position_site
+    err = np.linalg.norm(e)
     assert err < 3.0 * gsd, (err, gsd)
     att_err = (res.site_from_cam.inv() * truth.site_from_cam).magnitude()
     assert res.attitude_estimated and att_err < math.radians(0.05)
@@ -79,8 +80,10 @@ def test_position_recovered_within_a_few_ground_pixels(seed, alt_m, off_nadir_de
     # results feed the scorer's identification metrics
     labels = {"crater_id": truth_ids[truth_ids >= 0], "u_px": dets.u_px[truth_ids >= 0],
               "v_px": dets.v_px[truth_ids >= 0], "a_px": dets.a_px[truth_ids >= 0], "b_px": dets.b_px[truth_ids >= 0]}
-    s = score_frame(res.identified(dets), labels, position_fix_m=res.position_site, true_position_m=truth.position_site)
+    s = score_identification(res.identified(dets), labels, position_fix_m=res.position_site,
+                             true_position_m=truth.position_site, covariance=res.covariance)
     assert s.row()["false_match_rate"] <= 0.02 and s.position_error_m == pytest.approx(err)
+    assert s.nees == pytest.approx(float(e @ np.linalg.solve(res.covariance[:3, :3], e)))
 
 
 def test_position_only_with_few_craters_and_failure_modes():

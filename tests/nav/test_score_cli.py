@@ -60,7 +60,8 @@ def test_score_external_detections(dataset, tmp_path):
         d.write(ext / (f"{f.index:06d}.json" if k % 2 else f"{f.index:06d}.csv"))
     res = score_dataset(dataset, detector=str(ext))
     s = res["summary"]["strict"]
-    assert s["detection_rate"] == 1.0 and s["false_detection_rate"] == 0.0 and s["matching_rate"] == 1.0
+    assert s["detection_rate"] == 1.0 and s["false_detection_rate"] == 0.0
+    assert res["identification"]["summary"]["matching_rate"] == 1.0
     (ext / "000001.json").unlink()
     assert main(["score", str(dataset), "--detector", str(ext), "-o", str(tmp_path / "r2"), "--no-plots"]) == 2
 

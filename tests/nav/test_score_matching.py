@@ -56,15 +56,15 @@ def test_matching_on_dataset_recovers_position(tiny_dataset):
     ds_path, det_dir = tiny_dataset
     ds = open_dataset(ds_path)
     res = score_dataset(ds_path, detector=str(det_dir), match=True, pose_error_m=100.0, attitude_error_deg=1.0)
-    s = res["summary"]["strict"]
+    s = res["identification"]["summary"]
     assert s["identified"] >= 6, s
     assert s["matching_rate"] >= 0.8 and s["false_match_rate"] <= 0.05, s
     gp = max(float(ds[k].record["ground_pixel_m"]) for k in range(len(ds)))
     # perfect centres: the fix is good to about a ground pixel (100 m prior error)
-    assert s["position_fixes"] == len(ds) and s["position_error_m_p90"] < 3.0 * gp, (s, gp)
+    assert s["fixes"] == len(ds) and s["position_error_m_p90"] < 3.0 * gp, (s, gp)
     # deterministic (rng stage nav.match per frame)
     again = score_dataset(ds_path, detector=str(det_dir), match=True)
-    assert again["summary"]["strict"]["position_error_m_median"] == s["position_error_m_median"]
+    assert again["identification"]["summary"]["position_error_m_median"] == s["position_error_m_median"]
 
 
 def test_score_cli_match_options(tiny_dataset, tmp_path, capsys):

@@ -12,6 +12,7 @@ from hypothesis import strategies as st
 from lunarsim.errors import InputError
 from lunarsim.nav.config import MatchThresholds, NavConfig
 from lunarsim.nav.detections import CraterDetections
+from lunarsim.nav.identification import score_identification, summarise_identification
 from lunarsim.nav.scoring import CraterLabels, assign, score_frame, summarise
 
 
@@ -132,13 +133,14 @@ def test_care_label_preferred_over_dont_care():
 def test_identification_rates_and_position_error():
     d = dets([50, 150, 250, 400], [50, 60, 70, 400], [10, 20, 15, 8],
              catalog_id=[100, 999, -1, 7])
-    s = score_frame(d, LAB, position_fix_m=[3.0, 4.0, 0.0], true_position_m=[0, 0, 0], time_s=0.02)
-    assert (s.identified, s.correct_ids, s.wrong_ids) == (3, 1, 2)
+    s = score_identification(d, LAB, position_fix_m=[3.0, 4.0, 0.0], true_position_m=[0, 0, 0])
+    # 100 on label 100: correct; 999 on label 101: wrong; 7 on nothing, not a label: unverifiable
+    assert (s.identified, s.correct, s.wrong, s.unverifiable) == (3, 1, 1, 1)
     row = s.row()
     assert row["matching_rate"] == pytest.approx(1 / 4)
-    assert row["false_match_rate"] == pytest.approx(2 / 3)
+    assert row["false_match_rate"] == pytest.approx(1 / 3) and row["false_match_rate_max"] == pytest.approx(2 / 3)
     assert row["position_error_m"] == pytest.approx(5.0)
-    assert row["time_s"] == 0.02
+    assert score_frame(d, LAB, time_s=0.02).row()["time_s"] == 0.02
 
 
 def test_summary_pools_frames_and_breaks_down_by_size():
@@ -223,6 +225,8 @@ def test_frame_without_labels_scores_every_detection_as_fp(catalog_id):
     assert s.rates()["false_detection_rate"] == 1.0 and math.isnan(s.rates()["detection_rate"])
     out = summarise([s])
     assert out["fp"] == 2 and sum(b["fp"] for b in out["by_diameter_px"]) == 2
+    i = score_identification(dets([50, 80], [50, 90], [10, 6], catalog_id=catalog_id), empty)
+    assert (i.identified, i.unverifiable) == ((0, 0) if catalog_id < 0 else (2, 2))
 
 
 def test_labels_from_csv_keep_int64_ids_exactly(tmp_path):
@@ -272,11 +276,11 @@ def test_size_breakdown_counts_every_detection_and_label():
 
 def test_matching_rate_is_zero_when_nothing_is_identified():
     # issue 11 item 5: matching rate = correct ids / detections read NaN with no identification
-    s = score_frame(dets(LAB["u_px"], LAB["v_px"], LAB["a_px"]), LAB)
+    s = score_identification(dets(LAB["u_px"], LAB["v_px"], LAB["a_px"]), LAB)
     assert s.row()["matching_rate"] == 0.0 and math.isnan(s.row()["false_match_rate"])
-    assert summarise([s])["matching_rate"] == 0.0
+    assert summarise_identification([s])["matching_rate"] == 0.0
     # no detections at all: no rate
-    assert math.isnan(score_frame(CraterDetections.empty(), LAB).row()["matching_rate"])
+    assert math.isnan(score_identification(CraterDetections.empty(), LAB).row()["matching_rate"])
 
 
 def test_duplicates_on_dont_care_labels_are_false_positives_and_counted():
