@@ -170,9 +170,33 @@ class MatchConfig(Section):
     min_inliers_attitude: int = Field(4, ge=3)
     """From this many matches on, attitude is estimated with the position (6 dof)."""
     centre_sigma_px: float = Field(0.5, gt=0.0)
-    """Floor of the centre measurement noise used for the fix covariance [px]."""
+    """Floor of the centre measurement noise (1 sigma per image axis) used for the fix
+    covariance [px]: the noise is estimated from the residuals and never taken below this."""
+    catalog_sigma_m: float = Field(0.0, ge=0.0)
+    """1-sigma error of each catalog crater centre, per axis, independent between craters [m]
+    (propagated into the image through the projection). 0: the catalog is exact, as a
+    dataset's own catalog is."""
+    centre_bias_px: float = Field(0.0, ge=0.0)
+    """1-sigma of a detector centre bias common to all detections of a frame (e.g. towards
+    the anti-sun side), per image axis [px]; a fully correlated term of the measurement model."""
+    inlier_k_sigma: float = Field(3.5, gt=0.0)
+    """Refinement keeps a match while its residual is below max(inlier_px + inlier_rel * r,
+    inlier_k_sigma * s), s the predicted residual sigma (estimated pixel noise and catalog
+    error), so that noisier centres are not cut to the fixed tolerance (which would shrink the
+    estimated noise)."""
     refine_rounds: int = Field(3, ge=1)
-    """Least-squares / re-verification rounds after the best hypothesis."""
+    """Least-squares / re-verification rounds after the best hypothesis (more, up to
+    refine_rounds + 5, while the set of matches still changes)."""
+    min_matches_good: int = Field(6, ge=3)
+    """Fixes from fewer matches get ``quality = "weak"``: the residuals then barely check the
+    matches or the noise estimate."""
+    max_gdop: float = Field(30.0, gt=0.0)
+    """Fixes whose geometric dilution of precision - sqrt(trace of the position block of
+    (J^T J)^-1), in units of range / focal length (the ground footprint of one pixel) - is
+    above this get ``quality = "weak"`` (craters clustered or in a line)."""
+    weak_fixes: str = Field("flag", pattern="^(flag|reject)$")
+    """``flag``: weak fixes are returned with ``quality = "weak"``; ``reject``: they are not
+    fixes (``success`` False, the reason says why)."""
     pose_error_m: float = Field(100.0, ge=0.0)
     """``lunarsim score --match``: size of the position error of the predicted pose [m] (the
     true camera position displaced by this much in a random direction); also the 1-sigma

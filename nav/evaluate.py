@@ -286,12 +286,12 @@ def score_dataset(path: str | Path, *, detector: str = "baseline", config: NavCo
             fix = {"n_matches": res.n_matches, "match_time_s": res.time_s}
             if res.success:
                 fix.update(position_fix_m=res.position_site, true_position_m=p_true, covariance=res.covariance,
-                           fix_quality=getattr(res, "quality", ""))
+                           fix_quality=res.quality, fix_sigma_px=res.sigma_px, fix_gdop=res.gdop)
         for s in SETTINGS:
             scores[s].append(score_frame(dets, labels, setting=s, config=cfg, frame=str(frame.index), time_s=dt))
         ids.append(score_identification(dets, labels, config=cfg, frame=str(frame.index), **fix))
         log.info("frame %d: %d detections, %d labels%s", frame.index, len(dets), len(labels),
-                 "" if res is None else f", {res.n_matches} matches ({res.reason or 'fix'})")
+                 "" if res is None else f", {res.n_matches} matches ({res.reason or res.quality + ' fix'})")
     out = {"dataset": str(path), "detector": detector, "frames": scores,
            "thresholds": {s: getattr(cfg, s).model_dump() for s in SETTINGS},
            "rules": {**scoring_rules(cfg), "identification": identification_rule(cfg)},

@@ -74,6 +74,9 @@ class IdentificationScore:
         e^T P^-1 e of the position fix (NaN without a fix or a covariance).
     fix_quality : str
         ``good`` / ``weak`` as given by the matcher; "" without a fix.
+    fix_sigma_px, fix_gdop : float
+        Pixel noise of the fix's measurement model and its geometric dilution of precision
+        (:class:`lunarsim.nav.matching.MatchResult`), NaN when not given.
     """
 
     frame: str
@@ -87,6 +90,8 @@ class IdentificationScore:
     position_error_m: float = math.nan
     nees: float = math.nan
     fix_quality: str = ""
+    fix_sigma_px: float = math.nan
+    fix_gdop: float = math.nan
     n_matches: int = 0
     match_time_s: float = math.nan
 
@@ -98,8 +103,9 @@ class IdentificationScore:
         r = {"frame": self.frame, "n_detections": self.n_detections, "identified": self.identified,
              "correct": self.correct, "wrong": self.wrong, "unverifiable": self.unverifiable}
         r.update(self.rates())
-        r.update({"n_matches": self.n_matches, "fix_quality": self.fix_quality,
-                  "position_error_m": self.position_error_m, "nees": self.nees, "match_time_s": self.match_time_s})
+        r.update({"n_matches": self.n_matches, "fix_quality": self.fix_quality, "fix_sigma_px": self.fix_sigma_px,
+                  "fix_gdop": self.fix_gdop, "position_error_m": self.position_error_m, "nees": self.nees,
+                  "match_time_s": self.match_time_s})
         return r
 
 
@@ -128,8 +134,8 @@ def imaged_labels(detections: CraterDetections, labels, thresholds) -> np.ndarra
 
 def score_identification(detections: CraterDetections, labels, *, config: NavConfig | None = None,
                          frame: str = "", position_fix_m=None, true_position_m=None, covariance=None,
-                         fix_quality: str = "", n_matches: int = 0,
-                         match_time_s: float | None = None) -> IdentificationScore:
+                         fix_quality: str = "", fix_sigma_px: float = math.nan, fix_gdop: float = math.nan,
+                         n_matches: int = 0, match_time_s: float | None = None) -> IdentificationScore:
     """Score one frame's identifications (and position fix) against its labels.
 
     Parameters
@@ -174,6 +180,7 @@ def score_identification(detections: CraterDetections, labels, *, config: NavCon
         correct=int((outcome == CORRECT).sum()), wrong=int((outcome == WRONG).sum()),
         unverifiable=int((outcome == UNVERIFIABLE).sum()), det_outcome=outcome, det_imaged_label=img,
         position_error_m=pos_err, nees=nees, fix_quality=fix_quality if position_fix_m is not None else "",
+        fix_sigma_px=float(fix_sigma_px), fix_gdop=float(fix_gdop),
         n_matches=int(n_matches), match_time_s=math.nan if match_time_s is None else float(match_time_s))
 
 

@@ -23,8 +23,17 @@ its uncertainty:
    False detections and catalog gaps only lower the count of a hypothesis.
 4. **Absolute measurement.** Non-linear least squares on the reprojection of the corrected
    centres: position and attitude (6 dof) with at least ``min_inliers_attitude`` matches,
-   else position only. The covariance is sigma^2 (J^T J)^-1 with sigma the residual RMS (floored
-   at ``centre_sigma_px``). Verification and refinement alternate ``refine_rounds`` times.
+   else position only. Verification and refinement alternate ``refine_rounds`` times (and on
+   while the matches change); the verification gate grows with the estimated noise
+   (``inlier_k_sigma``) so that noisy centres are not truncated.
+5. **Covariance and quality.** A measurement model, :func:`fix_covariance`: pixel noise
+   estimated from the residuals with the degrees-of-freedom correction (floored at
+   ``centre_sigma_px``), catalog position error ``catalog_sigma_m``, a common detector centre
+   bias ``centre_bias_px`` and, for position-only fixes, the attitude prior, propagated through
+   the projection Jacobian (sandwich covariance of the least-squares fix). Fixes from fewer than
+   ``min_matches_good`` matches or with a geometric dilution of precision above ``max_gdop``
+   are ``weak`` (flagged, or rejected with ``weak_fixes = "reject"``). Checked by a NEES test
+   over Monte Carlo runs (tests/nav/test_fix_consistency.py).
 
 All image measurements are undistorted first (:meth:`Camera.undistort`), so the geometry is
 that of the pinhole camera.
@@ -71,6 +80,16 @@ class MatchResult:
         Of (position [m]) or (position [m], attitude error rotation vector in the camera
         frame [rad]).
     residual_rms_px : float
+    quality : str
+        ``good``, or ``weak`` (fewer than ``min_matches_good`` matches or a geometric dilution
+        of precision above ``max_gdop``; ``quality_reason`` says which); "" without a fix.
+    sigma_px : float
+        Pixel noise of the measurement model (estimated from the residuals, floored) [px].
+    dof : int
+        Degrees of freedom of the residuals, 2 n_matches - n_parameters.
+    gdop : float
+        sqrt(trace((J^T J)^-1)_pos) in units of range / fx: position sigma [m] per pixel of
+        noise, in ground footprints of one pixel.
     time_s : float
     n_candidates : int
         Candidate correspondences after search-space reduction.
@@ -90,6 +109,11 @@ class MatchResult:
     n_candidates: int = 0
     reason: str = ""
     extra: dict = field(default_factory=dict)
+    quality: str = ""
+    quality_reason: str = ""
+    sigma_px: float = math.nan
+    dof: int = 0
+    gdop: float = math.nan
 
     @property
     def n_matches(self) -> int:
@@ -126,7 +150,12 @@ def _bearings(points_px: np.ndarray, camera, site_from_cam: Rotation) -> np.ndar
 
 
 def _project(points_site: np.ndarray, camera, site_from_cam: Rotation, position: np.ndarray) -> np.ndarray:
-    p = site_from_cam.inv().apply(points_site - position)
+    return _project_m(points_site, camera, site_from_cam.as_matrix(), position)
+
+
+def _project_m(points_site: np.ndarray, camera, site_from_cam: np.ndarray, position: np.ndarray) -> np.ndarray:
+    """Pinhole projection with the rotation as a (3, 3) matrix site_from_cam."""
+    p = (points_site - position) @ site_from_cam  # = R^T (X - c) per row
     with np.errstate(invalid="ignore", divide="ignore"):
         z = np.where(p[:, 2] > 0, p[:, 2], np.nan)
         return np.column_stack([camera.fx * p[:, 0] / z + camera.cx, camera.fy * p[:, 1] / z + camera.cy])
@@ -145,25 +174,54 @@ def _one_to_one(cand_d, cand_k, res, ok):
     return np.asarray(sel, dtype=np.int64)
 
 
+def _so3_right_jacobian(phi: np.ndarray) -> np.ndarray:
+    """J_r(phi): Exp(phi + d) ~ Exp(phi) Exp(J_r(phi) d)."""
+    t = float(np.linalg.norm(phi))
+    k = np.array([[0.0, -phi[2], phi[1]], [phi[2], 0.0, -phi[0]], [-phi[1], phi[0], 0.0]])
+    if t < 1e-8:
+        return np.eye(3) - 0.5 * k
+    return np.eye(3) - (1 - math.cos(t)) / t**2 * k + (t - math.sin(t)) / t**3 * (k @ k)
+
+
+def _so3_exp(phi: np.ndarray) -> np.ndarray:
+    """Rotation matrix Exp(phi) (Rodrigues), as Rotation.from_rotvec(phi).as_matrix()."""
+    t = float(np.linalg.norm(phi))
+    k = np.array([[0.0, -phi[2], phi[1]], [phi[2], 0.0, -phi[0]], [-phi[1], phi[0], 0.0]])
+    if t < 1e-8:
+        return np.eye(3) + k
+    return np.eye(3) + math.sin(t) / t * k + (1 - math.cos(t)) / t**2 * (k @ k)
+
+
 def _refine(x_site, meas_px, camera, r0: Rotation, c0: np.ndarray, six_dof: bool):
-    """Least-squares pose from 3-D points and their (pinhole) image points."""
+    """Least-squares pose from 3-D points and their (pinhole) image points.
+
+    Parameters: camera centre offset from ``c0`` [m] and, for 6 dof, the rotation vector
+    ``phi`` of ``site_from_cam = r0 * Exp(phi)`` [rad]; analytic Jacobian, rotations as matrices.
+    """
+    m0 = r0.as_matrix()
 
     def unpack(x):
-        if six_dof:
-            return r0 * Rotation.from_rotvec(x[3:]), c0 + x[:3]
-        return r0, c0 + x[:3]
+        return (m0 @ _so3_exp(x[3:]) if six_dof else m0), c0 + x[:3]
 
     def fun(x):
-        r, c = unpack(x)
-        return (_project(x_site, camera, r, c) - meas_px).ravel()
+        m, c = unpack(x)
+        return (_project_m(x_site, camera, m, c) - meas_px).ravel()
+
+    def jac(x):  # d(u, v)/dc = -d(u, v)/dX; the rotation through the right Jacobian of SO(3)
+        m, c = unpack(x)
+        jx, jt = _point_jacobians_m(x_site, camera, m, c)
+        j = -jx.reshape(-1, 3)
+        if six_dof:
+            j = np.hstack([j, jt.reshape(-1, 3) @ _so3_right_jacobian(x[3:])])
+        return j
 
     x0 = np.zeros(6 if six_dof else 3)
     rng_m = float(np.median(np.linalg.norm(x_site - c0, axis=1)))
     scale = np.r_[np.full(3, max(rng_m, 1.0) / camera.fx), np.full(3 if six_dof else 0, 1.0 / camera.fx)]
-    sol = least_squares(fun, x0, x_scale=scale, method="lm" if meas_px.size >= x0.size else "trf")
-    r, c = unpack(sol.x)
+    sol = least_squares(fun, x0, jac=jac, x_scale=scale, method="lm" if meas_px.size >= x0.size else "trf")
+    r = r0 * Rotation.from_rotvec(sol.x[3:]) if six_dof else r0
     res = sol.fun.reshape(-1, 2)
-    return r, c, sol.jac, res
+    return r, c0 + sol.x[:3], sol.jac, res
 
 
 def match_craters(detections: CraterDetections, geom, camera, pose_pred, *, position_sigma_m: float,
@@ -259,32 +317,42 @@ def match_craters(detections: CraterDetections, geom, camera, pose_pred, *, posi
     best = int(np.lexsort((ressum, -counts))[0])
     if counts[best] < cfg.min_inliers:
         return fail(f"best hypothesis verified {int(counts[best])} matches (< {cfg.min_inliers})", npair)
-    # -- 4. refine: least squares and re-verification
+    # -- 4. refine: least squares and re-verification, the gate following the estimated noise
     rot, pos = r_pred_rot, pos_h[best]
     six = False
-    sel = np.zeros(0, np.int64)
-    jac = res = None
-    for _ in range(cfg.refine_rounds):
+    sel, prev = np.zeros(0, np.int64), None
+    fit = None
+    sigma = cfg.centre_sigma_px
+    for it in range(cfg.refine_rounds + 5):
         ell_c, ctr_c, _, _, okc = _pinhole_predictions(geom.subset(np.unique(cand_k)), camera, _pose(pose_pred, rot, pos))
         off = np.zeros_like(offset)
         off[np.unique(cand_k)] = np.where(okc[:, None], ell_c - ctr_c, 0.0)
         corr_now = det_px[cand_d] - off[cand_k]
         proj = _project(x_site[cand_k], camera, rot, pos)
         resid = np.hypot(*(proj - corr_now).T)
+        cat_var = _catalog_var_px(x_site[cand_k], camera, rot, pos, cfg.catalog_sigma_m)
         inl = resid < tol[cand_d]
+        if fit is not None:  # innovation gate: noise plus the uncertainty of the current fix
+            inl |= _innovation_m2(proj - corr_now, x_site[cand_k], camera, rot, pos, six, fit.covariance,
+                                  sigma**2 + cat_var) < cfg.inlier_k_sigma**2
         sel = _one_to_one(cand_d, cand_k, resid, inl)
         if sel.size < cfg.min_inliers:
             break
+        key = frozenset(zip(cand_d[sel].tolist(), cand_k[sel].tolist(), strict=True))
+        if it >= cfg.refine_rounds and key == prev:
+            break
+        prev = key
         six = sel.size >= cfg.min_inliers_attitude
-        rot, pos, jac, res = _refine(x_site[cand_k[sel]], corr_now[sel], camera, rot, pos, six)
-    if sel.size < cfg.min_inliers or jac is None:
+        rot, pos, _, _ = _refine(x_site[cand_k[sel]], corr_now[sel], camera, rot, pos, six)
+        fit = fix_covariance(x_site[cand_k[sel]], corr_now[sel], camera, rot, pos, six_dof=six, config=cfg,
+                             attitude_sigma_rad=attitude_sigma_rad)
+        sigma = fit.sigma_px
+    if sel.size < cfg.min_inliers or fit is None:
         return fail(f"{sel.size} matches after refinement (< {cfg.min_inliers})", npair)
-    rms = float(np.sqrt(np.mean(res**2)))
-    sigma = max(rms, cfg.centre_sigma_px)
-    try:
-        cov = sigma**2 * np.linalg.inv(jac.T @ jac)
-    except np.linalg.LinAlgError:
-        cov = np.full((jac.shape[1],) * 2, np.nan)
+    cov, rms = fit.covariance, fit.residual_rms_px
+    quality, why = fix_quality(fit, sel.size, cfg)
+    if quality == "weak" and cfg.weak_fixes == "reject":
+        return fail(f"weak fix rejected: {why}", npair)
     det_i, cat_i = cand_d[sel], cand_k[sel]
     cid = np.full(n, -1, np.int64)
     cid[det_i] = geom.ids[cat_i]
@@ -295,7 +363,147 @@ def match_craters(detections: CraterDetections, geom, camera, pose_pred, *, posi
     log.debug("match: %d candidates, %d hypotheses, %d matches, rms %.2f px", npair, pos_h.shape[0], sel.size, rms)
     return MatchResult(det_i[order], cat_i[order], cid, outlier, True, pos, rot, cov, six, rms,
                        time.perf_counter() - t0, npair, "", {"hypotheses": int(pos_h.shape[0]),
-                                                             "best_hypothesis_inliers": int(counts[best])})
+                                                             "best_hypothesis_inliers": int(counts[best])},
+                       quality=quality, quality_reason=why, sigma_px=fit.sigma_px, dof=fit.dof, gdop=fit.gdop)
+
+
+def _point_jacobians(x_site, camera, site_from_cam: Rotation, position):
+    """Jacobians of the pinhole projections of points X_i (N, 3) [site, m].
+
+    Returns
+    -------
+    d_point : (N, 2, 3)
+        d(u, v) / dX_i [px / m]; d(u, v) / d(camera centre) is its negative.
+    d_rot : (N, 2, 3)
+        d(u, v) / d(theta) for site_from_cam * Exp(theta) (rotation vector in the camera frame) [px / rad].
+    """
+    return _point_jacobians_m(x_site, camera, site_from_cam.as_matrix(), position)
+
+
+def _point_jacobians_m(x_site, camera, m: np.ndarray, position):
+    """:func:`_point_jacobians` with site_from_cam as a (3, 3) matrix."""
+    p = (x_site - position) @ m  # cam_from_site applied: R^T (X - c)
+    x, y, z = p.T
+    a = np.zeros((len(p), 2, 3))
+    a[:, 0, 0], a[:, 0, 2] = camera.fx / z, -camera.fx * x / z**2
+    a[:, 1, 1], a[:, 1, 2] = camera.fy / z, -camera.fy * y / z**2
+    skew = np.zeros((len(p), 3, 3))  # dp/dtheta = [p]x  (p' = Exp(-theta) p)
+    skew[:, 0, 1], skew[:, 0, 2], skew[:, 1, 2] = -z, y, -x
+    skew[:, 1, 0], skew[:, 2, 0], skew[:, 2, 1] = z, -y, x
+    return a @ m.T, a @ skew
+
+
+def _catalog_var_px(x_site, camera, site_from_cam, position, sigma_m: float) -> np.ndarray:
+    """(N,) per-axis pixel variance of the projection of a catalog error of sigma_m per axis."""
+    if sigma_m <= 0:
+        return np.zeros(len(x_site))
+    jx, _ = _point_jacobians(x_site, camera, site_from_cam, position)
+    return 0.5 * sigma_m**2 * np.einsum("nij,nij->n", jx, jx)
+
+
+def _innovation_m2(res_px, x_site, camera, site_from_cam, position, six_dof: bool, cov, var_px) -> np.ndarray:
+    """(N,) squared Mahalanobis norm of residuals (N, 2) under S = var_px I + J P J^T."""
+    jx, jt = _point_jacobians(x_site, camera, site_from_cam, position)
+    j = np.concatenate([-jx, jt], axis=2) if six_dof else -jx
+    s = np.einsum("nij,jk,nlk->nil", j, cov, j) + np.asarray(var_px)[:, None, None] * np.eye(2)
+    det = s[:, 0, 0] * s[:, 1, 1] - s[:, 0, 1] * s[:, 1, 0]
+    a, b = res_px[:, 0], res_px[:, 1]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        m2 = (s[:, 1, 1] * a * a - (s[:, 0, 1] + s[:, 1, 0]) * a * b + s[:, 0, 0] * b * b) / det
+    return np.where(np.isfinite(m2), m2, np.inf)
+
+
+@dataclass
+class FixFit:
+    """Measurement model and covariance of one least-squares fix (:func:`fix_covariance`)."""
+
+    covariance: np.ndarray
+    sigma_px: float
+    dof: int
+    residual_rms_px: float
+    gdop: float
+
+
+def fix_covariance(x_site, meas_px, camera, site_from_cam: Rotation, position, *, six_dof: bool,
+                   config: MatchConfig | None = None, attitude_sigma_rad: float = 0.0) -> FixFit:
+    """Covariance of the least-squares fix from its measurement model.
+
+    The n centre measurements z (2n, pinhole pixels) are the projections of the catalog points
+    plus noise of covariance ``R = s^2 I + R_cat + R_bias (+ R_att)``:
+
+    * ``s``: pixel noise per axis, estimated from the residuals r with the degrees-of-freedom
+      correction, ``s^2 = (r^T r - tr((I - H) R_o)) / (2n - p)`` (H the hat matrix of the fit, p
+      the parameters, R_o the other terms; this is E[r^T r] = tr((I - H) R) solved for s^2),
+      and floored at ``centre_sigma_px``; an estimated ``s^2`` (above the floor) enters R
+      multiplied by ``nu / (nu - 2)``, nu = 2n - p, the variance factor of a Student t, so that
+      the mean NEES stays nominal for fixes from few matches;
+    * ``R_cat``: ``catalog_sigma_m`` per axis at each crater, through d(u, v)/dX_i (blocks);
+    * ``R_bias``: ``centre_bias_px`` common to all detections (fully correlated);
+    * ``R_att``: position-only fixes (3 dof) keep the predicted attitude, whose error of
+      ``attitude_sigma_rad`` per axis moves all points together (through d(u, v)/dtheta).
+
+    The fix is the (unweighted) least-squares solution, so its covariance is the sandwich
+    ``G R G^T`` with ``G = (J^T J)^-1 J^T``, J the Jacobian of the projections with respect to
+    the parameters (camera centre [m], and for 6 dof the attitude error rotation vector in the
+    camera frame [rad]).
+    """
+    cfg = config if config is not None else MatchConfig()
+    n = len(x_site)
+    jx, jt = _point_jacobians(x_site, camera, site_from_cam, position)
+    jac = -jx.reshape(2 * n, 3)
+    if six_dof:
+        jac = np.hstack([jac, jt.reshape(2 * n, 3)])
+    p = jac.shape[1]
+    r = (_project(x_site, camera, site_from_cam, position) - meas_px).reshape(-1)
+    try:
+        info_inv = np.linalg.inv(jac.T @ jac)
+    except np.linalg.LinAlgError:
+        nan = np.full((p, p), np.nan)
+        return FixFit(nan, math.nan, 2 * n - p, float(np.sqrt(np.mean(r**2))), math.inf)
+    # Everything below is O(n p^2): R_o is never formed (2n x 2n would not fit for many matches).
+    g = (info_inv @ jac.T).reshape(p, n, 2)  # G, split into its (p, 2) blocks per match
+    jb = jac.reshape(n, 2, p)
+    # catalog: blocks C_i = s_c^2 Jx_i Jx_i^T
+    c = cfg.catalog_sigma_m**2 * jx @ jx.transpose(0, 2, 1)  # (n, 2, 2)
+    gc = np.einsum("pnk,nkl->pnl", g, c)
+    cov_o = np.einsum("pnl,qnl->pq", gc, g)
+    tr_o = float(np.trace(c, axis1=1, axis2=2).sum())
+    tr_ho = float(np.einsum("pnl,nlp->", gc, jb))  # tr(H R_cat) = tr(G R_cat J)
+    # common centre bias: R_b = s_b^2 (1 kron I2)(1 kron I2)^T
+    gb, jsum = g.sum(axis=1), jb.sum(axis=0)  # (p, 2), (2, p)
+    cov_o += cfg.centre_bias_px**2 * gb @ gb.T
+    tr_o += cfg.centre_bias_px**2 * 2 * n
+    tr_ho += cfg.centre_bias_px**2 * float(np.trace(gb @ jsum))
+    if not six_dof and attitude_sigma_rad > 0:  # predicted attitude: R_a = s_a^2 Jt Jt^T
+        jtt = jt.reshape(2 * n, 3)
+        gt = g.reshape(p, 2 * n) @ jtt
+        cov_o += attitude_sigma_rad**2 * gt @ gt.T
+        tr_o += attitude_sigma_rad**2 * float(np.sum(jtt**2))
+        tr_ho += attitude_sigma_rad**2 * float(np.trace(gt @ (jtt.T @ jac)))
+    dof = 2 * n - p
+    s2 = (float(r @ r) - (tr_o - tr_ho)) / dof if dof > 0 else math.nan
+    sigma = max(cfg.centre_sigma_px, math.sqrt(s2) if s2 > 0 else 0.0)
+    # s^2 has dof degrees of freedom: the error normalised by it is Student-t like, whose
+    # variance is dof / (dof - 2) times larger; inflating the noise term by that factor keeps
+    # the mean NEES at its nominal value (it matters for fixes from a few matches)
+    infl = dof / (dof - 2.0) if dof > 2 and s2 > cfg.centre_sigma_px**2 else 1.0
+    cov = infl * sigma**2 * info_inv + cov_o
+    cov = 0.5 * (cov + cov.T)
+    rng_m = float(np.median(np.linalg.norm(x_site - position, axis=1)))
+    gdop = math.sqrt(max(float(np.trace(info_inv[:3, :3])), 0.0)) / (rng_m / camera.fx)
+    return FixFit(cov, sigma, dof, float(np.sqrt(np.mean(r**2))), gdop)
+
+
+def fix_quality(fit: FixFit, n_matches: int, config: MatchConfig) -> tuple[str, str]:
+    """("good" | "weak", reason) of a fix (MatchConfig.min_matches_good, max_gdop)."""
+    why = []
+    if n_matches < config.min_matches_good:
+        why.append(f"{n_matches} matches (< min_matches_good = {config.min_matches_good})")
+    if not fit.gdop <= config.max_gdop:
+        why.append(f"geometric dilution of precision {fit.gdop:.3g} (> max_gdop = {config.max_gdop:g})")
+    if not np.all(np.isfinite(fit.covariance)):
+        why.append("singular normal matrix")
+    return ("weak" if why else "good"), "; ".join(why)
 
 
 def _verify_pairs(pos_h, cand_d, cand_k, corr_pairs, tol, x_site, camera, r_pred: Rotation):
