@@ -170,9 +170,33 @@ class MatchConfig(Section):
     min_inliers_attitude: int = Field(4, ge=3)
     """From this many matches on, attitude is estimated with the position (6 dof)."""
     centre_sigma_px: float = Field(0.5, gt=0.0)
-    """Floor of the centre measurement noise used for the fix covariance [px]."""
+    """Floor of the centre measurement noise (1 sigma per image axis) used for the fix
+    covariance [px]: the noise is estimated from the residuals and never taken below this."""
+    catalog_sigma_m: float = Field(0.0, ge=0.0)
+    """1-sigma error of each catalog crater centre, per axis, independent between craters [m]
+    (propagated into the image through the projection). 0: the catalog is exact, as a
+    dataset's own catalog is."""
+    centre_bias_px: float = Field(0.0, ge=0.0)
+    """1-sigma of a detector centre bias common to all detections of a frame (e.g. towards
+    the anti-sun side), per image axis [px]; a fully correlated term of the measurement model."""
+    inlier_k_sigma: float = Field(3.5, gt=0.0)
+    """Refinement keeps a match while its residual is below max(inlier_px + inlier_rel * r,
+    inlier_k_sigma * s), s the predicted residual sigma (estimated pixel noise and catalog
+    error), so that noisier centres are not cut to the fixed tolerance (which would shrink the
+    estimated noise)."""
     refine_rounds: int = Field(3, ge=1)
-    """Least-squares / re-verification rounds after the best hypothesis."""
+    """Least-squares / re-verification rounds after the best hypothesis (more, up to
+    refine_rounds + 5, while the set of matches still changes)."""
+    min_matches_good: int = Field(6, ge=3)
+    """Fixes from fewer matches get ``quality = "weak"``: the residuals then barely check the
+    matches or the noise estimate."""
+    max_gdop: float = Field(30.0, gt=0.0)
+    """Fixes whose geometric dilution of precision - sqrt(trace of the position block of
+    (J^T J)^-1), in units of range / focal length (the ground footprint of one pixel) - is
+    above this get ``quality = "weak"`` (craters clustered or in a line)."""
+    weak_fixes: str = Field("flag", pattern="^(flag|reject)$")
+    """``flag``: weak fixes are returned with ``quality = "weak"``; ``reject``: they are not
+    fixes (``success`` False, the reason says why)."""
     pose_error_m: float = Field(100.0, ge=0.0)
     """``lunarsim score --match``: size of the position error of the predicted pose [m] (the
     true camera position displaced by this much in a random direction); also the 1-sigma
@@ -185,21 +209,45 @@ class MatchConfig(Section):
 class ScoringConfig(Section):
     """Bins of the score breakdowns."""
 
-    size_bins_px: tuple[float, ...] = (10.0, 15.0, 20.0, 30.0, 50.0, 100.0, 1e9)
-    """Edges of the crater diameter bins [px] (label diameter_px; detections 2 sqrt(a b))."""
+    size_bins_px: tuple[float, ...] = (0.0, 10.0, 15.0, 20.0, 30.0, 50.0, 100.0, 1e9)
+    """Edges of the crater diameter bins [px] (label diameter_px; detections 2 sqrt(a b)).
+    Values outside the edges fall in open bins added below the first and above the last edge."""
     incidence_bins_deg: tuple[float, ...] = (0.0, 30.0, 45.0, 60.0, 75.0, 90.0)
     """Edges of the sun incidence bins [deg] (label incidence_deg)."""
     visibility_bins: tuple[float, ...] = (0.0, 0.5, 0.75, 0.9, 1.0000001)
     """Edges of the rim_visible_fraction bins."""
 
 
+#: Defaults of the two settings of REFERENCE.md (strict; lenient = DeepMoon).
+THRESHOLD_DEFAULTS = {"strict": {"centre_t": 0.5, "radius_t": 0.25}, "lenient": {"centre_t": 1.8, "radius_t": 1.0},
+                      "identification": {"centre_t": 1.8, "radius_t": 1.0}}
+
+
 class NavConfig(Section):
     """Scoring settings (REFERENCE.md, crater detection / matching metrics) and the detector."""
 
-    strict: MatchThresholds = Field(default_factory=lambda: MatchThresholds(centre_t=0.5, radius_t=0.25))
-    lenient: MatchThresholds = Field(default_factory=lambda: MatchThresholds(centre_t=1.8, radius_t=1.0))
+    strict: MatchThresholds = Field(default_factory=lambda: MatchThresholds(**THRESHOLD_DEFAULTS["strict"]))
+    """Strict match thresholds (default 0.5 / 0.25); a threshold left out keeps its default."""
+    lenient: MatchThresholds = Field(default_factory=lambda: MatchThresholds(**THRESHOLD_DEFAULTS["lenient"]))
+    """Lenient match thresholds (default DeepMoon's 1.8 / 1.0); a threshold left out keeps its default."""
+    identification: MatchThresholds = Field(
+        default_factory=lambda: MatchThresholds(**THRESHOLD_DEFAULTS["identification"]))
+    """Gate of identification scoring (:mod:`lunarsim.nav.identification`): an identified
+    detection images the nearest label (least match cost) passing this test. Its own setting,
+    independent of strict / lenient; default the lenient values 1.8 / 1.0."""
     min_diameter_px: float = Field(10.0, ge=0.0)
     """Labels with diameter_px below this are "don't care" in scoring."""
     detector: DetectorConfig = Field(default_factory=DetectorConfig)
     matching: MatchConfig = Field(default_factory=MatchConfig)
     scoring: ScoringConfig = Field(default_factory=ScoringConfig)
+
+    @model_validator(mode="before")
+    @classmethod
+    def _partial_thresholds(cls, data):
+        """``nav.strict.centre_t=0.4`` alone keeps strict's radius_t (and lenient its own)."""
+        if isinstance(data, dict):
+            for name, default in THRESHOLD_DEFAULTS.items():
+                given = data.get(name)
+                if isinstance(given, dict):
+                    data = {**data, name: {**default, **given}}
+        return data

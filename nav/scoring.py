@@ -22,18 +22,26 @@ A label is "don't care" when the truth says it cannot be expected: ``visible`` i
 (outside the image, rim_visible_fraction < 0.5, fully shadowed, occluded, below the
 renderer's minimum size, or too shallow to be seen: depth_to_diameter below
 ``render.label_min_depth_to_diameter``, see :mod:`lunarsim.render.labels`) or ``diameter_px < min_diameter_px`` (``NavConfig.min_diameter_px``).
-Detections are first assigned to the *cared-for* labels; a detection left over that passes the
-match test with any don't-care label is *ignored*: neither TP nor FP. Don't-care labels are
-never FN. Hence TP + FP + ignored = detections and TP + FN = cared-for labels.
+Detections are first assigned to the *cared-for* labels; the detections left over are then
+assigned the same way (one-to-one) to the don't-care labels, and those are *ignored*: neither
+TP nor FP. Don't-care labels are never FN. Hence TP + FP + ignored = detections and TP + FN =
+cared-for labels.
+
+Duplicates
+----------
+A detection still left over that passes the match test with some label - one already taken by
+a TP or by an ignored detection - is a *duplicate*: it counts as FP and is also counted in
+``duplicates``. So a second detection of a crater is penalised whether or not the crater is
+cared for. (Before issue 11 every detection on a don't-care label was ignored; at the lenient
+setting don't-care labels absorbed 18 % of random detections in the demo.) The rules, with
+the thresholds in use, are written into the results (:func:`scoring_rules`).
 
 Metrics
 -------
 detection rate = recall = TP / (TP + FN); false detection rate = FP / (TP + FP);
 precision = TP / (TP + FP); F1 = 2 P R / (P + R); quality = TP / (TP + FP + FN). A ratio with
-a zero denominator is NaN (JSON: null). Identification (detections carrying a
-``catalog_id``): matching rate = correct identifications / detections, false-match rate = wrong
-identifications / identifications; an identification is correct when the detection is matched
-(TP, or ignored on a don't-care label) to a label whose ``crater_id`` equals it.
+a zero denominator is NaN (JSON: null). Identifications (``catalog_id``) are scored apart, once
+per frame and independently of the strict/lenient setting: :mod:`lunarsim.nav.identification`.
 """
 
 from __future__ import annotations
@@ -51,7 +59,7 @@ from scipy.optimize import linear_sum_assignment
 from lunarsim.errors import InputError
 
 from .config import MatchThresholds, NavConfig
-from .detections import CraterDetections
+from .detections import INT64_MAX, INT64_MIN, INT64_RANGE, CraterDetections, as_int64_ids
 
 LABEL_COLUMNS = ("crater_id", "u_px", "v_px", "a_px", "b_px", "angle_rad", "diameter_px",
                  "rim_visible_fraction", "shadow_fraction", "incidence_deg", "range_m", "visible",
@@ -69,9 +77,12 @@ class CraterLabels:
     ``crater_id`` (0..L-1), ``diameter_px`` (2 sqrt(a b)), ``visible`` (True),
     ``incidence_deg``, ``rim_visible_fraction``, ``shadow_fraction``, ``range_m``,
     ``depth_to_diameter`` (NaN; label tables written before that column existed lack it).
+    ``ids_given`` is False when the table had no ``crater_id`` (identifications cannot be
+    checked against it).
     """
 
     columns: dict[str, np.ndarray]
+    ids_given: bool = True
 
     @classmethod
     def from_table(cls, table: Mapping[str, Any], *, source: str = "labels") -> CraterLabels:
@@ -95,7 +106,10 @@ class CraterLabels:
         cols["a_px"], cols["b_px"] = a.astype(np.float64), b.astype(np.float64)
         cols["diameter_px"] = (2.0 * np.sqrt(cols["a_px"] * cols["b_px"]) if d is None else d.astype(np.float64))
         cid = get("crater_id")
-        cols["crater_id"] = np.arange(n, dtype=np.int64) if cid is None else cid.astype(np.int64)
+        try:
+            cols["crater_id"] = np.arange(n, dtype=np.int64) if cid is None else as_int64_ids(cid, "crater_id")
+        except InputError as e:
+            raise InputError(f"{source}: {e}") from None
         vis = get("visible")
         cols["visible"] = np.ones(n, bool) if vis is None else _as_bool(vis, source)
         for k in ("angle_rad", "incidence_deg", "rim_visible_fraction", "shadow_fraction", "range_m",
@@ -110,7 +124,7 @@ class CraterLabels:
             if bad.any():
                 i = int(np.flatnonzero(bad)[0])
                 raise InputError(f"{source}: row {i}: {k} = {cols[k][i]!r}: expected a finite number")
-        return cls(cols)
+        return cls(cols, ids_given=cid is not None)
 
     @classmethod
     def from_csv(cls, path: str | Path) -> CraterLabels:
@@ -118,7 +132,11 @@ class CraterLabels:
         path = Path(path)
         try:
             with path.open(newline="", encoding="utf-8") as f:
-                rows = list(csv.DictReader(f))
+                reader = csv.DictReader(f)
+                rows, lines = [], []
+                for r in reader:
+                    rows.append(r)
+                    lines.append(reader.line_num)
         except OSError as e:
             raise InputError(f"{path}: cannot read crater labels: {e}") from None
         names = rows[0].keys() if rows else []
@@ -127,11 +145,15 @@ class CraterLabels:
             vals = [r[k] for r in rows]
             if k == "visible":
                 table[k] = np.array([str(x).strip().lower() in ("1", "true", "yes") for x in vals])
-                continue
-            try:
-                table[k] = np.array([float(x) for x in vals])
-            except ValueError:
-                continue
+            elif k == "crater_id":  # int64, exactly: float64 merges ids above 2**53
+                table[k] = np.array([_csv_int(path, ln, k, x) for ln, x in zip(lines, vals, strict=True)], dtype=np.int64)
+            elif k in LABEL_COLUMNS:
+                table[k] = np.array([_csv_float(path, ln, k, x) for ln, x in zip(lines, vals, strict=True)])
+            else:  # extra columns (c00.., u_center_px, ...) are kept when numeric
+                try:
+                    table[k] = np.array([float(x) for x in vals])
+                except (TypeError, ValueError):
+                    continue
         if not rows:
             table = {"u_px": np.zeros(0), "v_px": np.zeros(0), "diameter_px": np.zeros(0)}
         return cls.from_table(table, source=str(path))
@@ -153,6 +175,26 @@ class CraterLabels:
     def canonical_order(self) -> np.ndarray:
         c = self.columns
         return np.lexsort((c["b_px"], c["a_px"], c["v_px"], c["u_px"], c["crater_id"]))
+
+
+def _csv_int(path: Path, line: int, key: str, text) -> int:
+    try:
+        v = int(str(text).strip())
+    except ValueError:
+        raise InputError(f"{path}, line {line}: {key} = {text!r}: expected {INT64_RANGE}") from None
+    if not INT64_MIN <= v <= INT64_MAX:
+        raise InputError(f"{path}, line {line}: {key} = {text!r}: expected {INT64_RANGE}")
+    return v
+
+
+def _csv_float(path: Path, line: int, key: str, text) -> float:
+    s = str(text).strip()
+    if s == "":
+        return math.nan
+    try:
+        return float(s)
+    except ValueError:
+        raise InputError(f"{path}, line {line}: {key} = {text!r}: expected a number") from None
 
 
 def _as_bool(x: np.ndarray, source: str) -> np.ndarray:
@@ -219,6 +261,10 @@ class FrameScore:
         1 TP, 0 FP, -1 ignored (matched to a don't-care label), in the caller's order.
     det_label : (N,) int64
         Index of the matched label (TP or ignored), -1 for FP.
+    det_duplicate : (N,) bool
+        FP that passes the match test with a label already taken by another detection (a
+        matched label or a don't-care label that already absorbed one); ``duplicates`` counts
+        them.
     label_care : (L,) bool
         False for don't-care labels.
     label_found : (L,) bool
@@ -233,6 +279,8 @@ class FrameScore:
     fp: int
     fn: int
     ignored: int
+    duplicates: int
+    det_duplicate: np.ndarray
     n_detections: int
     n_labels: int
     n_dont_care: int
@@ -244,43 +292,33 @@ class FrameScore:
     radius_err_px: np.ndarray
     det_diameter_px: np.ndarray
     labels: CraterLabels = field(repr=False)
-    identified: int = 0
-    correct_ids: int = 0
-    wrong_ids: int = 0
-    position_error_m: float = math.nan
     time_s: float = math.nan
-    match_time_s: float = math.nan
-    n_matches: int = 0
 
     def rates(self) -> dict[str, float]:
         return rates(self.tp, self.fp, self.fn)
 
     def row(self) -> dict[str, Any]:
-        """One tidy row (frame, setting, counts, rates, errors, identification, time)."""
+        """One tidy row (frame, setting, counts, rates, errors, detector time)."""
         r = {"frame": self.frame, "setting": self.setting, "n_detections": self.n_detections,
              "n_labels": self.n_labels, "n_dont_care": self.n_dont_care, "tp": self.tp, "fp": self.fp,
-             "fn": self.fn, "ignored": self.ignored}
+             "fn": self.fn, "ignored": self.ignored, "duplicates": self.duplicates}
         r.update(self.rates())
         r.update(_err_stats(self.centre_err_px, "centre_err_px"))
         r.update(_err_stats(self.radius_err_px, "radius_err_px"))
-        r.update({"identified": self.identified, "correct_ids": self.correct_ids, "wrong_ids": self.wrong_ids,
-                  "matching_rate": _ratio(self.correct_ids, self.n_detections) if self.identified else math.nan,
-                  "false_match_rate": _ratio(self.wrong_ids, self.identified),
-                  "position_error_m": self.position_error_m, "n_matches": self.n_matches,
-                  "time_s": self.time_s, "match_time_s": self.match_time_s})
+        r["time_s"] = self.time_s
         return r
 
 
 def score_frame(detections: CraterDetections, labels, *, setting: str = "strict",
                 thresholds: MatchThresholds | None = None, config: NavConfig | None = None,
-                frame: str = "", time_s: float | None = None, position_fix_m=None,
-                true_position_m=None) -> FrameScore:
+                frame: str = "", time_s: float | None = None) -> FrameScore:
     """Score one frame's detections against its labels (see the module docstring).
 
     Parameters
     ----------
     detections : CraterDetections
-        N detections; ``catalog_id >= 0`` marks identifications.
+        N detections (their ``catalog_id`` is scored by
+        :func:`lunarsim.nav.identification.score_identification`, not here).
     labels : CraterLabels or mapping of columns
         The frame's label table.
     setting : {"strict", "lenient"}
@@ -288,9 +326,7 @@ def score_frame(detections: CraterDetections, labels, *, setting: str = "strict"
     config : NavConfig, optional
         Thresholds and ``min_diameter_px``; default NavConfig().
     time_s : float, optional
-        Execution time of the detector (and matcher) on this frame [s].
-    position_fix_m, true_position_m : (3,) float, optional
-        Absolute position fix and the truth, same frame [m].
+        Execution time of the detector on this frame [s].
     """
     cfg = config if config is not None else NavConfig()
     if thresholds is None:
@@ -311,44 +347,60 @@ def score_frame(detections: CraterDetections, labels, *, setting: str = "strict"
     status[di], dlab[di] = TP, li
     found = np.zeros(len(lab), bool)
     found[li] = True
-    # leftover detections on don't-care labels are ignored
+    # leftover detections on don't-care labels are ignored, one per label (same assignment)
     rest, dc = np.flatnonzero(status == FP), np.flatnonzero(~care)
-    if rest.size and dc.size:
-        cost, ok = match_cost(du[rest, None] - lu[None, dc], dv[rest, None] - lv[None, dc],
-                              dr[rest, None], lr[None, dc], thresholds)
-        hit = ok.any(1)
-        best = np.argmin(np.where(ok, cost, np.inf), axis=1)
-        status[rest[hit]] = IGNORED
-        dlab[rest[hit]] = dc[best[hit]]
-        found[dc[best[hit]]] = True
+    ri, dj = assign(du[rest], dv[rest], dr[rest], lu[dc], lv[dc], lr[dc], thresholds)
+    status[rest[ri]], dlab[rest[ri]] = IGNORED, dc[dj]
+    found[dc[dj]] = True
+    # what is left and still matches a label (taken by another detection) is a duplicate: FP
+    rest = np.flatnonzero(status == FP)
+    dup = np.zeros(len(d), bool)
+    if rest.size and len(lab):
+        _, ok = match_cost(du[rest, None] - lu[None], dv[rest, None] - lv[None], dr[rest, None], lr[None], thresholds)
+        dup[rest] = ok.any(1)
     cerr = np.hypot(du[di] - lu[li], dv[di] - lv[li])
     rerr = np.abs(dr[di] - lr[li])
-    # identification
-    cid = d.catalog_id
-    ided = cid >= 0
-    truth_id = np.where(dlab >= 0, lab["crater_id"][lord][np.maximum(dlab, 0)], -1)
-    correct = ided & (dlab >= 0) & (truth_id == cid)
     # back to the callers' order
     inv_d = np.empty_like(dord)
     inv_d[dord] = np.arange(dord.size)
-    st_out, dl_out = status[inv_d], np.where(dlab[inv_d] >= 0, lord[np.maximum(dlab[inv_d], 0)], -1)
+    st_out, dl_out, dup_out = status[inv_d], np.full(len(d), -1, np.int64), dup[inv_d]
+    hit_out = dlab[inv_d] >= 0
+    dl_out[hit_out] = lord[dlab[inv_d][hit_out]]
     care_out = np.empty(len(lab), bool)
     care_out[lord] = care
     found_out = np.empty(len(lab), bool)
     found_out[lord] = found
-    pos_err = math.nan
-    if position_fix_m is not None and true_position_m is not None:
-        pos_err = float(np.linalg.norm(np.asarray(position_fix_m, float) - np.asarray(true_position_m, float)))
     tp, fp = int((status == TP).sum()), int((status == FP).sum())
     return FrameScore(
         frame=str(frame), setting=setting, tp=tp, fp=fp, fn=int(care.sum()) - tp,
-        ignored=int((status == IGNORED).sum()), n_detections=len(d), n_labels=len(lab),
+        ignored=int((status == IGNORED).sum()), duplicates=int(dup.sum()), det_duplicate=dup_out,
+        n_detections=len(d), n_labels=len(lab),
         n_dont_care=int((~care).sum()), det_status=st_out, det_label=dl_out, label_care=care_out,
         label_found=found_out, centre_err_px=np.sort(cerr), radius_err_px=np.sort(rerr),
-        det_diameter_px=detections.diameter_px, labels=lab, identified=int(ided.sum()),
-        correct_ids=int(correct.sum()), wrong_ids=int((ided & ~correct).sum()),
-        position_error_m=pos_err, time_s=math.nan if time_s is None else float(time_s),
+        det_diameter_px=detections.diameter_px, labels=lab, time_s=math.nan if time_s is None else float(time_s),
     )
+
+
+def scoring_rules(config: NavConfig | None = None) -> dict[str, str]:
+    """The scoring rules in words, with the thresholds of ``config`` (``rules`` in summary.json)."""
+    cfg = config if config is not None else NavConfig()
+    st, le = cfg.strict, cfg.lenient
+    return {
+        "match": ("a detection and a label match when d^2 / r_min^2 < centre_t and |r1 - r2| / r_min < radius_t "
+                  "(d: distance of the ellipse centres, r = sqrt(a b), r_min = min(r1, r2)); "
+                  f"strict: centre_t = {st.centre_t:g}, radius_t = {st.radius_t:g}; "
+                  f"lenient: centre_t = {le.centre_t:g}, radius_t = {le.radius_t:g}"),
+        "assignment": ("one-to-one between detections and cared-for labels, the most matches, then the least "
+                       "total cost (Hungarian); TP = matched detections, FN = cared-for labels left unmatched"),
+        "dont_care": (f"a label is don't care when it is not visible or its diameter_px < {cfg.min_diameter_px:g}; "
+                      "it is never a miss; the detections left over are assigned one-to-one to the don't-care "
+                      "labels and those are ignored (neither TP nor FP)"),
+        "duplicates": ("a detection left over after both assignments that matches an already matched label or an "
+                       "already used don't-care label is a duplicate; it counts as a false positive and in "
+                       "'duplicates'; every other left-over detection is a false positive too"),
+        "rates": ("detection_rate = recall = TP / (TP + FN); false_detection_rate = FP / (TP + FP); precision = "
+                  "TP / (TP + FP); quality = TP / (TP + FP + FN); a ratio with a zero denominator is null"),
+    }
 
 
 # -- aggregation -------------------------------------------------------------------------------------
@@ -378,9 +430,20 @@ def breakdown(scores: Sequence[FrameScore], column: str, edges: Sequence[float])
 
     Detection rate per bin counts cared-for labels in the bin; for ``diameter_px`` the false
     detection rate per bin uses the detections' own diameters (2 sqrt(a b)). Bins are
-    [lo, hi).
+    [lo, hi). Every value is counted: open bins are added below the first edge (from 0, or
+    -inf for negative values) and above the last (to inf, ``None`` in JSON) where values
+    fall outside; NaN values (unknown) are in no bin.
     """
     edges = np.asarray(edges, dtype=np.float64)
+    vals = [s.labels[column][s.label_care] for s in scores]
+    if column == "diameter_px":
+        vals += [s.det_diameter_px for s in scores]
+    vals = np.concatenate(vals) if vals else np.zeros(0)
+    vals = vals[np.isfinite(vals)]
+    if vals.size and vals.min() < edges[0]:
+        edges = np.r_[0.0 if vals.min() >= 0 else -np.inf, edges]
+    if vals.size and vals.max() >= edges[-1]:
+        edges = np.r_[edges, np.inf]
     out = []
     for lo, hi in zip(edges[:-1], edges[1:], strict=True):
         n_lab = n_found = n_det = n_fp = n_tp_det = 0
@@ -426,25 +489,16 @@ def summarise(scores: Sequence[FrameScore], config: NavConfig | None = None) -> 
                            "n_detections": sum(s.n_detections for s in scores),
                            "n_labels": sum(s.n_labels for s in scores),
                            "n_dont_care": sum(s.n_dont_care for s in scores),
-                           "tp": tp, "fp": fp, "fn": fn, "ignored": sum(s.ignored for s in scores)}
+                           "tp": tp, "fp": fp, "fn": fn, "ignored": sum(s.ignored for s in scores),
+                           "duplicates": sum(s.duplicates for s in scores)}
     out.update(rates(tp, fp, fn))
     cerr = np.concatenate([s.centre_err_px for s in scores]) if scores else np.zeros(0)
     rerr = np.concatenate([s.radius_err_px for s in scores]) if scores else np.zeros(0)
     out.update(_err_stats(cerr, "centre_err_px"))
     out.update(_err_stats(rerr, "radius_err_px"))
-    ided = sum(s.identified for s in scores)
-    corr = sum(s.correct_ids for s in scores)
-    out.update({"identified": ided, "correct_ids": corr, "wrong_ids": ided - corr,
-                "matching_rate": _ratio(corr, out["n_detections"]) if ided else math.nan,
-                "false_match_rate": _ratio(ided - corr, ided)})
-    pe = np.array([s.position_error_m for s in scores if np.isfinite(s.position_error_m)])
-    out.update(_err_stats(pe, "position_error_m"))
     ts = np.array([s.time_s for s in scores if np.isfinite(s.time_s)])
     out["time_s_median"] = float(np.median(ts)) if ts.size else math.nan
     out["time_s_mean"] = float(np.mean(ts)) if ts.size else math.nan
-    mt = np.array([s.match_time_s for s in scores if np.isfinite(s.match_time_s)])
-    out["match_time_s_median"] = float(np.median(mt)) if mt.size else math.nan
-    out["position_fixes"] = int(pe.size)
     sc = cfg.scoring
     out["by_diameter_px"] = breakdown(scores, "diameter_px", sc.size_bins_px)
     out["by_incidence_deg"] = breakdown(scores, "incidence_deg", sc.incidence_bins_deg)

@@ -12,6 +12,7 @@ from hypothesis import strategies as st
 from lunarsim.errors import InputError
 from lunarsim.nav.config import MatchThresholds, NavConfig
 from lunarsim.nav.detections import CraterDetections
+from lunarsim.nav.identification import score_identification, summarise_identification
 from lunarsim.nav.scoring import CraterLabels, assign, score_frame, summarise
 
 
@@ -85,6 +86,7 @@ def test_duplicated_missing_extra_by_hand():
     # the exact detection wins A (minimum cost), the 1-px duplicate is the FP
     np.testing.assert_array_equal(s.det_status, [1, 0, 1, 0])
     np.testing.assert_array_equal(s.det_label, [0, -1, 2, -1])
+    assert s.duplicates == 1 and s.det_duplicate.tolist() == [False, True, False, False]
     np.testing.assert_allclose(np.sort(s.centre_err_px), [0.0, 3.0])
 
 
@@ -108,9 +110,11 @@ def test_dont_care_labels():
     d = dets([50, 150, 150.5, 250, 500], [50, 50, 50, 50, 50], [10, 20, 20, 4, 10])
     s = score_frame(d, lab, config=NavConfig())
     assert s.n_dont_care == 2
-    # detections on don't-care labels (incl. the duplicate on label 1) are ignored
-    assert (s.tp, s.fp, s.fn, s.ignored) == (1, 1, 1, 3)
-    np.testing.assert_array_equal(s.det_status, [1, -1, -1, -1, 0])
+    # one detection per don't-care label is ignored; the second one on label 1 is a duplicate
+    # (issue 11 item 5: it used to be ignored as well, so duplicates on don't-cares were free)
+    assert (s.tp, s.fp, s.fn, s.ignored, s.duplicates) == (1, 2, 1, 2, 1)
+    np.testing.assert_array_equal(s.det_status, [1, -1, 0, -1, 0])
+    np.testing.assert_array_equal(s.det_duplicate, [False, False, True, False, False])
     assert s.tp + s.fp + s.ignored == len(d)
     # nothing detected: don't-care labels are not misses
     s = score_frame(CraterDetections.empty(), lab)
@@ -129,13 +133,14 @@ def test_care_label_preferred_over_dont_care():
 def test_identification_rates_and_position_error():
     d = dets([50, 150, 250, 400], [50, 60, 70, 400], [10, 20, 15, 8],
              catalog_id=[100, 999, -1, 7])
-    s = score_frame(d, LAB, position_fix_m=[3.0, 4.0, 0.0], true_position_m=[0, 0, 0], time_s=0.02)
-    assert (s.identified, s.correct_ids, s.wrong_ids) == (3, 1, 2)
+    s = score_identification(d, LAB, position_fix_m=[3.0, 4.0, 0.0], true_position_m=[0, 0, 0])
+    # 100 on label 100: correct; 999 on label 101: wrong; 7 on nothing, not a label: unverifiable
+    assert (s.identified, s.correct, s.wrong, s.unverifiable) == (3, 1, 1, 1)
     row = s.row()
     assert row["matching_rate"] == pytest.approx(1 / 4)
-    assert row["false_match_rate"] == pytest.approx(2 / 3)
+    assert row["false_match_rate"] == pytest.approx(1 / 3) and row["false_match_rate_max"] == pytest.approx(2 / 3)
     assert row["position_error_m"] == pytest.approx(5.0)
-    assert row["time_s"] == 0.02
+    assert score_frame(d, LAB, time_s=0.02).row()["time_s"] == 0.02
 
 
 def test_summary_pools_frames_and_breaks_down_by_size():
@@ -208,3 +213,92 @@ def test_order_invariance(scene):
     np.testing.assert_array_equal(cid0, cid1)
     assert s0.tp + s0.fp + s0.ignored == len(d)
     assert s0.tp + s0.fn == int(lab["visible"][lab["diameter_px"] >= 10].sum())
+
+
+@pytest.mark.parametrize("catalog_id", [-1, 7])
+def test_frame_without_labels_scores_every_detection_as_fp(catalog_id):
+    # issue 11 item 2: zero labels and any detection raised IndexError in score_frame
+    empty = labels([], [], [])
+    s = score_frame(dets([50, 80], [50, 90], [10, 6], catalog_id=catalog_id), empty)
+    assert (s.tp, s.fp, s.fn, s.ignored, s.n_labels) == (0, 2, 0, 0, 0)
+    np.testing.assert_array_equal(s.det_label, [-1, -1])
+    assert s.rates()["false_detection_rate"] == 1.0 and math.isnan(s.rates()["detection_rate"])
+    out = summarise([s])
+    assert out["fp"] == 2 and sum(b["fp"] for b in out["by_diameter_px"]) == 2
+    i = score_identification(dets([50, 80], [50, 90], [10, 6], catalog_id=catalog_id), empty)
+    assert (i.identified, i.unverifiable) == ((0, 0) if catalog_id < 0 else (2, 2))
+
+
+def test_labels_from_csv_keep_int64_ids_exactly(tmp_path):
+    # issue 11 item 5: ids were parsed as float64, so 4,213 distinct large ids collapsed to 43
+    ids = (2**62 + 3 + np.arange(4213) * 5).astype(np.int64)
+    p = tmp_path / "labels.csv"
+    rows = [f"{i},{k % 100},{k // 100},5,5,10,1" for k, i in enumerate(ids.tolist())]
+    p.write_text("crater_id,u_px,v_px,a_px,b_px,diameter_px,visible\n" + "\n".join(rows) + "\n")
+    lab = CraterLabels.from_csv(p)
+    assert lab["crater_id"].dtype == np.int64 and np.array_equal(lab["crater_id"], ids)
+    assert np.unique(lab["crater_id"]).size == 4213
+    # an identification of one of them is checked against the exact id
+    d = dets([7.0], [3.0], [5.0], catalog_id=[int(ids[307])])
+    assert score_frame(d, lab).tp == 1
+    # ids that are not integers are an error naming the file, line and value
+    p.write_text("crater_id,u_px,v_px,diameter_px\n5,1,1,10\n5.5,1,1,10\n")
+    with pytest.raises(InputError, match=r"labels.csv, line 3: crater_id = '5.5'"):
+        CraterLabels.from_csv(p)
+    p.write_text(f"crater_id,u_px,v_px,diameter_px\n5,1,1,10\n{2**63},1,1,10\n")
+    with pytest.raises(InputError, match=r"line 3: crater_id = '9223372036854775808'.*int64"):
+        CraterLabels.from_csv(p)
+    p.write_text("crater_id,u_px,v_px,diameter_px\n5,1,x,10\n")
+    with pytest.raises(InputError, match=r"line 2: v_px = 'x'"):
+        CraterLabels.from_csv(p)
+    with pytest.raises(InputError, match=r"crater_id\[0\] = 1.5"):
+        CraterLabels.from_table({"crater_id": [1.5], "u_px": [1.0], "v_px": [1.0], "diameter_px": [3.0]})
+
+
+def test_size_breakdown_counts_every_detection_and_label():
+    # issue 11 item 5: the first size bin started at 10 px, so smaller detections were dropped
+    lab = labels([50, 150, 250], [50, 60, 70], [3, 20, 15])  # label 0: 6 px, don't care
+    d = dets([50, 150, 400, 300], [50, 60, 400, 300], [3, 20, 3, 2])  # 6 px ignored, TP, 6 px FP, 4 px FP
+    s = score_frame(d, lab)
+    assert (s.tp, s.fp, s.ignored) == (1, 2, 1)
+    out = summarise([s])
+    bins = out["by_diameter_px"]
+    assert sum(b["n_detections"] for b in bins) == s.tp + s.fp
+    assert sum(b["fp"] for b in bins) == s.fp
+    assert sum(b["n_labels"] for b in bins) == s.tp + s.fn
+    assert bins[0]["bin_lo"] == 0.0 and bins[0]["fp"] == 2
+    # edges that leave values out are extended with open bins (bin_hi None: no upper limit)
+    cfg = NavConfig.model_validate({"scoring": {"size_bins_px": [10.0, 30.0]}})
+    bins = summarise([s], cfg)["by_diameter_px"]
+    assert [(b["bin_lo"], b["bin_hi"]) for b in bins] == [(0.0, 10.0), (10.0, 30.0), (30.0, math.inf)]
+    assert sum(b["n_detections"] for b in bins) == s.tp + s.fp
+
+
+def test_matching_rate_is_zero_when_nothing_is_identified():
+    # issue 11 item 5: matching rate = correct ids / detections read NaN with no identification
+    s = score_identification(dets(LAB["u_px"], LAB["v_px"], LAB["a_px"]), LAB)
+    assert s.row()["matching_rate"] == 0.0 and math.isnan(s.row()["false_match_rate"])
+    assert summarise_identification([s])["matching_rate"] == 0.0
+    # no detections at all: no rate
+    assert math.isnan(score_identification(CraterDetections.empty(), LAB).row()["matching_rate"])
+
+
+def test_duplicates_on_dont_care_labels_are_false_positives_and_counted():
+    # issue 11 item 5: any number of detections on a don't-care label was ignored
+    lab = labels([100], [100], [20], visible=np.array([False]))
+    d = dets([100, 101, 99, 100], [100, 100, 101, 300], [20, 20, 21, 20])
+    s = score_frame(d, lab, setting="lenient")
+    assert (s.tp, s.fp, s.fn, s.ignored, s.duplicates) == (0, 3, 0, 1, 2)
+    out = summarise([s])
+    assert out["duplicates"] == 2 and out["fp"] == 3 and s.row()["duplicates"] == 2
+
+
+def test_scoring_rules_are_stated_with_the_thresholds_in_use():
+    from lunarsim.nav.scoring import scoring_rules
+
+    cfg = NavConfig.model_validate({"strict": {"centre_t": 0.4}, "min_diameter_px": 12})
+    rules = scoring_rules(cfg)
+    text = " ".join(rules.values())
+    assert set(rules) >= {"match", "assignment", "dont_care", "duplicates"}
+    assert "0.4" in text and "0.25" in text and "1.8" in text and "12" in text
+    assert "don't care" in rules["dont_care"] and "false positive" in rules["duplicates"]
