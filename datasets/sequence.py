@@ -25,6 +25,12 @@ image time ``t_k`` (:func:`~lunarsim.datasets.trajectory.image_times`):
    meters the previous frame, see :meth:`SequenceProducer._exposure`);
 6. ground truth and crater labels are computed at the mid-exposure pose.
 
+The poses table (``tables/poses.csv``, one row per frame) names each pose it stores:
+``position_open_pf_m_*`` / ``q_open_pf_from_cam_*`` (shutter open, ``t_s``),
+``position_mid_pf_m_*`` / ``q_mid_pf_from_cam_*`` (mid-exposure: the pose of the labels, the
+ground-truth layers and ``sun_dir_cam``) and ``position_close_pf_m_*`` /
+``q_close_pf_from_cam_*`` (shutter close), quaternions scalar-last with w >= 0.
+
 Layers (``output.layers``) are float32 EXR: ``radiance`` [W m^-2 sr^-1], ``range`` and
 ``depth`` [m], ``normal`` (site frame of the frame's patch), ``position`` (float32 site-frame
 point of the patch; planet-fixed = ``patch_origin_pf + R(q_pf_from_site) p``, both in the
@@ -355,7 +361,7 @@ class SequenceProducer:
         if sens.altimeter.enabled:
             alt = Altimeter(sens.altimeter, seed=scenario.seed, t0=traj.t_start, body=plan["body"])
             res = max(min(f.ground_pixel_m for f in plan["frames"]), 1.0)
-            a = alt.measure(traj, t_a, t_b, raycast=terrain_raycaster(world, res))
+            a = alt.measure(traj, t_a, t_b, raycast=terrain_raycaster(world, res, max_range_m=sens.altimeter.max_range_m))
             tables["altimeter"] = {"index": a.index, "t": a.t, "range_m": a.range_m,
                                    "valid": a.valid.astype(np.int8), "true_range_m": a.true_range_m}
         return tables
@@ -554,14 +560,16 @@ def _record(fp, exposure, p_open, p_close, site, patch, plan, renderer, pidx) ->
     traj = plan["trajectory"]
     spec = plan["patches"][pidx]
     st = traj.state(np.array([fp.t_s]))
-    pf_from_cam = p_open.pf_from_cam(site)
-    sun_cam = pf_from_cam.inv().apply(plan["sun_dir_pf"])
+    p_mid = p_open.interpolate(p_close, 0.5)  # the pose of the labels and ground truth
+    sun_cam = p_mid.pf_from_cam(site).inv().apply(plan["sun_dir_pf"])
     alt = float(np.linalg.norm(st.position_pf[0]) - plan["body"].radius_m)
     return {
         "t_s": fp.t_s,
         "exposure_s": exposure,
-        "position_pf_m": p_open.position_pf(site),
-        "q_pf_from_cam": _quat(pf_from_cam),
+        "position_open_pf_m": p_open.position_pf(site),
+        "q_open_pf_from_cam": _quat(p_open.pf_from_cam(site)),
+        "position_mid_pf_m": p_mid.position_pf(site),
+        "q_mid_pf_from_cam": _quat(p_mid.pf_from_cam(site)),
         "position_close_pf_m": p_close.position_pf(site),
         "q_close_pf_from_cam": _quat(p_close.pf_from_cam(site)),
         "velocity_pf_m_s": st.velocity_pf[0],

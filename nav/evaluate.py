@@ -23,10 +23,10 @@ Outputs in the results directory:
 
 Matching (``match=True``, ``lunarsim score --match``)
 ----------------------------------------------------
-Per frame, the true camera pose is read from the frame record (``position_pf_m_*`` and
-``q_pf_from_cam_*`` at shutter opening and ``position_close_pf_m_*`` /
-``q_close_pf_from_cam_*`` at closing; the truth is their mid-exposure interpolation, the
-pose the labels are computed at) in the patch site frame (``patch_origin_pf_m_*``,
+Per frame, the true camera pose is the frame record's mid-exposure pose
+(``position_mid_pf_m_*``, ``q_mid_pf_from_cam_*``: the pose the labels are computed at; for
+datasets of producer version 1, the interpolation half-way between the shutter-open pose
+``position_pf_m_*`` / ``q_pf_from_cam_*`` and the closing pose) in the patch site frame (``patch_origin_pf_m_*``,
 ``q_pf_from_site_*``). A predicted pose is made from it by moving the position by
 ``pose_error_m`` in a random direction and rotating the attitude by ``attitude_error_deg``
 about a random axis (camera frame), drawn from ``lunarsim.rng.rng_for(seed, "nav.match",
@@ -125,10 +125,18 @@ def frame_truth(record: dict[str, Any]):
                              "and the patch georeference in tables/poses.csv") from None
 
     site = SiteFrame(origin_pf=vec("patch_origin_pf_m"), pf_from_site=Rotation.from_quat(vec("q_pf_from_site", "xyzw")))
-    pose = Pose.from_pf(site, Rotation.from_quat(vec("q_pf_from_cam", "xyzw")), vec("position_pf_m"))
-    if all(f"position_close_pf_m_{a}" in record for a in "xyz") and all(f"q_close_pf_from_cam_{a}" in record for a in "xyzw"):
-        close = Pose.from_pf(site, Rotation.from_quat(vec("q_close_pf_from_cam", "xyzw")), vec("position_close_pf_m"))
-        pose = pose.interpolate(close, 0.5)
+    def has(pos, q):
+        return all(f"{pos}_{a}" in record for a in "xyz") and all(f"{q}_{a}" in record for a in "xyzw")
+
+    def pose_of(pos, q):
+        return Pose.from_pf(site, Rotation.from_quat(vec(q, "xyzw")), vec(pos))
+
+    if has("position_mid_pf_m", "q_mid_pf_from_cam"):
+        return site, pose_of("position_mid_pf_m", "q_mid_pf_from_cam")
+    # datasets of producer version 1: the open pose unnamed, the mid pose their interpolation
+    pose = pose_of("position_pf_m", "q_pf_from_cam")
+    if has("position_close_pf_m", "q_close_pf_from_cam"):
+        pose = pose.interpolate(pose_of("position_close_pf_m", "q_close_pf_from_cam"), 0.5)
     return site, pose
 
 

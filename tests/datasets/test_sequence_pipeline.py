@@ -7,6 +7,7 @@ import math
 
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 from lunarsim.cli import main
 from lunarsim.config import load_scenario
@@ -70,20 +71,27 @@ def test_generate_real_pipeline_is_frame_independent(tiny, tmp_path):
     assert fr.image.dtype == np.uint16 and fr.image.shape == (48, 48)
     rec = fr.record
     # Shutter close follows the trajectory: camera moved by v * exposure.
-    d = np.array([rec[f"position_close_pf_m_{a}"] - rec[f"position_pf_m_{a}"] for a in "xyz"])
+    def pos(name):
+        return np.array([rec[f"position_{name}_pf_m_{a}"] for a in "xyz"])
+
+    d = pos("close") - pos("open")
     v = np.array([rec[f"velocity_pf_m_s_{a}"] for a in "xyz"])
     np.testing.assert_allclose(d, v * rec["exposure_s"], rtol=0.05, atol=1e-3)
-    # Layer "position" + patch georeference = planet-fixed points at the measured range.
-    from scipy.spatial.transform import Rotation
-
+    # The poses table names all three poses; mid-exposure lies half-way (position and attitude).
+    np.testing.assert_allclose(pos("mid"), 0.5 * (pos("open") + pos("close")), rtol=0, atol=1e-3)
+    qs = {k: Rotation.from_quat([rec[f"q_{k}_pf_from_cam_{a}"] for a in "xyzw"]) for k in ("open", "mid", "close")}
+    half = (qs["open"].inv() * qs["close"]).magnitude() / 2
+    assert (qs["open"].inv() * qs["mid"]).magnitude() == pytest.approx(half, abs=1e-9)
+    assert (qs["mid"].inv() * qs["close"]).magnitude() == pytest.approx(half, abs=1e-9)
+    # Layer "position" + patch georeference = planet-fixed points at the range from the
+    # mid-exposure camera (the ground truth's pose; the open pose is v * exposure / 2 away).
     p_site = fr.layers["position"]
     origin = np.array([rec[f"patch_origin_pf_m_{a}"] for a in "xyz"])
     q = np.array([rec[f"q_pf_from_site_{a}"] for a in "xyzw"])
     ok = np.isfinite(p_site[..., 0])
     p_pf = Rotation.from_quat(q).apply(p_site[ok].astype(np.float64)) + origin
-    cam = np.array([rec[f"position_pf_m_{a}"] for a in "xyz"])
-    rng_from_pos = np.linalg.norm(p_pf - cam, axis=1)
-    np.testing.assert_allclose(rng_from_pos, fr.layers["range"][ok], rtol=2e-3)
+    rng_from_pos = np.linalg.norm(p_pf - pos("mid"), axis=1)
+    np.testing.assert_allclose(rng_from_pos, fr.layers["range"][ok], rtol=0, atol=0.02)
     # crater_id layer refers to rows of the frame's label table.
     ids = fr.layers["crater_id"]
     assert ids.max() <= len(fr.labels["crater_id"])
@@ -161,7 +169,7 @@ def test_oblique_frame_gets_a_clipmap_to_the_horizon_at_the_frame_resolution(tmp
     # or, at full size, minutes of terrain.
     sets = ["trajectory.attitude.kind=target", "trajectory.images.start_s=714.3", "trajectory.images.count=1",
             "camera.width_px=48", "camera.height_px=48", "render.spp=1", "output.layers=[radiance,range]",
-            "output.patches.max_cells=129", "terrain.craters.d_min_m=20", "trajectory.sensors.altimeter.enabled=false"]
+            "output.patches.max_cells=129", "terrain.craters.d_min_m=20"]
     sc = load_scenario(DEMO_SCENARIO, sets)
     generate(sc, tmp_path / "obl", workers=1, progress=False)
     fr = open_dataset(tmp_path / "obl")[0]
@@ -172,3 +180,18 @@ def test_oblique_frame_gets_a_clipmap_to_the_horizon_at_the_frame_resolution(tmp
     assert rec["patch_resolution_m"] <= cfg.resolution_factor * rec["ground_pixel_m"]
     assert rec["patch_extent_m"] == rec["patch_resolution_m"] * 128 * 2 ** (rec["patch_levels"] - 1)
     assert np.isfinite(fr.layers["range"]).all()  # terrain in every pixel: no patch edge in view
+
+
+def test_demo_frames_are_exposed_without_saturation(tmp_path):
+    # The demo meters its exposure (auto, 99.9th percentile at target_fraction of the range).
+    # Before: a fixed 2 ms saturated 3 % of these pixels in every frame (blooming streaks).
+    from lunarsim.render.sensor import target_dn
+
+    s = load_scenario(DEMO_SCENARIO, TINY + ["camera.width_px=96", "camera.height_px=96", "trajectory.images.count=2"])
+    cfg = s.camera.sensor
+    assert cfg.exposure_mode == "auto"
+    generate(s, tmp_path / "demo", workers=1, progress=False)
+    im = open_dataset(tmp_path / "demo")[1].image  # frame 1: metered on frame 0
+    assert np.count_nonzero(im >= cfg.saturation_dn) <= 1e-3 * im.size
+    p = np.percentile(im, cfg.auto_exposure.target_percentile)
+    assert 0.5 * target_dn(cfg) < p < cfg.saturation_dn  # well exposed, not dark
