@@ -366,13 +366,14 @@ def sphere_raycaster(radius_m: float = MOON.radius_m) -> Raycaster:
 def heightfield_raycaster(
     height_at: Callable[[NDArray, NDArray], NDArray], *, radius_m: float = MOON.radius_m,
     max_slope_deg: float = 60.0, max_height_m: float = 20_000.0, tol_m: float = 0.01,
-    max_iter: int = 2000,
+    max_iter: int = 2000, max_range_m: float = math.inf,
 ) -> Raycaster:
     """Ray-march a height field ``height_at(lat_rad, lon_rad) -> height above the sphere [m]``.
 
     The step ``f / (1 + tan(max_slope))`` (f = height of the ray point above the terrain) never
     jumps over terrain steeper than ``max_slope_deg``; a sign change is refined by bisection to
-    ``tol_m``. Heights must lie within +-``max_height_m``.
+    ``tol_m``. Heights must lie within +-``max_height_m``. Rays are marched out of that shell
+    or to ``max_range_m`` (NaN: no hit within it).
     """
     k = 1.0 + math.tan(math.radians(max_slope_deg))
     outer = sphere_raycaster(radius_m + max_height_m)
@@ -392,7 +393,7 @@ def heightfield_raycaster(
         # Exit of the bounding shell: the far root of the outer sphere.
         b = np.sum(o * d, axis=1)
         c = np.sum(o * o, axis=1) - (radius_m + max_height_m) ** 2
-        s_exit = -b + np.sqrt(np.maximum(b * b - c, 0.0))
+        s_exit = np.minimum(-b + np.sqrt(np.maximum(b * b - c, 0.0)), max_range_m)
         f = np.full(n, np.inf)
         f[live] = clearance(o[live] + s[live, None] * d[live])
         under = live & (f <= 0)
@@ -428,16 +429,53 @@ def _bisect(clearance, o, d, lo, hi, tol):
     return 0.5 * (lo + hi)
 
 
-def terrain_raycaster(world, resolution_m: float, **kwargs) -> Raycaster:
+def terrain_raycaster(world, resolution_m: float, *, region_m: float = 4000.0, **kwargs) -> Raycaster:
     """:func:`heightfield_raycaster` over ``world.height_at(lat, lon, resolution_m)`` (duck-typed
-    lunarsim.terrain.World)."""
-    return heightfield_raycaster(lambda lat, lon: world.height_at(lat, lon, resolution_m), **kwargs)
+    lunarsim.terrain.World).
+
+    Consecutive rays are grouped while the ground they cross (below the origin to the sphere
+    hit, or to ``max_range_m`` for a ray that misses it) stays within ``region_m`` (or 1.25 x
+    the first ray's own extent); each group marches over one
+    :meth:`~lunarsim.terrain.World.height_sampler` (the region's craters resolved once, not at
+    every step of the march), which returns the same heights.
+    """
+    radius_m = kwargs.get("radius_m", MOON.radius_m)
+    reach = kwargs.get("max_range_m", math.inf)
+    sphere = sphere_raycaster(radius_m)
+
+    def cast(origins, dirs):
+        o = np.asarray(origins, float).reshape(-1, 3)
+        d = np.asarray(dirs, float).reshape(-1, 3)
+        d = d / np.linalg.norm(d, axis=1, keepdims=True)
+        s = sphere(o, d)
+        far = np.where(np.isfinite(s), s, min(reach, math.sqrt(max(float(np.max(np.sum(o * o, axis=1))) - radius_m**2, 0.0))))
+        ends = np.stack([o, 0.5 * (o + (o + far[:, None] * d)), o + far[:, None] * d], axis=1)
+        ends = ends / np.linalg.norm(ends, axis=2, keepdims=True) * radius_m
+        out = np.full(len(o), np.nan)
+        start = 0
+        while start < len(o):
+            lo, hi = ends[start].min(axis=0), ends[start].max(axis=0)
+            limit = max(region_m, 1.25 * float(np.max(hi - lo)))
+            stop = start + 1
+            while stop < len(o):
+                lo2, hi2 = np.minimum(lo, ends[stop].min(axis=0)), np.maximum(hi, ends[stop].max(axis=0))
+                if np.max(hi2 - lo2) > limit:
+                    break
+                lo, hi, stop = lo2, hi2, stop + 1
+            lat, lon, _ = pf_to_latlon(ends[start:stop].reshape(-1, 3), radius_m=radius_m)
+            sampler = world.height_sampler(lat, lon, resolution_m, margin_m=0.25 * region_m)
+            out[start:stop] = heightfield_raycaster(sampler, **kwargs)(o[start:stop], d[start:stop])
+            start = stop
+        return out
+
+    return cast
 
 
 @dataclass(frozen=True)
 class AltimeterSamples:
     """Altimeter output: index, t (N,); range_m (N,) measured slant range (NaN invalid); valid;
-    true_range_m (N,) (NaN for a miss)."""
+    true_range_m (N,) (NaN for a miss, or no hit within max_range_m when the raycaster is
+    given it)."""
 
     index: NDArray[np.int64]
     t: NDArray[np.float64]

@@ -24,7 +24,7 @@ from __future__ import annotations
 import logging
 import math
 import os
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from typing import Any
 
 import numpy as np
@@ -564,6 +564,63 @@ class World:
         if self.sfd is not None and lat.size:
             out = out + self._craters_at(unit, X, Y, res)
         return out.reshape(shape)
+
+    def height_sampler(self, lat_rad: ArrayLike, lon_rad: ArrayLike, resolution_m: float, *,
+                       margin_m: float = 0.0) -> Callable[[ArrayLike, ArrayLike], NDArray[np.float64]]:
+        """:meth:`height_at` for many calls near the same ground: the craters of the region
+        around the points (lat_rad, lon_rad) plus ``margin_m`` (at least 5 % of its extent)
+        are resolved once. The returned ``f(lat, lon)`` gives the same heights as
+        ``height_at(lat, lon, resolution_m)``; points outside the region fall back to it.
+        """
+        res = float(resolution_m)
+        if not (math.isfinite(res) and res > 0):
+            raise InputError(f"resolution_m = {resolution_m!r}: expected a finite number > 0 m")
+        self._ready()
+        lat, lon = (np.ravel(v).astype(np.float64) for v in np.broadcast_arrays(lat_rad, lon_rad))
+        if self.sfd is None or lat.size == 0:
+            return lambda la, lo: self.height_at(la, lo, res)
+        unit = latlon_to_pf(lat, lon, 0.0, radius_m=1.0)
+        centre = unit.mean(axis=0)
+        site = SiteFrame.at_pf(centre / np.linalg.norm(centre) * self.radius_m)
+        xy = popm.site_coords(site, unit, self.radius_m)[:, :2]
+        lo_xy, hi_xy = xy.min(axis=0), xy.max(axis=0)
+        pad = max(float(margin_m), 0.05 * float(np.max(hi_xy - lo_xy)), 4.0 * res)
+        grid = popm._grid_for(np.stack([lo_xy - pad, hi_xy + pad]), max(res, 1e-3))
+        x0, y0, g, ncx, ncy = grid
+        X, Y = self.map.xy_from_unit(unit)
+        # the map box of the grid: the points' box widened by twice the pad (the map is
+        # locally isometric to well within 5 % over a region)
+        box = (X.min() - 2 * pad, X.max() + 2 * pad, Y.min() - 2 * pad, Y.max() + 2 * pad)
+        d_lod = max(self.config.craters.lod_min_cells * res, self.config.craters.d_min_m)
+        pop = self._lod_population(self.population(box, d_lod, self._d_max_stamped()), res)
+        if len(pop) == 0:
+            return lambda la, lo: self.height_at(la, lo, res)
+        cs = self.resolve(pop)
+        _, P, I, rows = self._lod_params(cs, np.arange(len(pop)), site, res)
+        ptr, idx = kernels.cell_lists(P, *grid)
+        tables = morph.basis_tables()
+
+        def at(lat_q: ArrayLike, lon_q: ArrayLike) -> NDArray[np.float64]:
+            la, lo = np.broadcast_arrays(np.asarray(lat_q, dtype=np.float64), np.asarray(lon_q, dtype=np.float64))
+            shape = la.shape
+            la, lo = la.ravel(), lo.ravel()
+            u = latlon_to_pf(la, lo, 0.0, radius_m=1.0)
+            Xq, Yq = self.map.xy_from_unit(u)
+            out = self.relief.at_points(Xq, Yq, res, self._dem_res())
+            if self.dem is not None:
+                out = out + self.dem.at(la, lo)
+            pts = popm.site_coords(site, u, self.radius_m)
+            inside = ((pts[:, 0] >= x0) & (pts[:, 0] < x0 + ncx * g) & (pts[:, 1] >= y0) & (pts[:, 1] < y0 + ncy * g)
+                      & (np.einsum("ij,j->i", u, centre / np.linalg.norm(centre)) > 0))
+            if inside.any():
+                q = pts[inside]
+                cells = popm.point_cells(q[:, :2], grid)
+                out[inside] += kernels.stamp_points(q[:, 0], q[:, 1], q[:, 2], cells, P, I, tables, rows, ptr, idx)
+            if (~inside).any():
+                out[~inside] += self._craters_at(u[~inside], Xq[~inside], Yq[~inside], res)
+            return out.reshape(shape)
+
+        return at
 
     def _craters_at(self, unit: NDArray, X: NDArray, Y: NDArray, res: float) -> NDArray[np.float64]:
         d_lod = max(self.config.craters.lod_min_cells * res, self.config.craters.d_min_m)

@@ -215,3 +215,24 @@ def test_heightfield_raycaster_matches_sphere_and_sees_a_bump():
     p = o[0] + s * d[0]
     lat, lon = math.asin(p[2] / np.linalg.norm(p)), math.atan2(p[1], p[0])
     assert np.linalg.norm(p) - R == pytest.approx(bump(np.array(lat), np.array(lon)), abs=0.05)
+
+
+def test_terrain_raycaster_ranges_are_those_of_marching_height_at():
+    # grouped into regions of resolved craters (the speed-up) the ranges must not change: the
+    # same march through World.height_at, 3 rays in 2 regions, nadir and 30 deg off-nadir
+    from lunarsim.datasets.navsensors import terrain_raycaster
+    from lunarsim.frames import latlon_to_pf
+    from lunarsim.terrain import World
+
+    world = World({"relief": {"roughness_target": "relief"}, "maturity": {"enabled": False},
+                   "boulders": {"enabled": False}, "craters": {"d_min_m": 30.0}}, 5)
+    lat = np.array([0.0, 300.0, 6000.0]) / R
+    ground = latlon_to_pf(lat, np.zeros(3), 0.0, radius_m=R)
+    up = ground / R
+    east = np.array([0.0, 1.0, 0.0])
+    o = ground + 800.0 * up
+    d = np.stack([-up[0], -np.cos(0.5236) * up[1] + np.sin(0.5236) * east, -up[2]])
+    got = terrain_raycaster(world, 8.0, region_m=2000.0, tol_m=0.5)(o, d)
+    want = heightfield_raycaster(lambda la, lo: world.height_at(la, lo, 8.0), tol_m=0.5)(o, d)
+    np.testing.assert_allclose(got, want, rtol=0, atol=0.125)  # the march's bisection stops at tol / 4
+    assert np.all((got > 700.0) & (got < 1000.0))

@@ -88,6 +88,19 @@ def test_the_same_point_gets_the_same_height_from_any_patch_and_height_at(world)
     assert np.abs(_radial(c, kk, ll, R) - world.height_at(lat2, lon2, 1.0)).max() < 1e-3
 
 
+def test_height_sampler_gives_height_at_with_the_craters_resolved_once(world):
+    # the altimeter's ray march queries the same ground dozens of times; the sampler resolves
+    # the region's craters once and must not change a height (inside and outside its region)
+    R = world.radius_m
+    rng = np.random.default_rng(3)
+    lat = CENTER[0] + rng.uniform(-1, 1, 400) * 300.0 / R
+    lon = CENTER[1] + rng.uniform(-1, 1, 400) * 300.0 / R
+    f = world.height_sampler(lat[:50], lon[:50], 2.0, margin_m=100.0)
+    for la, lo in ((lat, lon), (lat + 2000.0 / R, lon)):  # mostly inside; all outside
+        np.testing.assert_allclose(f(la, lo), world.height_at(la, lo, 2.0), rtol=0, atol=1e-6)
+    assert f(lat[:6].reshape(2, 3), lon[:6].reshape(2, 3)).shape == (2, 3)
+
+
 def test_adjacent_tiles_have_no_seams(world):
     R = world.radius_m
     west = world.patch(CENTER, 200.0, 1.0)
