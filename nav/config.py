@@ -159,8 +159,9 @@ class MatchConfig(Section):
     """Largest ratio between the detected and the predicted radius sqrt(a b) of a candidate."""
     min_diameter_px: float = Field(6.0, ge=0.0)
     """Catalog craters predicted smaller than this in the image are not searched for."""
-    iterations: int = Field(400, ge=1)
-    """Hypotheses drawn by the hypothesise-and-verify loop (two correspondences each)."""
+    iterations: int = Field(1000, ge=1)
+    """Hypotheses drawn by the hypothesise-and-verify loop (two correspondences each, the
+    second guided by the first: :func:`lunarsim.nav.matching._guided_pairs`)."""
     inlier_px: float = Field(2.0, gt=0.0)
     """Verification tolerance on the reprojected crater centre [px] ..."""
     inlier_rel: float = Field(0.15, ge=0.0)
@@ -194,6 +195,13 @@ class MatchConfig(Section):
     """Fixes whose geometric dilution of precision - sqrt(trace of the position block of
     (J^T J)^-1), in units of range / focal length (the ground footprint of one pixel) - is
     above this get ``quality = "weak"`` (craters clustered or in a line)."""
+    max_sigma_px: float = Field(4.0, gt=0.0)
+    """Fixes whose estimated pixel noise is above this are ``weak`` (a wrong hypothesis whose
+    residuals are large), and the refinement's noise-following gate never grows past
+    ``inlier_k_sigma`` x this [px]."""
+    max_prior_nees: float = Field(16.27, gt=0.0)
+    """Fixes farther from the predicted position than this squared Mahalanobis distance (under
+    the prior plus the fix covariance; 16.27 = chi2_3 at 99.9 %) are ``weak``."""
     weak_fixes: str = Field("flag", pattern="^(flag|reject)$")
     """``flag``: weak fixes are returned with ``quality = "weak"``; ``reject``: they are not
     fixes (``success`` False, the reason says why)."""

@@ -16,7 +16,8 @@ its uncertainty:
    projected 3-D centre) is subtracted from each detected centre, so that the measurements
    are images of known 3-D points. It is recomputed at every refined pose.
 3. **Hypothesise and verify.** Random minimal sets of two correspondences (distinct
-   detections and craters) give a position hypothesis with the predicted attitude (the point
+   detections and craters; the second drawn among those whose image offset agrees with the
+   first's, :func:`_guided_pairs`) give a position hypothesis with the predicted attitude (the point
    closest to the two bearing lines); hypotheses outside the position prior are dropped; each
    is verified by reprojecting all candidates and counting detections that land within
    ``inlier_px + inlier_rel * r``. The best one (most inliers, then least residual) wins.
@@ -31,8 +32,9 @@ its uncertainty:
    ``centre_sigma_px``), catalog position error ``catalog_sigma_m``, a common detector centre
    bias ``centre_bias_px`` and, for position-only fixes, the attitude prior, propagated through
    the projection Jacobian (sandwich covariance of the least-squares fix). Fixes from fewer than
-   ``min_matches_good`` matches or with a geometric dilution of precision above ``max_gdop``
-   are ``weak`` (flagged, or rejected with ``weak_fixes = "reject"``). Checked by a NEES test
+   ``min_matches_good`` matches, with a geometric dilution of precision above ``max_gdop``,
+   a pixel noise above ``max_sigma_px`` or farther from the prediction than the prior allows
+   (``max_prior_nees``) are ``weak`` (flagged, or rejected with ``weak_fixes = "reject"``). Checked by a NEES test
    over Monte Carlo runs (tests/nav/test_fix_consistency.py).
 
 All image measurements are undistorted first (:meth:`Camera.undistort`), so the geometry is
@@ -174,6 +176,39 @@ def _one_to_one(cand_d, cand_k, res, ok):
     return np.asarray(sel, dtype=np.int64)
 
 
+def _guided_pairs(rng, n: int, cand_d, cand_k, det_px, ell, tol, rng_m, position_sigma_m: float,
+                  attitude_sigma_rad: float, k: float):
+    """``n`` minimal sets (a, b) of candidate correspondences (distinct detections and craters).
+
+    The first is drawn uniformly; the second among the candidates whose image offset
+    (detection minus predicted centre) agrees with the first's: under the prior a pose error
+    moves all predictions by nearly one common shift, plus a scale change (range error, at
+    most k sigma_pos / range) and a roll (k sigma_att) growing with the distance between the
+    two detections. Two correct correspondences always pass, so the draw keeps every
+    hypothesis uniform sampling can make while drawing a wrong second one far less often
+    (in a crowded crater field uniform pairs are almost never both right).
+    """
+    npair = cand_d.size
+    off = det_px[cand_d] - ell[cand_k, :2]
+    rel = k * np.hypot(position_sigma_m / np.maximum(rng_m[cand_k], 1e-9), attitude_sigma_rad)
+    a = rng.integers(0, npair, n)
+    out_a, out_b = [], []
+    for s0 in range(0, n, 64):
+        aa = a[s0:s0 + 64]
+        sep = np.hypot(*(det_px[cand_d][None, :, :] - det_px[cand_d[aa]][:, None, :]).transpose(2, 0, 1))
+        dev = np.hypot(*(off[None, :, :] - off[aa][:, None, :]).transpose(2, 0, 1))
+        ok = dev < tol[cand_d][None, :] + tol[cand_d[aa]][:, None] + np.maximum(rel[aa][:, None], rel[None, :]) * sep
+        ok &= (cand_d[None, :] != cand_d[aa][:, None]) & (cand_k[None, :] != cand_k[aa][:, None])
+        cnt = ok.sum(axis=1)
+        has = cnt > 0
+        pick = np.floor(rng.random(aa.size) * np.maximum(cnt, 1)).astype(np.int64)
+        csum = np.cumsum(ok, axis=1)
+        bb = np.argmax(csum > pick[:, None], axis=1)
+        out_a.append(aa[has])
+        out_b.append(bb[has])
+    return np.concatenate(out_a), np.concatenate(out_b)
+
+
 def _so3_right_jacobian(phi: np.ndarray) -> np.ndarray:
     """J_r(phi): Exp(phi + d) ~ Exp(phi) Exp(J_r(phi) d)."""
     t = float(np.linalg.norm(phi))
@@ -289,10 +324,8 @@ def match_craters(detections: CraterDetections, geom, camera, pose_pred, *, posi
     c_pred = pose_pred.position_site
     x_site = geom.center_site
     npair = cand_d.size
-    a = rng.integers(0, npair, cfg.iterations)
-    b = rng.integers(0, npair, cfg.iterations)
-    good = (cand_d[a] != cand_d[b]) & (cand_k[a] != cand_k[b])
-    a, b = a[good], b[good]
+    a, b = _guided_pairs(rng, cfg.iterations, cand_d, cand_k, det_px, ell, tol, rng_m, position_sigma_m,
+                         attitude_sigma_rad, cfg.search_k)
     if a.size == 0:
         return fail("no usable pair of correspondences", npair)
     ba = _bearings(corr_pairs[a], camera, r_pred_rot)
@@ -346,11 +379,11 @@ def match_craters(detections: CraterDetections, geom, camera, pose_pred, *, posi
         rot, pos, _, _ = _refine(x_site[cand_k[sel]], corr_now[sel], camera, rot, pos, six)
         fit = fix_covariance(x_site[cand_k[sel]], corr_now[sel], camera, rot, pos, six_dof=six, config=cfg,
                              attitude_sigma_rad=attitude_sigma_rad)
-        sigma = fit.sigma_px
+        sigma = min(fit.sigma_px, cfg.max_sigma_px)
     if sel.size < cfg.min_inliers or fit is None:
         return fail(f"{sel.size} matches after refinement (< {cfg.min_inliers})", npair)
     cov, rms = fit.covariance, fit.residual_rms_px
-    quality, why = fix_quality(fit, sel.size, cfg)
+    quality, why = fix_quality(fit, sel.size, cfg, prior_offset_m=pos - c_pred, prior_cov_m2=position_sigma_m**2 * np.eye(3))
     if quality == "weak" and cfg.weak_fixes == "reject":
         return fail(f"weak fix rejected: {why}", npair)
     det_i, cat_i = cand_d[sel], cand_k[sel]
@@ -494,9 +527,23 @@ def fix_covariance(x_site, meas_px, camera, site_from_cam: Rotation, position, *
     return FixFit(cov, sigma, dof, float(np.sqrt(np.mean(r**2))), gdop)
 
 
-def fix_quality(fit: FixFit, n_matches: int, config: MatchConfig) -> tuple[str, str]:
-    """("good" | "weak", reason) of a fix (MatchConfig.min_matches_good, max_gdop)."""
+def fix_quality(fit: FixFit, n_matches: int, config: MatchConfig, *, prior_offset_m=None,
+                prior_cov_m2=None) -> tuple[str, str]:
+    """("good" | "weak", reason) of a fix (MatchConfig.min_matches_good, max_gdop, max_sigma_px
+    and, given the fix's offset from the predicted position and the prior covariance,
+    max_prior_nees)."""
     why = []
+    if not fit.sigma_px <= config.max_sigma_px:
+        why.append(f"pixel noise {fit.sigma_px:.3g} px (> max_sigma_px = {config.max_sigma_px:g})")
+    if prior_offset_m is not None and prior_cov_m2 is not None:
+        e = np.asarray(prior_offset_m, dtype=np.float64)
+        try:
+            m2 = float(e @ np.linalg.solve(np.asarray(prior_cov_m2) + fit.covariance[:3, :3], e))
+        except np.linalg.LinAlgError:
+            m2 = math.inf
+        if not m2 <= config.max_prior_nees:
+            why.append(f"{math.sqrt(m2):.3g} sigma from the predicted position "
+                       f"(squared > max_prior_nees = {config.max_prior_nees:g})")
     if n_matches < config.min_matches_good:
         why.append(f"{n_matches} matches (< min_matches_good = {config.min_matches_good})")
     if not fit.gdop <= config.max_gdop:

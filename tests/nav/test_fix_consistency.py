@@ -160,3 +160,43 @@ def test_weak_fixes_are_flagged_or_rejected():
     # reject instead of flag
     rejected = match(np.flatnonzero(big & (e["u"] < 60) & (e["v"] < 60)), weak_fixes="reject")
     assert not rejected.success and "weak fix rejected" in rejected.reason and (rejected.catalog_id < 0).all()
+
+
+
+def test_guided_second_draw_makes_both_correspondences_right_far_more_often():
+    # A crowded field: every detection has 1 true and 20 wrong candidate craters in its search
+    # region, the true ones sharing one image offset (the prior's pose error). Uniform pairs
+    # are both right with p = (1/21)^2 ~ 0.2 %: with 400 draws the demo's wrong hypotheses won
+    # in 20 of 30 frames. The guided second draw keeps every true pair and draws it more often.
+    from lunarsim.nav.matching import _guided_pairs
+
+    rng = np.random.default_rng(0)
+    n_det, n_wrong = 50, 20
+    det = rng.uniform(128, 384, (n_det, 2))  # the craters of a 256 px window
+    shift = np.array([9.0, -6.0])
+    cand_d = np.repeat(np.arange(n_det), n_wrong + 1)
+    ell = np.empty((cand_d.size, 2))
+    true = np.zeros(cand_d.size, bool)
+    true[:: n_wrong + 1] = True
+    ell[true] = det - shift + rng.normal(0, 0.7, (n_det, 2))
+    ell[~true] = det[cand_d[~true]] + rng.uniform(-40, 40, ((~true).sum(), 2))
+    cand_k = np.arange(cand_d.size)  # one catalog crater per candidate
+    tol = np.full(n_det, 3.0)
+    a, b = _guided_pairs(rng, 8000, cand_d, cand_k, det, ell, tol, np.full(cand_d.size, 3000.0), 100.0,
+                         np.radians(1.0), 3.0)
+    assert np.all(cand_d[a] != cand_d[b]) and np.all(cand_k[a] != cand_k[b])
+    given = np.mean(true[b][true[a]])
+    assert given > 3.0 / (n_wrong + 1)  # uniform: 1/21 = 0.048
+
+
+def test_fix_quality_flags_large_noise_and_fixes_outside_the_prior():
+    from lunarsim.nav.matching import FixFit, fix_quality
+
+    cfg = MatchConfig()
+    fit = FixFit(covariance=np.eye(3) * 4.0, sigma_px=1.2, residual_rms_px=1.1, dof=80, gdop=2.0)
+    assert fix_quality(fit, 40, cfg, prior_offset_m=[60.0, -50.0, 20.0], prior_cov_m2=np.eye(3) * 1e4) == ("good", "")
+    noisy = FixFit(covariance=np.eye(3) * 4.0, sigma_px=9.0, residual_rms_px=8.5, dof=80, gdop=2.0)
+    q, why = fix_quality(noisy, 40, cfg)
+    assert q == "weak" and "max_sigma_px" in why
+    q, why = fix_quality(fit, 40, cfg, prior_offset_m=[450.0, 0.0, 0.0], prior_cov_m2=np.eye(3) * 1e4)
+    assert q == "weak" and "max_prior_nees" in why
