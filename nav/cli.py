@@ -96,7 +96,7 @@ def _score(args: argparse.Namespace) -> int:
     from .evaluate import score_dataset, summary_table, write_results
 
     cfg = None
-    if args.config:
+    if args.config or args.sets:  # else the dataset's own nav section
         from lunarsim.config import load_scenario
 
         cfg = load_scenario(args.config, args.sets).nav
@@ -135,7 +135,8 @@ def add_parsers(sub) -> None:
     q.add_argument("--config", metavar="CONFIG", default=None,
                    help="scenario YAML whose nav section replaces the dataset's (thresholds, detector)")
     q.add_argument("--set", dest="sets", action="append", default=[], metavar="PATH=VALUE",
-                   help="override a field of --config, e.g. --set nav.strict.centre_t=0.4")
+                   help="override a field of --config (without --config: of the defaults, not of "
+                        "the dataset's nav section), e.g. --set nav.detector.method=pairs")
     q.add_argument("--max-frames", type=int, default=None, metavar="N", help="score the first N frames only")
     q.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     q.add_argument("--match", action="store_true",

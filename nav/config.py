@@ -2,16 +2,22 @@
 
 ``nav.strict`` / ``nav.lenient`` are the crater match thresholds of REFERENCE.md ("Crater
 detection / matching metrics"); ``nav.detector`` holds every parameter of the baseline
-segmentation-based crater detector (:mod:`lunarsim.nav.detector`); ``nav.scoring`` the bins of
+crater detector (:mod:`lunarsim.nav.detector`: the shading template, or the segmentation-based
+pairing method); ``nav.scoring`` the bins of
 the score breakdowns. All lengths are in image pixels (unit suffix ``_px``), angles in degrees
 (``_deg``).
 """
 
 from __future__ import annotations
 
+import math
+
 from pydantic import Field, model_validator
 
 from lunarsim.schema import Section
+
+#: number of confidence features of the template detector (``nav.detector.CONFIDENCE_FEATURES``)
+N_CONFIDENCE_FEATURES = 7
 
 
 class MatchThresholds(Section):
@@ -32,6 +38,51 @@ class DetectorConfig(Section):
     Intensities are first normalised to [0, 1] by the ``clip_percentiles`` of the frame, so the
     threshold offsets below are fractions of the frame's dynamic range.
     """
+
+    method: str = Field("template", pattern="^(template|pairs)$")
+    """``template``: the shading-template detector (scale-space maxima of the matched filter
+    d/ds LoG, crest refinement along the Sun axis, logistic confidence; ``nav.detector``).
+    ``pairs``: the shaded/illuminated object pairing of Simard Bilodeau's thesis (the original
+    baseline; the -- preprocessing -- to -- ellipse fit -- sections below)."""
+
+    # -- shading template (method = template) -------------------------------------------
+    log_zero: str = Field("dark", pattern="^(dark|range)$")
+    """Zero of the normalised image before the log: ``dark`` (intensity 0) or ``range`` (the
+    lower clip percentile; invariant to DN offsets, but stretches a flat frame's noise)."""
+    log_offset: float = Field(0.2, gt=0.0)
+    """The normalised image x (1 at the upper clip percentile) is taken as log(x + log_offset)."""
+    template_min_radius_px: float = Field(4.0, gt=0.0)
+    """Smallest crater radius the scale space searches [px]."""
+    template_max_radius_fraction: float = Field(0.15, gt=0.0, le=1.0)
+    """Largest crater radius searched, as a fraction of the smaller image side."""
+    template_scales_per_octave: int = Field(3, ge=2, le=8)
+    template_radius_per_sigma: float = Field(2.4, gt=0.0)
+    """Rim-crest radius of a crater whose response peaks at Gaussian scale sigma, / sigma
+    (2 for the kernel's own shape; 2.4 tuned on the degraded craters of the default
+    terrain, whose crests sit outside the steepest wall)."""
+    template_threshold: float = Field(3.0, gt=0.0)
+    """Candidates: response maxima above this many robust standard deviations of their scale."""
+    template_noise_floor: float = Field(1.5, ge=0.0)
+    """The robust standard deviation of a scale is at least this times the response to the
+    pixel noise alone (featureless or noisy frames: significance against the noise)."""
+    rim_rays: int = Field(24, ge=8)
+    """Rays per candidate for the crest profiles."""
+    rim_smooth_px: float = Field(1.0, ge=0.0)
+    """Gaussian smoothing of the log image before the crest profiles [px]."""
+    rim_edge_scale: float = Field(1.25, gt=0.0)
+    """Crest radius / radius of the strongest signed edge (the image edge of a degraded wall
+    lies inside the topographic crest the labels give)."""
+    rim_radius_weight: float = Field(1.0, ge=0.0, le=1.0)
+    """Weight of the crest estimate in the radius (geometric mean with the scale estimate)."""
+    centre_shift_gain: float = Field(0.4, ge=0.0, le=2.0)
+    """The centre moves along the Sun axis by this times half the difference of the two crest
+    radii (corrects the matched filter's lean towards the lit wall)."""
+    confidence_weights: tuple[float, ...] = (-4.761, 2.593, 0.9874, -2.227, 2.106, -0.3683, 0.9537, -1.175)
+    """Logistic confidence, P(the detection is a crater: a lenient match): intercept and one
+    weight per feature of ``nav.detector.CONFIDENCE_FEATURES`` (fitted by
+    benchmarks/fit_detector_confidence.py on the tuning seeds 10 and 11)."""
+    min_confidence: float = Field(0.0, ge=0.0, le=1.0)
+    """Detections below this confidence are dropped."""
 
     # -- preprocessing -------------------------------------------------------------------
     denoise_sigma_px: float = Field(1.0, ge=0.0)
@@ -146,6 +197,10 @@ class DetectorConfig(Section):
             raise ValueError(f"clip_percentiles = {self.clip_percentiles!r}: expected 0 <= lo < hi <= 100")
         if self.pair_along_min >= self.pair_along_max:
             raise ValueError("pair_along_min must be below pair_along_max")
+        w = self.confidence_weights
+        if len(w) != N_CONFIDENCE_FEATURES + 1 or not all(math.isfinite(x) for x in w):
+            raise ValueError(f"confidence_weights = {w!r}: expected {N_CONFIDENCE_FEATURES + 1} finite numbers "
+                             "(intercept, then one per nav.detector.CONFIDENCE_FEATURES)")
         return self
 
 

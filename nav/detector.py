@@ -1,7 +1,17 @@
-"""Baseline crater detector: pairs of shaded and illuminated objects (segmentation-based).
+"""Baseline crater detector: a shading template (default) or pairs of shaded and lit objects.
 
-The algorithm of Simard Bilodeau's thesis (ch. 5; Simard Bilodeau, Clerc, Drai & de Lafontaine,
-IFAC 2014), itself after Cheng et al. (2003) and Maass (2011):
+``DetectorConfig.method = "template"`` (default; the "shading-template detection" section
+below): a matched filter for the shading of a crater -- d/ds of the Laplacian of Gaussian of
+the log image, s the Sun direction -- searched over position and scale, each scale's response
+in units of its texture (or of the pixel noise where the texture is weaker); the rim crests
+along the Sun axis then refine the radius and move the centre (the filter leans towards the
+lit wall); a logistic confidence (P(crater), fitted on realistic renders by
+``benchmarks/fit_detector_confidence.py``) scores each detection. Without a given Sun
+direction the axis and sign come from the pairing statistics below.
+
+``method = "pairs"``: the original baseline, kept selectable. The algorithm of Simard
+Bilodeau's thesis (ch. 5; Simard Bilodeau, Clerc, Drai & de Lafontaine, IFAC 2014), itself
+after Cheng et al. (2003) and Maass (2011):
 
 1. light direction in the image (given by :class:`~lunarsim.nav.detections.DetectionMeta`, or
    estimated: axis from the double-angle orientation histogram of the image gradient, sign from
@@ -32,12 +42,13 @@ import logging
 import math
 import time
 from dataclasses import dataclass, field
+from functools import lru_cache
 
 import numpy as np
 from scipy import ndimage as ndi
 from scipy.spatial import ConvexHull, QhullError
 
-from .config import DetectorConfig
+from .config import N_CONFIDENCE_FEATURES, DetectorConfig
 from .detections import CraterDetections, DetectionMeta
 from .ellipse import ellipse_points, fit_ellipses, moments_to_ellipse
 
@@ -709,6 +720,362 @@ def refine_ellipses(img: np.ndarray, ell: np.ndarray, sun: np.ndarray, cfg: Dete
     return out
 
 
+# -- shading-template detection ------------------------------------------------------------------
+#
+# A crater is a depression: its sun-facing wall (the far side) brightens and its other wall
+# (the sun side) darkens, in proportion to the wall slope along the Sun direction s. For a
+# small-slope relief h the shading is I ~ I0 (1 - k dh/ds), so the image of a crater-shaped dip
+# with a raised rim -- the negative of a Laplacian of Gaussian, a "Mexican hat" -- is
+# d/ds of the Laplacian of a Gaussian. Correlating the (log) image with that kernel is a matched
+# filter for craters of radius ~2.7 sigma; its maxima over position and scale (a
+# scale-space blob detector, Lindeberg 1998) are the crater candidates. Relief hills give
+# negative responses, and the antisymmetric kernel ignores symmetric albedo spots. The kernel
+# is applied as finite differences of Gaussian-smoothed images on an octave pyramid (Lowe
+# 2004), each scale normalised by its robust (MAD) standard deviation, so the response is a
+# significance in units of that scale's texture and noise.
+
+
+@dataclass
+class TemplateCandidates:
+    """Scale-space maxima of the shading-template response.
+
+    Attributes (K candidates)
+    ----------
+    u, v : (K,) float64, centre [px] (sub-pixel, quadratic interpolation)
+    radius : (K,) float64, rim radius from the scale, ``template_radius_per_sigma * sigma`` [px]
+    strength : (K,) float64, response at the maximum [MAD units of its scale]
+    """
+
+    u: np.ndarray
+    v: np.ndarray
+    radius: np.ndarray
+    strength: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.u.size)
+
+    def subset(self, sel) -> TemplateCandidates:
+        return TemplateCandidates(self.u[sel], self.v[sel], self.radius[sel], self.strength[sel])
+
+
+def log_shading(image: np.ndarray, cfg: DetectorConfig) -> np.ndarray:
+    """(H, W) float32 log image ``log(x + log_offset)``, x = (I - lo) / (hi - lo) clipped at 0.
+
+    hi is the upper ``clip_percentiles`` point; lo the lower one (``log_zero = "range"``) or 0
+    (``"dark"``, the default: intensities are taken as proportional to radiance, so a frame
+    whose contrast is all noise stays flat in the log instead of being stretched over [0, 1]).
+
+    The log turns the albedo (maturity haloes, maria/highland units) and the exposure into
+    additive terms the band-pass kernel removes, so the response measures shading.
+    """
+    img = np.asarray(image)
+    if img.ndim == 3 and img.shape[2] in (3, 4):
+        img = img[..., :3].mean(axis=2)
+    if img.ndim != 2 or min(img.shape) < 8:
+        raise_shape(img.shape)
+    img = img.astype(np.float32, copy=False)
+    sample = img[::4, ::4] if img.size > 1 << 16 else img
+    finite = img.dtype.kind in "iub" or bool(np.isfinite(sample).all())
+    lo, hi = np.percentile(sample if finite else sample[np.isfinite(sample)], cfg.clip_percentiles)
+    if cfg.log_zero == "dark":  # the radiometric zero is 0 (DN offsets are small)
+        lo = min(0.0, float(lo))
+    out = np.subtract(img, np.float32(lo), dtype=np.float32)
+    if not finite:
+        np.nan_to_num(out, copy=False, nan=0.0)
+    out *= np.float32(1.0 / (hi - lo) if hi > lo else 1.0)
+    np.clip(out, 0.0, None, out=out)
+    out += np.float32(cfg.log_offset)
+    return np.log(out, out=out)
+
+
+def _directional_laplacian(img: np.ndarray, sun: np.ndarray) -> np.ndarray:
+    """d/ds of the 5-point Laplacian of ``img`` (central differences, edges replicated)."""
+    p = np.pad(img, 2, mode="edge")
+    lap = p[:-2, 1:-1] + p[2:, 1:-1] + p[1:-1, :-2] + p[1:-1, 2:] - 4.0 * p[1:-1, 1:-1]
+    du = lap[1:-1, 2:] - lap[1:-1, :-2]
+    dv = lap[2:, 1:-1] - lap[:-2, 1:-1]
+    du *= np.float32(0.5 * sun[0])
+    dv *= np.float32(0.5 * sun[1])
+    du += dv
+    return du
+
+
+def _mad_scale(r: np.ndarray) -> float:
+    s = r[::2, ::2] if r.size > 1 << 14 else r
+    return float(np.median(np.abs(s))) / 0.6745 + 1e-12
+
+
+def _parabolic(a, b, c):
+    den = a - 2.0 * b + c
+    return np.clip(np.where(den < 0, 0.5 * (a - c) / np.where(den < 0, den, -1.0), 0.0), -0.5, 0.5)
+
+
+def _stack_maxima(stack: np.ndarray, threshold: float):
+    """Maxima of (S+2, h, w) over their 3x3x3 neighbourhood, in scales 1..S and pixels
+    at least 2 from the edge, above threshold.
+
+    Returns scale index (sub-sample), row, column (sub-pixel) and the value.
+    """
+    m2 = np.empty_like(stack)
+    for k in range(stack.shape[0]):
+        ndi.maximum_filter(stack[k], size=3, mode="nearest", output=m2[k])
+    inner = stack[1:-1]
+    peak = (inner > threshold) & (inner >= m2[1:-1]) & (inner >= m2[:-2]) & (inner >= m2[2:])
+    # only interior pixels: within 2 of the edge the replicated border makes spurious maxima
+    peak[:, :2], peak[:, -2:], peak[:, :, :2], peak[:, :, -2:] = False, False, False, False
+    k, v, u = np.nonzero(peak)
+    k = k + 1
+    val = stack[k, v, u]
+    h, w = stack.shape[1:]
+    uu, vv = np.clip(u, 1, w - 2), np.clip(v, 1, h - 2)
+    fu = _parabolic(stack[k, v, uu - 1], stack[k, v, uu], stack[k, v, uu + 1]) * (uu == u)
+    fv = _parabolic(stack[k, vv - 1, u], stack[k, vv, u], stack[k, vv + 1, u]) * (vv == v)
+    fk = _parabolic(stack[k - 1, v, u], val, stack[k + 1, v, u])
+    return k + fk, v + fv, u + fu, val.astype(np.float64)
+
+
+def _template_pyramid(img: np.ndarray, sun: np.ndarray, S: int, s_base: float, max_sigma: float):
+    """Yield (octave, [S + 2 responses]) of the template (d/ds of the Laplacian of Gaussian
+    images at sigma_k = s_base 2^((k - 1) / S), k = 0..S+1, octave pixels) on an octave
+    pyramid, up to the octave whose sigma_1 exceeds ``max_sigma`` (input pixels)."""
+    sig = s_base * 2.0 ** ((np.arange(S + 2) - 1) / S)
+    cur, blur, octave = img, 0.0, 0
+    while True:
+        gauss, resp = [], []
+        for k in range(S + 2):
+            if k > 0 or octave == 0:
+                inc = math.sqrt(max(sig[k] ** 2 - blur**2, 0.0))
+                cur = gaussian_blur(cur, inc) if inc > 0.05 else cur
+                blur = sig[k]
+            gauss.append(cur)
+            resp.append(_directional_laplacian(cur, sun))
+        yield octave, resp
+        # next octave: the image at scale index S (sigma_0 of the next octave) decimated
+        nxt = gauss[S][::2, ::2]
+        octave += 1
+        if s_base * 2**octave > max_sigma or min(nxt.shape) < 16:
+            return
+        cur, blur = nxt, sig[0]
+
+
+@lru_cache(maxsize=16)
+def _noise_gains(S: int, s_base: float, octave: int) -> tuple[float, ...]:
+    """Standard deviation of each template response to unit white pixel noise, octave 0 or 1
+    (deeper octaves: octave 1's halved per octave, the blurred noise shrinking as 1/sigma).
+    Measured once on a fixed 256^2 noise image (seed 0: a constant of the filter bank)."""
+    noise = np.random.default_rng(0).standard_normal((256, 256)).astype(np.float32)
+    for o, resp in _template_pyramid(noise, np.array([1.0, 0.0]), S, s_base, 1e9):
+        if o == octave:
+            return tuple(float(np.std(r[8:-8, 8:-8])) for r in resp)
+    raise ValueError(f"octave = {octave}: expected 0 or 1")
+
+
+def template_candidates(img: np.ndarray, sun: np.ndarray, cfg: DetectorConfig, *,
+                        sign: float = 1.0, max_radius_px: float | None = None,
+                        noise: float | None = None) -> TemplateCandidates:
+    """Scale-space maxima of the shading-template response of a :func:`log_shading` image.
+
+    Parameters
+    ----------
+    img : (H, W) float32
+    sun : (2,) float, unit vector towards the Sun in the image.
+    sign : +1 or -1 (-1: the response of the opposite Sun direction, for the sign test).
+    max_radius_px : float, optional
+        Largest crater radius searched [px] (default: ``template_max_radius_fraction`` of the
+        smaller image side).
+    noise : float, optional
+        Pixel noise of ``img`` (default :func:`log_noise_sigma`).
+    """
+    S = cfg.template_scales_per_octave
+    kr = cfg.template_radius_per_sigma
+    s_base = cfg.template_min_radius_px / kr  # sigma of scale index 1 of octave 0
+    rmax = max_radius_px if max_radius_px is not None else cfg.template_max_radius_fraction * min(img.shape)
+    floor = cfg.template_noise_floor * (log_noise_sigma(img) if noise is None else noise)
+    us, vs, rs, vals = [], [], [], []
+    for octave, resp in _template_pyramid(img, np.asarray(sun, dtype=np.float64) * sign, S, s_base, rmax / kr):
+        gains = _noise_gains(S, s_base, min(octave, 1))
+        for k, r in enumerate(resp):
+            # significance in units of the scale's texture, or of its response to the pixel
+            # noise alone where the texture is weaker than that (featureless or noisy frames)
+            r *= np.float32(1.0 / max(_mad_scale(r), floor * gains[k] * 0.5 ** max(octave - 1, 0)))
+        k, v, u, val = _stack_maxima(np.stack(resp), cfg.template_threshold)
+        f = 2**octave
+        us.append(u * f)
+        vs.append(v * f)
+        rs.append(kr * s_base * 2.0 ** ((k - 1) / S) * f)
+        vals.append(val)
+    cand = TemplateCandidates(np.concatenate(us), np.concatenate(vs), np.concatenate(rs), np.concatenate(vals))
+    return cand.subset(cand.radius <= rmax)
+
+
+def suppress_overlaps(u, v, r, score, *, centre_frac: float = 0.7, radius_ratio: float = 2.0) -> np.ndarray:
+    """Greedy non-maximum suppression of circles (highest score first): a circle is dropped
+    when a kept one lies within ``centre_frac`` of the smaller radius and their radii differ by
+    less than ``radius_ratio``. Returns the kept indices (by decreasing score)."""
+    from scipy.spatial import cKDTree
+
+    n = u.size
+    if n == 0:
+        return np.zeros(0, np.int64)
+    order = np.argsort(-score, kind="stable")
+    pts = np.stack([u, v], 1)
+    tree = cKDTree(pts)
+    near = tree.query_ball_point(pts, centre_frac * r)
+    alive = np.ones(n, bool)
+    keep = []
+    for k in order:
+        if not alive[k]:
+            continue
+        keep.append(k)
+        for j in near[k]:
+            # j within centre_frac r_k of k; the test uses the smaller radius
+            if j != k and alive[j]:
+                d = math.hypot(u[j] - u[k], v[j] - v[k])
+                lo, hi = min(r[j], r[k]), max(r[j], r[k])
+                if d < centre_frac * lo and hi < radius_ratio * lo:
+                    alive[j] = False
+        alive[k] = False
+    return np.asarray(keep, np.int64)
+
+
+@dataclass
+class RimProfile:
+    """Rim crests measured along the Sun axis on the azimuthally averaged edge profiles.
+
+    Attributes (K candidates)
+    ----------
+    r_sun, r_anti : (K,) float64, crest radius on the sun side / the anti-sun side [px]
+    g_sun, g_anti : (K,) float64, edge strength there (signed outward log-intensity step)
+    """
+
+    r_sun: np.ndarray
+    r_anti: np.ndarray
+    g_sun: np.ndarray
+    g_anti: np.ndarray
+
+
+def rim_profiles(img: np.ndarray, u, v, r, sun: np.ndarray, cfg: DetectorConfig) -> RimProfile:
+    """Crest radius on each side of the Sun axis from the signed radial derivative.
+
+    Along rays from the candidate centre at ``rim_rays`` azimuths the outward derivative of
+    the (smoothed) image, signed by the side of the Sun axis (on the sun side the image
+    brightens across the crest, from the shaded wall to the lit outer flank; on the far side it
+    darkens, from the lit wall to the flank facing away), is averaged over the rays of each
+    side weighted by |cos| of the angle to the Sun axis (rays across the axis carry no shading
+    signal). The maximum between 0.5 and 1.7 r (parabolic interpolation) is the crest.
+    """
+    m = u.size
+    if m == 0:
+        z = np.zeros(0)
+        return RimProfile(z, z, z, z)
+    K, J = cfg.rim_rays, 37
+    th = np.linspace(0.0, 2.0 * np.pi, K, endpoint=False)
+    c = np.cos(th)
+    phi = th + math.atan2(sun[1], sun[0])
+    t = np.linspace(0.5, 1.7, J)
+    rho = r[:, None] * t[None, :]
+    uu = u[:, None, None] + rho[:, None, :] * np.cos(phi)[None, :, None]
+    vv = v[:, None, None] + rho[:, None, :] * np.sin(phi)[None, :, None]
+    prof = ndi.map_coordinates(img, [vv.ravel(), uu.ravel()], order=1, mode="nearest").reshape(m, K, J)
+    g = np.diff(prof, axis=2)
+    w = np.where(np.abs(c) >= 0.5, c, 0.0)  # signed weights: + sun side, - far side
+    sun_w, anti_w = np.maximum(w, 0.0), np.maximum(-w, 0.0)
+    gs = np.einsum("mkj,k->mj", g, sun_w / sun_w.sum())
+    ga = -np.einsum("mkj,k->mj", g, anti_w / anti_w.sum())
+    tm, dt = 0.5 * (t[1:] + t[:-1]), t[1] - t[0]
+
+    def peak(G):
+        k = np.clip(np.argmax(G, 1), 1, G.shape[1] - 2)
+        i = np.arange(m)
+        a, b, cc = G[i, k - 1], G[i, k], G[i, k + 1]
+        return (tm[k] + _parabolic(a, b, cc) * dt) * r, b
+
+    rs, gsv = peak(gs)
+    ra, gav = peak(ga)
+    return RimProfile(rs, ra, gsv.astype(np.float64), gav.astype(np.float64))
+
+
+CONFIDENCE_FEATURES = ("log_strength", "edge_sun", "edge_anti", "edge_balance", "radius_agreement",
+                       "log_radius", "shift")
+assert len(CONFIDENCE_FEATURES) == N_CONFIDENCE_FEATURES  # one definition: the config's count
+
+
+def confidence_features(cand: TemplateCandidates, rim: RimProfile, noise: float, cfg: DetectorConfig) -> np.ndarray:
+    """(K, F) float64 features of :data:`CONFIDENCE_FEATURES` for the confidence model.
+
+    log_strength: log of the template response [MAD units]; edge_sun, edge_anti: crest edge
+    strengths over the image noise (log-compressed: log1p(max(g, 0) / noise)); edge_balance:
+    min / max of the two (a crater has both crests, a relief dip or an albedo edge rarely
+    does); radius_agreement: -|log(crest radius / template radius)| (a crater's crests lie
+    where its scale says); log_radius: log of the radius [px]; shift: |crest offset along the
+    Sun axis| / radius.
+    """
+    gs, ga = np.maximum(rim.g_sun, 0.0), np.maximum(rim.g_anti, 0.0)
+    n = max(noise, 1e-6)
+    r_edge = cfg.rim_edge_scale * 0.5 * (rim.r_sun + rim.r_anti)
+    f = np.stack([
+        np.log(np.maximum(cand.strength, 1e-6)),
+        np.log1p(gs / n), np.log1p(ga / n),
+        np.minimum(gs, ga) / np.maximum(np.maximum(gs, ga), 1e-9),
+        -np.abs(np.log(np.maximum(r_edge, 1e-6) / cand.radius)),
+        np.log(cand.radius),
+        np.abs(0.5 * (rim.r_sun - rim.r_anti)) / cand.radius,
+    ], 1)  # fmt: skip
+    return f
+
+
+def confidence_from_features(f: np.ndarray, weights) -> np.ndarray:
+    """Logistic model: 1 / (1 + exp(-(w0 + w . f))), in (0, 1)."""
+    w = np.asarray(weights, dtype=np.float64)
+    z = w[0] + f @ w[1:]
+    return 1.0 / (1.0 + np.exp(-np.clip(z, -50.0, 50.0)))
+
+
+def log_noise_sigma(img: np.ndarray) -> float:
+    """Robust sigma of the pixel noise of a :func:`log_shading` image (MAD of horizontal
+    differences of adjacent pixels / (0.6745 sqrt 2))."""
+    rows = img[::2] if img.shape[0] > 256 else img
+    return float(np.median(np.abs(np.diff(rows, axis=1)))) / (0.6745 * math.sqrt(2.0))
+
+
+def detect_template(image: np.ndarray, sun: np.ndarray | None, cfg: DetectorConfig):
+    """The shading-template detector. Returns (ellipses (M, 5), confidence (M,), sun, info)."""
+    img = log_shading(image, cfg)
+    noise = log_noise_sigma(img)
+    estimated = sun is None
+    if estimated:
+        th = gradient_sun_axis(gaussian_blur(img, 1.0))
+        axis = np.array([math.cos(th), math.sin(th)])
+        pos = template_candidates(img, axis, cfg, noise=noise)
+        neg = template_candidates(img, axis, cfg, sign=-1.0, noise=noise)
+        # craters (dips) respond positively to the right Sun direction, hills to the wrong one
+        if np.sum(np.sort(neg.strength)[-50:]) > np.sum(np.sort(pos.strength)[-50:]):
+            axis, cand = -axis, neg
+        else:
+            cand = pos
+        sun = axis
+    else:
+        sun = np.asarray(sun, dtype=np.float64)
+        cand = template_candidates(img, sun, cfg, noise=noise)
+    keep = suppress_overlaps(cand.u, cand.v, cand.radius, cand.strength)
+    cand = cand.subset(keep)
+    smooth = gaussian_blur(img, cfg.rim_smooth_px) if cfg.rim_smooth_px > 0 else img
+    rim = rim_profiles(smooth, cand.u, cand.v, cand.radius, sun, cfg)
+    feats = confidence_features(cand, rim, noise, cfg)
+    conf = confidence_from_features(feats, cfg.confidence_weights)
+    # radius: geometric blend of the scale and the crest estimates; centre: half the crest
+    # offset along the Sun axis (the template's centre leans towards the brighter wall)
+    r_edge = cfg.rim_edge_scale * 0.5 * (rim.r_sun + rim.r_anti)
+    ok = np.isfinite(r_edge) & (r_edge > 0)
+    w = cfg.rim_radius_weight * ok
+    radius = np.exp((1.0 - w) * np.log(cand.radius) + w * np.log(np.where(ok, r_edge, 1.0)))
+    shift = np.where(ok, cfg.centre_shift_gain * 0.5 * (rim.r_sun - rim.r_anti), 0.0)
+    shift = np.clip(shift, -0.35 * cand.radius, 0.35 * cand.radius)
+    u, v = cand.u + shift * sun[0], cand.v + shift * sun[1]
+    ell = np.stack([u, v, radius, radius, np.zeros_like(radius)], 1)
+    return ell, conf, sun, {"candidates": len(keep), "estimated": estimated, "features": feats}
+
+
 # -- the detector -------------------------------------------------------------------------------------
 
 
@@ -756,6 +1123,8 @@ class BaselineDetector:
         """
         t0 = time.perf_counter()
         cfg = self.config
+        if cfg.method == "template":
+            return self._detect_template(image, meta, t0)
         img = normalise_image(image, cfg)
         shade_m, lit_m = threshold_masks(img, cfg, noise_sigma(image, cfg))
         if cfg.threads > 1:
@@ -777,6 +1146,28 @@ class BaselineDetector:
                                          time.perf_counter() - t0, shade, lit)
         log.debug("detect: %d shaded, %d lit, %d pairs, %d detections, %.1f ms", len(shade), len(lit),
                   i.size, len(dets), 1e3 * self.last.time_s)
+        return dets
+
+    def _detect_template(self, image, meta, t0) -> CraterDetections:
+        cfg = self.config
+        given = meta is not None and meta.sun_dir_px is not None
+        if given:
+            sun = np.asarray(meta.sun_dir_px, dtype=np.float64)
+        else:  # the pairing statistics give the sign (the crater illusion fools the template)
+            img = normalise_image(image, cfg)
+            shade_m, lit_m = threshold_masks(img, cfg, noise_sigma(image, cfg))
+            sun = self._estimate_sun(img, extract_objects(shade_m, cfg), extract_objects(lit_m, cfg))[0]
+        ell, conf, sun, info = detect_template(image, sun, cfg)
+        d = 2.0 * ell[:, 2]
+        ok = np.all(np.isfinite(ell), axis=1) & (d >= cfg.min_diameter_px) & (conf >= cfg.min_confidence)
+        if cfg.max_diameter_px is not None:
+            ok &= d <= cfg.max_diameter_px
+        ell, conf = ell[ok], conf[ok]
+        keep = _suppress_duplicates(ell, conf)
+        dets = CraterDetections.from_arrays(*ell[keep].T, confidence=conf[keep])
+        self.last = DetectionDiagnostics(sun, not given, 0, 0, info["candidates"], time.perf_counter() - t0)
+        log.debug("detect (template): %d candidates, %d detections, %.1f ms", info["candidates"], len(dets),
+                  1e3 * self.last.time_s)
         return dets
 
     def _pool(self):

@@ -1,4 +1,9 @@
-"""Baseline detector on synthetic shaded crater fields (analytic bowls, cast shadows)."""
+"""The pairing method (``DetectorConfig.method = "pairs"``) on synthetic shaded crater fields
+(fresh analytic bowls, cast shadows, no texture), and input handling of both methods.
+
+The default method (the shading template) is tested on realistic renders in
+``test_detector_realistic.py``: fresh untextured bowls are not what a user's frames show.
+"""
 
 from __future__ import annotations
 
@@ -15,6 +20,8 @@ from lunarsim.nav.detections import DetectionMeta
 from lunarsim.nav.detector import BaselineDetector, extract_objects, gradient_sun_axis
 from lunarsim.nav.ellipse import ellipse_points, fit_ellipse
 from lunarsim.nav.scoring import score_frame
+
+PAIRS = DetectorConfig(method="pairs")
 
 CASES = [  # (seed, sun elevation deg, sun azimuth in image deg, shading law)
     (0, 30.0, 30.0, "lambert"),
@@ -33,7 +40,7 @@ def _angle_diff_deg(a, b):
 def test_detection_rates_strict_with_known_sun(seed, el, az, law):
     f = make_frame(seed=seed, el_deg=el, az_deg=az, law=law, noise=0.01)
     assert f.u.size >= 12
-    d = BaselineDetector().detect(f.image, DetectionMeta(sun_dir_px=f.sun_dir_px))
+    d = BaselineDetector(PAIRS).detect(f.image, DetectionMeta(sun_dir_px=f.sun_dir_px))
     s = score_frame(d, f.labels(min_diameter_px=10.0), setting="strict")
     r = s.rates()
     assert r["detection_rate"] >= 0.8, s.row()
@@ -45,7 +52,7 @@ def test_detection_rates_strict_with_known_sun(seed, el, az, law):
 @pytest.mark.parametrize("seed, el, az, law", CASES)
 def test_sun_azimuth_estimated_within_10_deg(seed, el, az, law):
     f = make_frame(seed=seed, el_deg=el, az_deg=az, law=law)
-    det = BaselineDetector()
+    det = BaselineDetector(PAIRS)
     d = det.detect(f.image)  # no meta: estimated
     est = math.degrees(math.atan2(det.last.sun_dir_px[1], det.last.sun_dir_px[0]))
     assert det.last.sun_estimated
@@ -56,7 +63,7 @@ def test_sun_azimuth_estimated_within_10_deg(seed, el, az, law):
 
 def test_pairs_axis_estimate_also_within_10_deg():
     f = make_frame(seed=5, el_deg=40.0, az_deg=-135.0)
-    det = BaselineDetector(DetectorConfig(sun_axis_from="pairs"))
+    det = BaselineDetector(DetectorConfig(method="pairs", sun_axis_from="pairs"))
     det.detect(f.image)
     est = math.degrees(math.atan2(det.last.sun_dir_px[1], det.last.sun_dir_px[0]))
     assert _angle_diff_deg(est, -135.0) <= 10.0
@@ -65,8 +72,8 @@ def test_pairs_axis_estimate_also_within_10_deg():
 def test_wrong_sun_direction_finds_little():
     # the pairing geometry matters: with the Sun on the wrong side few craters pair up right
     f = make_frame(seed=1, el_deg=45.0, az_deg=150.0)
-    right = BaselineDetector().detect(f.image, DetectionMeta.from_sun_azimuth(math.radians(150.0)))
-    wrong = BaselineDetector().detect(f.image, DetectionMeta.from_sun_azimuth(math.radians(330.0)))
+    right = BaselineDetector(PAIRS).detect(f.image, DetectionMeta.from_sun_azimuth(math.radians(150.0)))
+    wrong = BaselineDetector(PAIRS).detect(f.image, DetectionMeta.from_sun_azimuth(math.radians(330.0)))
     assert score_frame(wrong, f.labels()).tp <= 0.5 * score_frame(right, f.labels()).tp
 
 
@@ -74,8 +81,8 @@ def test_invariant_to_affine_dn_scale():
     # DN or radiance, gain and offset do not matter (percentile normalisation)
     f = make_frame(seed=2, el_deg=45.0, az_deg=10.0)
     meta = DetectionMeta(sun_dir_px=f.sun_dir_px)
-    d1 = BaselineDetector().detect(f.image, meta)
-    d2 = BaselineDetector().detect(f.image.astype(np.float64) * 3.7e-3 + 0.2, meta)
+    d1 = BaselineDetector(PAIRS).detect(f.image, meta)
+    d2 = BaselineDetector(PAIRS).detect(f.image.astype(np.float64) * 3.7e-3 + 0.2, meta)
     assert len(d1) == len(d2)
     np.testing.assert_allclose(d1.u_px, d2.u_px, atol=1e-3)
     np.testing.assert_allclose(d1.a_px, d2.a_px, atol=1e-3)
@@ -84,14 +91,21 @@ def test_invariant_to_affine_dn_scale():
 def test_featureless_noise_gives_no_craters():
     rng = np.random.default_rng(7)
     img = (2000 + rng.normal(0, 40, (256, 256))).astype(np.uint16)
-    assert len(BaselineDetector().detect(img, DetectionMeta.from_sun_azimuth(0.3))) <= 1
+    assert len(BaselineDetector(PAIRS).detect(img, DetectionMeta.from_sun_azimuth(0.3))) <= 1
 
 
-def test_bad_image_is_input_error():
+@pytest.mark.parametrize("method", ["template", "pairs"])
+def test_bad_image_is_input_error(method):
+    det = BaselineDetector(DetectorConfig(method=method))
     with pytest.raises(InputError, match="image shape"):
-        BaselineDetector().detect(np.zeros((4, 4, 4, 2)))
+        det.detect(np.zeros((4, 4, 4, 2)))
     with pytest.raises(InputError, match="image shape"):
-        BaselineDetector().detect(np.zeros(100))
+        det.detect(np.zeros(100))
+
+
+def test_unknown_method_names_the_field():
+    with pytest.raises(ValueError, match="method"):
+        DetectorConfig(method="hough")
 
 
 def test_watershed_splits_touching_discs_not_crescents():

@@ -7,7 +7,12 @@ The detector gets what a flight system knows: the sun direction in the image fro
 camera-frame sun vector, and the intrinsics. Scored at the strict setting against the real
 label table, craters >= 10 px; four terrain seeds pooled per sun elevation (30, 45, 60 deg).
 
-Known limitation (not asserted here): with the default 5 % small-scale albedo texture the
+The pairing method (``nav.detector.method = pairs``, the baseline of issue 7) is the one held
+to these numbers; the default shading template is scored on the realistic default terrain in
+``test_detector_realistic.py`` (on this smooth fresh scene it finds the craters, 10 of 14 at
+the strict setting per frame, but also ~75 small relief dips per frame).
+
+Known limitation of the pairing method (not asserted here): with the default 5 % small-scale albedo texture the
 baseline's detection rate under a 60 deg sun falls to ~0.5-0.7 (the sun-facing wall brightens
 by only ~10 %, as much as the texture varies).
 """
@@ -28,7 +33,7 @@ SCENE = [
     "terrain.boulders.enabled=false", "terrain.relief.preset=custom", "terrain.relief.hurst=0.76",
     "terrain.relief.median_slope_deg=0.7", "render.photometry.albedo_map.detail_amplitude=0",
     "camera.width_px=256", "camera.height_px=256", "camera.fov_deg=30", "render.spp=4",
-    "illumination.sun_azimuth_deg=110",
+    "illumination.sun_azimuth_deg=110", "nav.detector.method=pairs",
 ]  # fmt: skip
 
 

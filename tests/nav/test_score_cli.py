@@ -36,8 +36,10 @@ def test_frame_meta_reads_sun_direction(dataset):
 
 
 def test_score_baseline_cli(dataset, tmp_path, capsys):
+    # fresh synthetic bowls: the pairing method's home ground (the default, the shading
+    # template, is scored on realistic renders in test_detector_realistic.py)
     out = tmp_path / "res"
-    assert main(["score", str(dataset), "-o", str(out)]) == 0
+    assert main(["score", str(dataset), "-o", str(out), "--set", "nav.detector.method=pairs"]) == 0
     text = capsys.readouterr().out
     assert "detection_rate" in text and "strict" in text
     summary = json.loads((out / "summary.json").read_text())["summary"]

@@ -1,0 +1,137 @@
+"""The default detector (shading template) on realistic renders (issue 11, item 6).
+
+Frames from ``nav_render``: the default realistic mare terrain (3.5 Gyr, degraded craters,
+maturity albedo, roughness, boulders) rendered with Hapke photometry and the EMVA sensor,
+256 px, 1000 m nadir, 2.05 m per pixel, terrain seed 3 (the detector was tuned on seeds 10
+and 11), and a 3.9 Gyr highland frame. Scored against the label table (crests the terrain
+shows), labels >= 10 px. The bounds sit between what the template detector measures and what
+the previous detectors measured on the same frames (in brackets: pairing method / template
+before the centre correction and the fitted confidence):
+
+* mare, Sun 20 deg: strict DR 0.32 (0.11), quality 0.26 (0.09);
+* mare, Sun 65 deg: strict DR 0.30 (0.04), quality 0.18 (0.03);
+* centre offset along the Sun axis, median of the three frames: +0.01 px (+0.42 px with
+  no crest correction, -0.22 px with the untuned one);
+* confidence AUC, craters vs detections matching no crater: 0.80 (pairs 0.48, untuned 0.72).
+
+Each test reuses the module's frames (rendered once, ~5-25 s in all).
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).parent))
+from nav_render import Condition, cached_frame  # noqa: E402
+
+from lunarsim.nav.config import DetectorConfig, NavConfig  # noqa: E402
+from lunarsim.nav.detections import DetectionMeta  # noqa: E402
+from lunarsim.nav.detector import BaselineDetector  # noqa: E402
+from lunarsim.nav.scoring import score_frame, summarise  # noqa: E402
+
+SEED = 3
+MARE20 = Condition("mare", 20.0, size_px=256, fov_deg=20.0)
+MARE65 = Condition("mare", 65.0, size_px=256, fov_deg=20.0)
+HIGH30 = Condition("highlands", 30.0, size_px=256, fov_deg=20.0)
+HIGH15 = Condition("highlands", 15.0, size_px=256, fov_deg=20.0)
+NAV = NavConfig()
+
+
+@pytest.fixture(scope="module")
+def frames(request, tmp_path_factory):
+    # rendered once per checkout (pytest's cache directory; ~30 s), then read back (~0.1 s)
+    store = getattr(request.config, "cache", None)  # None under -p no:cacheprovider
+    cache = str(store.mkdir("nav_render_frames") if store else tmp_path_factory.mktemp("frames"))
+    return {c: cached_frame(c, SEED, cache) for c in (MARE20, MARE65, HIGH30, HIGH15)}
+
+
+def _score(frame, cfg: DetectorConfig, setting: str):
+    d = BaselineDetector(cfg).detect(frame.dn, frame.meta())
+    return d, score_frame(d, frame.labels, setting=setting, config=NAV)
+
+
+def _sun_offsets(frame, cfg: DetectorConfig) -> np.ndarray:
+    """Detected minus labelled centre along the Sun direction [px], lenient matches."""
+    d, s = _score(frame, cfg, "lenient")
+    tp = np.flatnonzero(s.det_status == 1)
+    lab = s.det_label[tp]
+    du, dv = d.u_px[tp] - frame.labels["u_px"][lab], d.v_px[tp] - frame.labels["v_px"][lab]
+    return du * frame.sun_dir_px[0] + dv * frame.sun_dir_px[1]
+
+
+def _auc(pos: np.ndarray, neg: np.ndarray) -> float:
+    """P(a random positive scores above a random negative), ties half."""
+    gt = (pos[:, None] > neg[None, :]).mean()
+    eq = (pos[:, None] == neg[None, :]).mean()
+    return float(gt + 0.5 * eq)
+
+
+def test_default_method_is_the_template():
+    assert DetectorConfig().method == "template"
+    assert NavConfig().detector.method == "template"
+
+
+@pytest.mark.parametrize("cond, min_dr, min_quality", [(MARE20, 0.25, 0.20), (MARE65, 0.22, 0.13)])
+def test_strict_rates_on_realistic_mare(frames, cond, min_dr, min_quality):
+    f = frames[cond]
+    assert int((f.labels["visible"] & (f.labels["diameter_px"] >= NAV.min_diameter_px)).sum()) >= 60
+    _, s = _score(f, DetectorConfig(), "strict")
+    m = summarise([s], NAV)
+    assert m["detection_rate"] >= min_dr, m
+    assert m["quality"] >= min_quality, m
+
+
+def test_centre_bias_along_sun_is_corrected(frames):
+    offs = np.concatenate([_sun_offsets(f, DetectorConfig()) for f in frames.values()])
+    assert offs.size >= 60
+    assert abs(np.median(offs)) <= 0.1
+    # the crest correction is what removes it: without it the centres lean to the lit wall
+    raw = np.concatenate([_sun_offsets(f, DetectorConfig(centre_shift_gain=0.0)) for f in frames.values()])
+    assert np.median(raw) >= 0.1
+
+
+def test_confidence_separates_craters_from_relief_dips(frames):
+    pos, neg, spos, sneg = [], [], [], []
+    for f in frames.values():
+        d, s = _score(f, DetectorConfig(), "lenient")
+        pos.append(d.confidence[s.det_status == 1])
+        neg.append(d.confidence[s.det_status == 0])  # matches no crater at all
+        d, s = _score(f, DetectorConfig(), "strict")
+        spos.append(d.confidence[s.det_status == 1])
+        sneg.append(d.confidence[s.det_status == 0])
+    pos, neg = np.concatenate(pos), np.concatenate(neg)
+    assert pos.size >= 50 and neg.size >= 15
+    assert _auc(pos, neg) >= 0.76
+    assert _auc(np.concatenate(spos), np.concatenate(sneg)) >= 0.74
+    assert np.all((pos > 0) & (pos < 1))
+
+
+def test_featureless_noise_gets_low_confidence():
+    rng = np.random.default_rng(7)
+    img = (2000 + rng.normal(0, 40, (256, 256))).astype(np.uint16)
+    d = BaselineDetector().detect(img, DetectionMeta.from_sun_azimuth(0.3))
+    assert np.all(d.confidence < 0.5), np.sort(d.confidence)[-5:]
+    assert len(BaselineDetector(DetectorConfig(min_confidence=0.5)).detect(img, DetectionMeta.from_sun_azimuth(0.3))) == 0
+
+
+def test_template_is_invariant_to_dn_gain(frames):
+    # radiance or DN, any gain (log_zero = "dark": an offset is not removed)
+    f = frames[MARE20]
+    d1 = BaselineDetector().detect(f.dn, f.meta())
+    d2 = BaselineDetector().detect(f.dn.astype(np.float64) * 3.7e-3, f.meta())
+    assert len(d1) == len(d2)
+    np.testing.assert_allclose(d1.u_px, d2.u_px, atol=1e-2)
+    np.testing.assert_allclose(d1.a_px, d2.a_px, atol=1e-2)
+
+
+def test_sun_side_is_recovered_without_meta(frames):
+    # no Sun direction given: craters respond to the right sign of the estimated axis
+    for f in frames.values():
+        det = BaselineDetector()
+        det.detect(f.dn)
+        assert det.last.sun_estimated
+        assert float(np.dot(det.last.sun_dir_px, f.sun_dir_px)) >= np.cos(np.radians(20.0))
