@@ -801,7 +801,7 @@ def _directional_laplacian(img: np.ndarray, sun: np.ndarray) -> np.ndarray:
 
 
 def _mad_scale(r: np.ndarray) -> float:
-    s = r[::2, ::2] if r.size > 1 << 14 else r
+    s = r[::4, ::4] if r.size > 1 << 18 else r[::2, ::2] if r.size > 1 << 14 else r
     return float(np.median(np.abs(s))) / 0.6745 + 1e-12
 
 
@@ -816,20 +816,32 @@ def _stack_maxima(stack: np.ndarray, threshold: float):
 
     Returns scale index (sub-sample), row, column (sub-pixel) and the value.
     """
-    m2 = np.empty_like(stack)
-    for k in range(stack.shape[0]):
-        ndi.maximum_filter(stack[k], size=3, mode="nearest", output=m2[k])
-    inner = stack[1:-1]
-    peak = (inner > threshold) & (inner >= m2[1:-1]) & (inner >= m2[:-2]) & (inner >= m2[2:])
-    # only interior pixels: within 2 of the edge the replicated border makes spurious maxima
-    peak[:, :2], peak[:, -2:], peak[:, :, :2], peak[:, :, -2:] = False, False, False, False
-    k, v, u = np.nonzero(peak)
-    k = k + 1
-    val = stack[k, v, u]
+    # only pixels >= 2 from the edge (there the replicated border makes spurious maxima): the
+    # maxima of each scale's plane first (dense), then the few left against the scales beside
     h, w = stack.shape[1:]
-    uu, vv = np.clip(u, 1, w - 2), np.clip(v, 1, h - 2)
-    fu = _parabolic(stack[k, v, uu - 1], stack[k, v, uu], stack[k, v, uu + 1]) * (uu == u)
-    fv = _parabolic(stack[k, vv - 1, u], stack[k, vv, u], stack[k, vv + 1, u]) * (vv == v)
+    ks, vs, us = [], [], []
+    for kk in range(1, stack.shape[0] - 1):
+        a = stack[kk]
+        c = a[2:-2, 2:-2]
+        m = c > threshold
+        for dv in (-1, 0, 1):
+            for du in (-1, 0, 1):
+                if dv or du:
+                    m &= c >= a[2 + dv:h - 2 + dv, 2 + du:w - 2 + du]
+        v, u = np.nonzero(m)
+        ks.append(np.full(v.size, kk))
+        vs.append(v + 2)
+        us.append(u + 2)
+    k, v, u = np.concatenate(ks), np.concatenate(vs), np.concatenate(us)
+    val = stack[k, v, u]
+    peak = np.ones(k.size, bool)
+    for dk in (-1, 1):
+        for dv in (-1, 0, 1):
+            for du in (-1, 0, 1):
+                peak &= val >= stack[k + dk, v + dv, u + du]
+    k, v, u, val = k[peak], v[peak], u[peak], val[peak]
+    fu = _parabolic(stack[k, v, u - 1], val, stack[k, v, u + 1])
+    fv = _parabolic(stack[k, v - 1, u], val, stack[k, v + 1, u])
     fk = _parabolic(stack[k - 1, v, u], val, stack[k + 1, v, u])
     return k + fk, v + fv, u + fu, val.astype(np.float64)
 
@@ -970,7 +982,8 @@ def rim_profiles(img: np.ndarray, u, v, r, sun: np.ndarray, cfg: DetectorConfig)
         return RimProfile(z, z, z, z)
     K, J = cfg.rim_rays, 37
     th = np.linspace(0.0, 2.0 * np.pi, K, endpoint=False)
-    c = np.cos(th)
+    th = th[np.abs(np.cos(th)) >= 0.5]  # rays across the axis would get weight 0: not sampled
+    K, c = th.size, np.cos(th)
     phi = th + math.atan2(sun[1], sun[0])
     t = np.linspace(0.5, 1.7, J)
     rho = r[:, None] * t[None, :]
@@ -978,7 +991,7 @@ def rim_profiles(img: np.ndarray, u, v, r, sun: np.ndarray, cfg: DetectorConfig)
     vv = v[:, None, None] + rho[:, None, :] * np.sin(phi)[None, :, None]
     prof = ndi.map_coordinates(img, [vv.ravel(), uu.ravel()], order=1, mode="nearest").reshape(m, K, J)
     g = np.diff(prof, axis=2)
-    w = np.where(np.abs(c) >= 0.5, c, 0.0)  # signed weights: + sun side, - far side
+    w = c  # signed weights: + sun side, - far side
     sun_w, anti_w = np.maximum(w, 0.0), np.maximum(-w, 0.0)
     gs = np.einsum("mkj,k->mj", g, sun_w / sun_w.sum())
     ga = -np.einsum("mkj,k->mj", g, anti_w / anti_w.sum())
@@ -1209,21 +1222,26 @@ class BaselineDetector:
 
 def _suppress_duplicates(ell: np.ndarray, conf: np.ndarray) -> np.ndarray:
     """Keep the more confident of two ellipses passing the strict match test with each other."""
+    from scipy.spatial import cKDTree
+
     m = ell.shape[0]
     if m < 2:
         return np.ones(m, bool)
     r = np.sqrt(ell[:, 2] * ell[:, 3])
-    d2 = (ell[:, None, 0] - ell[None, :, 0]) ** 2 + (ell[:, None, 1] - ell[None, :, 1]) ** 2
-    rmin = np.minimum(r[:, None], r[None, :])
-    dup = (d2 / rmin**2 < 0.5) & (np.abs(r[:, None] - r[None, :]) / rmin < 0.25)
+    pts = ell[:, :2]
+    # a duplicate lies within sqrt(0.5) r_min <= sqrt(0.5) r_k of ellipse k
+    near = cKDTree(pts).query_ball_point(pts, math.sqrt(0.5) * r)
     order = np.lexsort((np.arange(m), -conf))
     keep = np.ones(m, bool)
     for k in order:
-        if keep[k]:
-            others = dup[k].copy()
-            others[k] = False
-            keep &= ~others | (np.arange(m) == k)
-            keep[k] = True
+        if not keep[k]:
+            continue
+        for j in near[k]:
+            if j != k and keep[j]:
+                rmin = min(r[j], r[k])
+                d2 = (pts[j, 0] - pts[k, 0]) ** 2 + (pts[j, 1] - pts[k, 1]) ** 2
+                if d2 / rmin**2 < 0.5 and abs(r[j] - r[k]) / rmin < 0.25:
+                    keep[j] = False
     return keep
 
 
