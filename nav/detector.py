@@ -846,22 +846,22 @@ def _stack_maxima(stack: np.ndarray, threshold: float):
     return k + fk, v + fv, u + fu, val.astype(np.float64)
 
 
-def _template_pyramid(img: np.ndarray, sun: np.ndarray, S: int, s_base: float, max_sigma: float):
-    """Yield (octave, [S + 2 responses]) of the template (d/ds of the Laplacian of Gaussian
-    images at sigma_k = s_base 2^((k - 1) / S), k = 0..S+1, octave pixels) on an octave
-    pyramid, up to the octave whose sigma_1 exceeds ``max_sigma`` (input pixels)."""
+def _template_pyramid(img: np.ndarray, S: int, s_base: float, max_sigma: float):
+    """Yield (octave, [S + 2 Gaussian images]) at sigma_k = s_base 2^((k - 1) / S),
+    k = 0..S+1 (octave pixels) on an octave pyramid, up to the octave whose sigma_1 exceeds
+    ``max_sigma`` (input pixels). The template response of a level is
+    :func:`_directional_laplacian` of its image."""
     sig = s_base * 2.0 ** ((np.arange(S + 2) - 1) / S)
     cur, blur, octave = img, 0.0, 0
     while True:
-        gauss, resp = [], []
+        gauss = []
         for k in range(S + 2):
             if k > 0 or octave == 0:
                 inc = math.sqrt(max(sig[k] ** 2 - blur**2, 0.0))
                 cur = gaussian_blur(cur, inc) if inc > 0.05 else cur
                 blur = sig[k]
             gauss.append(cur)
-            resp.append(_directional_laplacian(cur, sun))
-        yield octave, resp
+        yield octave, gauss
         # next octave: the image at scale index S (sigma_0 of the next octave) decimated
         nxt = gauss[S][::2, ::2]
         octave += 1
@@ -876,15 +876,35 @@ def _noise_gains(S: int, s_base: float, octave: int) -> tuple[float, ...]:
     (deeper octaves: octave 1's halved per octave, the blurred noise shrinking as 1/sigma).
     Measured once on a fixed 256^2 noise image (seed 0: a constant of the filter bank)."""
     noise = np.random.default_rng(0).standard_normal((256, 256)).astype(np.float32)
-    for o, resp in _template_pyramid(noise, np.array([1.0, 0.0]), S, s_base, 1e9):
+    for o, gauss in _template_pyramid(noise, S, s_base, 1e9):
         if o == octave:
+            resp = [_directional_laplacian(g, np.array([1.0, 0.0])) for g in gauss]
             return tuple(float(np.std(r[8:-8, 8:-8])) for r in resp)
     raise ValueError(f"octave = {octave}: expected 0 or 1")
 
 
+class _Inline:
+    """Executor stand-in that runs each job at submission."""
+
+    def submit(self, fn, *args):
+        from concurrent.futures import Future
+
+        f = Future()
+        f.set_result(fn(*args))
+        return f
+
+
+def _level_response(g: np.ndarray, sun: np.ndarray, floor: float) -> np.ndarray:
+    """Template response of a Gaussian level in units of its robust standard deviation, or of
+    ``floor`` (its response to the pixel noise alone) where the texture is weaker than that."""
+    r = _directional_laplacian(g, sun)
+    r *= np.float32(1.0 / max(_mad_scale(r), floor))
+    return r
+
+
 def template_candidates(img: np.ndarray, sun: np.ndarray, cfg: DetectorConfig, *,
                         sign: float = 1.0, max_radius_px: float | None = None,
-                        noise: float | None = None) -> TemplateCandidates:
+                        noise: float | None = None, pool=None) -> TemplateCandidates:
     """Scale-space maxima of the shading-template response of a :func:`log_shading` image.
 
     Parameters
@@ -897,20 +917,26 @@ def template_candidates(img: np.ndarray, sun: np.ndarray, cfg: DetectorConfig, *
         smaller image side).
     noise : float, optional
         Pixel noise of ``img`` (default :func:`log_noise_sigma`).
+    pool : concurrent.futures.Executor, optional
+        Runs the per-level work beside the caller's thread (default: all in the caller's).
     """
     S = cfg.template_scales_per_octave
     kr = cfg.template_radius_per_sigma
     s_base = cfg.template_min_radius_px / kr  # sigma of scale index 1 of octave 0
     rmax = max_radius_px if max_radius_px is not None else cfg.template_max_radius_fraction * min(img.shape)
     floor = cfg.template_noise_floor * (log_noise_sigma(img) if noise is None else noise)
+    ex = pool if pool is not None else _Inline()
+    sun = np.asarray(sun, dtype=np.float64) * sign
+    levels = []  # the responses of a level are computed while the next one is blurred
+    for octave, gauss in _template_pyramid(img, S, s_base, rmax / kr):
+        g = _noise_gains(S, s_base, min(octave, 1))
+        lo = [floor * g[k] * 0.5 ** max(octave - 1, 0) for k in range(S + 2)]
+        levels.append((octave, [ex.submit(_level_response, x, sun, lo[k]) for k, x in enumerate(gauss)]))
+    jobs = [(octave, ex.submit(_stack_maxima, np.stack([f.result() for f in futs]), cfg.template_threshold))
+            for octave, futs in levels]
     us, vs, rs, vals = [], [], [], []
-    for octave, resp in _template_pyramid(img, np.asarray(sun, dtype=np.float64) * sign, S, s_base, rmax / kr):
-        gains = _noise_gains(S, s_base, min(octave, 1))
-        for k, r in enumerate(resp):
-            # significance in units of the scale's texture, or of its response to the pixel
-            # noise alone where the texture is weaker than that (featureless or noisy frames)
-            r *= np.float32(1.0 / max(_mad_scale(r), floor * gains[k] * 0.5 ** max(octave - 1, 0)))
-        k, v, u, val = _stack_maxima(np.stack(resp), cfg.template_threshold)
+    for octave, job in jobs:
+        k, v, u, val = job.result()
         f = 2**octave
         us.append(u * f)
         vs.append(v * f)
@@ -1051,16 +1077,21 @@ def log_noise_sigma(img: np.ndarray) -> float:
     return float(np.median(np.abs(np.diff(rows, axis=1)))) / (0.6745 * math.sqrt(2.0))
 
 
-def detect_template(image: np.ndarray, sun: np.ndarray | None, cfg: DetectorConfig):
-    """The shading-template detector. Returns (ellipses (M, 5), confidence (M,), sun, info)."""
+def detect_template(image: np.ndarray, sun: np.ndarray | None, cfg: DetectorConfig, *, pool=None):
+    """The shading-template detector. Returns (ellipses (M, 5), confidence (M,), sun, info).
+
+    ``sun``: (2,) unit vector towards the Sun in the image, or None (estimated here: gradient
+    axis, sign from the template responses; :class:`BaselineDetector` uses the pairing
+    statistics instead). ``pool``: optional executor for a second thread.
+    """
     img = log_shading(image, cfg)
     noise = log_noise_sigma(img)
     estimated = sun is None
     if estimated:
         th = gradient_sun_axis(gaussian_blur(img, 1.0))
         axis = np.array([math.cos(th), math.sin(th)])
-        pos = template_candidates(img, axis, cfg, noise=noise)
-        neg = template_candidates(img, axis, cfg, sign=-1.0, noise=noise)
+        pos = template_candidates(img, axis, cfg, noise=noise, pool=pool)
+        neg = template_candidates(img, axis, cfg, sign=-1.0, noise=noise, pool=pool)
         # craters (dips) respond positively to the right Sun direction, hills to the wrong one
         if np.sum(np.sort(neg.strength)[-50:]) > np.sum(np.sort(pos.strength)[-50:]):
             axis, cand = -axis, neg
@@ -1069,11 +1100,19 @@ def detect_template(image: np.ndarray, sun: np.ndarray | None, cfg: DetectorConf
         sun = axis
     else:
         sun = np.asarray(sun, dtype=np.float64)
-        cand = template_candidates(img, sun, cfg, noise=noise)
+        cand = template_candidates(img, sun, cfg, noise=noise, pool=pool)
     keep = suppress_overlaps(cand.u, cand.v, cand.radius, cand.strength)
     cand = cand.subset(keep)
     smooth = gaussian_blur(img, cfg.rim_smooth_px) if cfg.rim_smooth_px > 0 else img
-    rim = rim_profiles(smooth, cand.u, cand.v, cand.radius, sun, cfg)
+    if pool is not None and len(cand) > 64:  # half the crest profiles in the second thread
+        h = len(cand) // 2
+        first = pool.submit(rim_profiles, smooth, cand.u[:h], cand.v[:h], cand.radius[:h], sun, cfg)
+        rest = rim_profiles(smooth, cand.u[h:], cand.v[h:], cand.radius[h:], sun, cfg)
+        a = first.result()
+        rim = RimProfile(*(np.concatenate([x, y]) for x, y in zip(
+            (a.r_sun, a.r_anti, a.g_sun, a.g_anti), (rest.r_sun, rest.r_anti, rest.g_sun, rest.g_anti), strict=True)))
+    else:
+        rim = rim_profiles(smooth, cand.u, cand.v, cand.radius, sun, cfg)
     feats = confidence_features(cand, rim, noise, cfg)
     conf = confidence_from_features(feats, cfg.confidence_weights)
     # radius: geometric blend of the scale and the crest estimates; centre: half the crest
@@ -1170,7 +1209,7 @@ class BaselineDetector:
             img = normalise_image(image, cfg)
             shade_m, lit_m = threshold_masks(img, cfg, noise_sigma(image, cfg))
             sun = self._estimate_sun(img, extract_objects(shade_m, cfg), extract_objects(lit_m, cfg))[0]
-        ell, conf, sun, info = detect_template(image, sun, cfg)
+        ell, conf, sun, info = detect_template(image, sun, cfg, pool=self._pool() if cfg.threads > 1 else None)
         d = 2.0 * ell[:, 2]
         ok = np.all(np.isfinite(ell), axis=1) & (d >= cfg.min_diameter_px) & (conf >= cfg.min_confidence)
         if cfg.max_diameter_px is not None:
