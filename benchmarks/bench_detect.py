@@ -1,7 +1,7 @@
 """Crater detection speed on realistic frames: milliseconds per 512^2 and 1024^2 frame.
 
 Frames: the default realistic mare terrain (3.5 Gyr) rendered and captured by
-``tests/nav/nav_render.py`` (Sun 15 and 45 deg, nadir, 1000 m, the 384 px frames' 2.7 m per
+``tests/nav/nav_render.py`` (Sun 15 and 45 deg, nadir, 1000 m, the 384 px frames' 1.36 m per
 pixel), cached under ``--cache``. Prints, per size, the median wall and CPU time after a
 warm-up of the default detector (shading template) with the Sun direction given and
 estimated, of the pairing method, the template's stages, the load average, and the strict /

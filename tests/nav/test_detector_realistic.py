@@ -1,20 +1,21 @@
 """The default detector (shading template) on realistic renders (issue 11, item 6).
 
-Frames from ``nav_render``: the default realistic mare terrain (3.5 Gyr, degraded craters,
-maturity albedo, roughness, boulders) rendered with Hapke photometry and the EMVA sensor,
-256 px, 1000 m nadir, 2.05 m per pixel, terrain seed 3 (the detector was tuned on seeds 10
-and 11), and a 3.9 Gyr highland frame. Scored against the label table (crests the terrain
-shows), labels >= 10 px. The bounds sit between what the template detector measures and what
-the previous detectors measured on the same frames (in brackets: pairing method / template
-before the centre correction and the fitted confidence):
+Frames from ``nav_render``: the default realistic terrain (mare 3.5 Gyr: degraded craters,
+maturity albedo, roughness, boulders; highlands 3.9 Gyr) rendered with Hapke photometry and
+the EMVA sensor, 256 px, 1000 m nadir, 1.4 m per pixel, terrain seed 3 (the detector was tuned
+on seeds 10 and 11). Scored against the label table (the crests the terrain shows), labels
+>= 10 px. The bounds sit between what the template detector measures and what the earlier
+detectors measured on the same frames (in brackets: pairing method; the template untuned,
+i.e. before the crest-correction gain, log zero, noise floor and confidence fit):
 
-* mare, Sun 20 deg: strict DR 0.32 (0.11), quality 0.26 (0.09);
-* mare, Sun 65 deg: strict DR 0.30 (0.04), quality 0.18 (0.03);
-* centre offset along the Sun axis, median of the three frames: +0.01 px (+0.42 px with
-  no crest correction, -0.22 px with the untuned one);
-* confidence AUC, craters vs detections matching no crater: 0.80 (pairs 0.48, untuned 0.72).
+* mare, Sun 20 deg: strict DR 0.36, quality 0.31 (pairs 0.11, 0.09);
+* mare, Sun 65 deg: strict DR 0.32, quality 0.25 (pairs 0.04, 0.03);
+* centre offset along the Sun axis, median over the four frames: -0.03 px (+0.16 px with no
+  crest correction, -0.26 px untuned);
+* confidence AUC over the four frames, craters vs detections matching no crater (lenient):
+  0.81 (pairs 0.57, untuned 0.71); true vs false at the strict setting: 0.78 (0.56, 0.68).
 
-Each test reuses the module's frames (rendered once, ~5-25 s in all).
+Each test reuses the module's frames (rendered once into pytest's cache, ~30 s; then ~0.1 s).
 """
 
 from __future__ import annotations
