@@ -132,7 +132,7 @@ def add_parsers(sub) -> None:
                    help="scenario YAML whose nav section replaces the dataset's (thresholds, detector)")
     q.add_argument("--set", dest="sets", action="append", default=[], metavar="nav.PATH=VALUE",
                    help="override a nav field of the dataset's scenario (or of --config), e.g. "
-                   "--set nav.strict.centre_t=0.4 (repeatable)")
+                   "--set nav.strict.centre_t=0.4 or nav.detector.method=pairs (repeatable)")
     q.add_argument("--max-frames", type=int, default=None, metavar="N", help="score the first N frames only")
     q.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     q.add_argument("--match", action="store_true",
