@@ -24,6 +24,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "lunarsim.nav.cli",
     "lunarsim.datasets.cli",
     "lunarsim.terrain.cli",
+    "lunarsim.server.cli",
 )
 
 EXIT_USAGE = 2

@@ -109,8 +109,6 @@ def render_scenario(scenario: Any, out_dir: Path, *, frames: int = 1) -> dict:
     """
     import time
 
-    from lunarsim.terrain import World
-
     from .renderer import Renderer
 
     out_dir = Path(out_dir)
@@ -118,18 +116,8 @@ def render_scenario(scenario: Any, out_dir: Path, *, frames: int = 1) -> dict:
         out_dir.mkdir(parents=True, exist_ok=True)
     except OSError as e:
         raise OutputError(f"{out_dir}: cannot create the output directory ({e})") from None
-    view = scenario.camera.view
-    rc = scenario.render
-    tc = scenario.terrain
-    lat = math.radians(view.target_lat_deg if view.target_lat_deg is not None else tc.site_lat_deg)
-    lon = math.radians(view.target_lon_deg if view.target_lon_deg is not None else tc.site_lon_deg)
     t0 = time.perf_counter()
-    world = World(tc, scenario.seed, body=scenario.body.body())
-    ground = float(world.height_at(np.array([lat]), np.array([lon]), rc.patch_resolution_m)[0])
-    horiz = np.array([math.sin(view.azimuth), math.cos(view.azimuth), 0.0])
-    poses = [Pose.from_view(np.array([0.0, 0.0, ground]) + k * view.step_m * horiz, view.altitude_m,
-                            view.off_nadir, view.azimuth) for k in range(frames)]  # fmt: skip
-    patch = _terrain(world, (lat, lon), poses, scenario, site_height_m=ground)
+    world, poses, patch = scenario_terrain(scenario, frames=frames)
     catalog = world.patch_catalog(patch)
     t_terrain = time.perf_counter() - t0
     renderer = Renderer(scenario, patch, catalog=catalog)
@@ -165,6 +153,28 @@ def render_scenario(scenario: Any, out_dir: Path, *, frames: int = 1) -> dict:
         "craters_in_catalog": len(catalog), "triangles": int(len(renderer.mesh.faces)),
         "terrain_levels": len(getattr(patch, "levels", [patch])),
     }  # fmt: skip
+
+
+def scenario_terrain(scenario: Any, *, frames: int = 1) -> tuple[Any, list[Pose], Any]:
+    """The world, the ``frames`` poses of ``camera.view`` and the terrain (patch or clipmap)
+    that ``lunarsim render`` renders them on (also the terrain of ``lunarsim serve``).
+
+    Poses are in the site frame of the terrain (origin on the reference sphere at the view
+    target, ENU axes); the first looks at the ground under the target.
+    """
+    from lunarsim.terrain import World
+
+    view = scenario.camera.view
+    rc = scenario.render
+    tc = scenario.terrain
+    lat = math.radians(view.target_lat_deg if view.target_lat_deg is not None else tc.site_lat_deg)
+    lon = math.radians(view.target_lon_deg if view.target_lon_deg is not None else tc.site_lon_deg)
+    world = World(tc, scenario.seed, body=scenario.body.body())
+    ground = float(world.height_at(np.array([lat]), np.array([lon]), rc.patch_resolution_m)[0])
+    horiz = np.array([math.sin(view.azimuth), math.cos(view.azimuth), 0.0])
+    poses = [Pose.from_view(np.array([0.0, 0.0, ground]) + k * view.step_m * horiz, view.altitude_m,
+                            view.off_nadir, view.azimuth) for k in range(frames)]  # fmt: skip
+    return world, poses, _terrain(world, (lat, lon), poses, scenario, site_height_m=ground)
 
 
 def _terrain(world, center, poses, scenario, *, site_height_m: float = 0.0):
