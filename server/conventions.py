@@ -58,6 +58,10 @@ from lunarsim.render.camera import Pose
 PANBASE_FROM_CV = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
 _PANBASE_FROM_CV = Rotation.from_matrix(PANBASE_FROM_CV)
 
+#: Largest accepted coordinate magnitude of a viewpoint or ray origin [m] (float32 renders
+#: carry positions relative to the terrain; beyond this they would overflow or lose meaning).
+MAX_COORD_M = 1e10
+
 #: Astronomical unit [m] (IAU 2012).
 AU_M = 149_597_870_700.0
 
@@ -75,15 +79,23 @@ def site_from_panbase_euler(yaw_rad: float, pitch_rad: float, roll_rad: float) -
     return Rotation.from_euler("ZXY", a)
 
 
+def position(values: ArrayLike, name: str = "viewpoint position") -> NDArray[np.float64]:
+    """Finite site coordinates [m] no larger than :data:`MAX_COORD_M` in magnitude."""
+    p = _finite(name, values)
+    if np.any(np.abs(p) > MAX_COORD_M):
+        raise bad_value(name, p.tolist(), f"coordinates within +-{MAX_COORD_M:g} m")
+    return p
+
+
 def pose_from_euler(position_site: ArrayLike, yaw_rad: float, pitch_rad: float, roll_rad: float) -> Pose:
     """PANGU viewpoint (position [m], yaw/pitch/roll [rad]) -> :class:`Pose`."""
-    p = _finite("viewpoint position", position_site).reshape(3)
+    p = position(position_site).reshape(3)
     return Pose(site_from_panbase_euler(yaw_rad, pitch_rad, roll_rad) * _PANBASE_FROM_CV, p)
 
 
 def pose_from_quaternion(position_site: ArrayLike, q_scalar_first: ArrayLike) -> Pose:
     """PANGU viewpoint (position [m], [q0, q1, q2, q3] scalar first) -> :class:`Pose`."""
-    p = _finite("viewpoint position", position_site).reshape(3)
+    p = position(position_site).reshape(3)
     q = _finite("quaternion", q_scalar_first).reshape(4)
     n = float(np.linalg.norm(q))
     if not n > 1e-12:

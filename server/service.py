@@ -177,8 +177,9 @@ class SceneService:
         if len(o) > MAX_ELEMENTS:
             raise bad_value("ray count", len(o), f"at most {MAX_ELEMENTS}")
         n = np.linalg.norm(d, axis=1)
-        if not (np.all(np.isfinite(o)) and np.all(np.isfinite(d)) and np.all(n > 0)):
-            raise InputError("ray origins/directions: expected finite numbers and non-zero directions")
+        if not (np.all(np.isfinite(d)) and np.all(n > 0)):
+            raise InputError("ray directions: expected finite, non-zero vectors")
+        conv.position(o, "ray origins")
         d = d / n[:, None]
         if len(o) == 0:
             return np.zeros(0, bool), np.zeros(0), np.zeros((0, 3))
