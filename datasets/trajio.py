@@ -11,13 +11,20 @@ PANGU flight files
 ------------------
 One ``start X Y Z yaw pitch roll`` line per frame (``#`` comments and blank lines allowed;
 any other keyword is an error, so nothing is silently dropped). X, Y, Z [m] in the site frame
-(ENU at the trajectory site); yaw, pitch, roll [deg] of the camera. *Convention (assumed:
-PANGU's own definition could not be confirmed from its documentation)*: at zero angles the
-camera looks along +X (east) with the image up along +Z; then, intrinsically, yaw about the
-up axis (positive from +X towards +Y), pitch about the new right-hand axis (positive nose up,
-so pitch = -90 looks straight down), roll about the boresight (positive clockwise as seen
-from behind the camera). ``site_from_vehicle = Rz(yaw) Ry(-pitch) Rx(roll)`` with vehicle
-axes (forward, left, up), and ``cam = (x right, y down, z forward)`` of that vehicle frame.
+(ENU at the trajectory site); yaw, pitch, roll [deg] of the camera. Convention: at zero
+angles the camera looks along +Y (north) with the image up along +Z and its right along +X;
+then, intrinsically, yaw about the up axis (positive counter-clockwise seen from above, from
++Y towards -X), pitch about the new right-hand axis (positive nose up, so pitch = -90 looks
+straight down), roll about the boresight (positive clockwise as seen from behind the camera).
+``site_from_vehicle = Rz(yaw + 90 deg) Ry(-pitch) Rx(roll)`` with vehicle axes (forward, left,
+up), and ``cam = (x right, y down, z forward)`` of that vehicle frame. *Evidence*: the sample
+client of PANGU's public client library (``pan_protocol_lib``) places the camera at
+(192.257, 192.257, 126.785) with yaw 135, pitch -25 to look at the model's origin (25.0 deg
+below the horizon, exactly), and over the origin with pitch -90 to look straight down. That
+fixes pitch, and fixes yaw up to one ambiguity this sample cannot resolve: "zero along +Y,
+counter-clockwise" (chosen) and "zero along +X, clockwise" both fit it; the sense of roll is
+not confirmed by any public source. The same convention serves ``lunarsim serve``
+(lunarsim.server.conventions).
 Line k is at time ``k / frame_rate_hz``.
 """
 
@@ -150,7 +157,7 @@ def site_from_cam_pangu(yaw_deg: ArrayLike, pitch_deg: ArrayLike, roll_deg: Arra
     """Camera attitude in the site frame from PANGU-style yaw, pitch, roll [deg] (convention in
     the module docstring)."""
     ypr = np.stack(np.broadcast_arrays(
-        np.asarray(yaw_deg, float), -np.asarray(pitch_deg, float), np.asarray(roll_deg, float)
+        np.asarray(yaw_deg, float) + 90.0, -np.asarray(pitch_deg, float), np.asarray(roll_deg, float)
     ), axis=-1).reshape(-1, 3)
     return Rotation.from_euler("ZYX", ypr, degrees=True) * _VEHICLE_FROM_CAM
 
@@ -158,7 +165,7 @@ def site_from_cam_pangu(yaw_deg: ArrayLike, pitch_deg: ArrayLike, roll_deg: Arra
 def pangu_angles(site_from_cam: Rotation) -> NDArray[np.float64]:
     """Inverse of :func:`site_from_cam_pangu`: (N, 3) yaw, pitch, roll [deg]."""
     e = (site_from_cam * _VEHICLE_FROM_CAM.inv()).as_euler("ZYX", degrees=True).reshape(-1, 3)
-    return np.c_[e[:, 0], -e[:, 1], e[:, 2]]
+    return np.c_[(e[:, 0] - 90.0 + 180.0) % 360.0 - 180.0, -e[:, 1], e[:, 2]]
 
 
 def read_pangu_flight(path: str | Path) -> tuple[NDArray[np.float64], NDArray[np.float64]]:

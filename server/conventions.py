@@ -33,13 +33,15 @@ elevation              camera height above the surface straight      metres, sit
                        z of the terrain at (x, y)
 =====================  ============================================  =======================================
 
-Confirmed from public sources: z up and "pitch -90 looks straight down" (the sample client
-of the PANGU client library puts the camera over the model at yaw 0, pitch -90), and that a
-camera at (192, 192, 127) with yaw 135, pitch -25 looks back at the model's origin, which
-fixes yaw = 0 along +y and yaw counter-clockwise about +z. *Not* confirmed (no public
-source found): the sense of roll, the quaternion's direction (camera-to-world here), the
-Sun azimuth's origin and sense, and the aspect-ratio definition. These are lunarsim's
-choices, applied consistently by the server and its client.
+Evidence from public sources: z up and "pitch -90 looks straight down" (the sample client of
+the PANGU client library puts the camera over the model at yaw 0, pitch -90), and a camera at
+(192.257, 192.257, 126.785) with yaw 135, pitch -25 looking at the model's origin (exactly
+25.0 deg below the horizon). Yaw "zero along +y, counter-clockwise" (chosen) and "zero along
++x, clockwise" both fit that sample; they differ for every yaw other than 135 and -45 (mod
+180). *Not* confirmed by any public source: that yaw choice, the sense of roll, the
+quaternion's direction (camera-to-world here), the Sun azimuth's origin and sense and the
+aspect-ratio definition. These are lunarsim's choices, the same for ``lunarsim generate``'s
+PANGU flight files (:mod:`lunarsim.datasets.trajio`) and the server.
 """
 
 from __future__ import annotations
@@ -73,12 +75,6 @@ def _finite(name: str, values: ArrayLike) -> NDArray[np.float64]:
     return v
 
 
-def site_from_panbase_euler(yaw_rad: float, pitch_rad: float, roll_rad: float) -> Rotation:
-    """World (site) from PANGU camera base axes for yaw, pitch, roll [rad]."""
-    a = _finite("yaw/pitch/roll", [yaw_rad, pitch_rad, roll_rad])
-    return Rotation.from_euler("ZXY", a)
-
-
 def position(values: ArrayLike, name: str = "viewpoint position") -> NDArray[np.float64]:
     """Finite site coordinates [m] no larger than :data:`MAX_COORD_M` in magnitude."""
     p = _finite(name, values)
@@ -88,9 +84,16 @@ def position(values: ArrayLike, name: str = "viewpoint position") -> NDArray[np.
 
 
 def pose_from_euler(position_site: ArrayLike, yaw_rad: float, pitch_rad: float, roll_rad: float) -> Pose:
-    """PANGU viewpoint (position [m], yaw/pitch/roll [rad]) -> :class:`Pose`."""
+    """PANGU viewpoint (position [m], yaw/pitch/roll [rad]) -> :class:`Pose`.
+
+    The angles are those of PANGU flight files, converted by the one function lunarsim has for
+    them, :func:`lunarsim.datasets.trajio.site_from_cam_pangu`.
+    """
+    from lunarsim.datasets.trajio import site_from_cam_pangu
+
     p = position(position_site).reshape(3)
-    return Pose(site_from_panbase_euler(yaw_rad, pitch_rad, roll_rad) * _PANBASE_FROM_CV, p)
+    yaw, pitch, roll = np.degrees(_finite("yaw/pitch/roll", [yaw_rad, pitch_rad, roll_rad]))
+    return Pose(site_from_cam_pangu(yaw, pitch, roll)[0], p)
 
 
 def pose_from_quaternion(position_site: ArrayLike, q_scalar_first: ArrayLike) -> Pose:
@@ -108,11 +111,6 @@ def quaternion_of_pose(pose: Pose) -> NDArray[np.float64]:
     """[q0, q1, q2, q3] (scalar first) of a pose, as PANGU's quaternion messages take it."""
     x, y, z, w = (pose.site_from_cam * _PANBASE_FROM_CV.inv()).as_quat()
     return np.array([w, x, y, z]) * (1.0 if w >= 0 else -1.0)
-
-
-def euler_of_pose(pose: Pose) -> NDArray[np.float64]:
-    """(yaw, pitch, roll) [rad] of a pose (inverse of :func:`pose_from_euler`)."""
-    return (pose.site_from_cam * _PANBASE_FROM_CV.inv()).as_euler("ZXY")
 
 
 def sun_from_pangu(distance_m: float, azimuth_rad: float, elevation_rad: float, *, model: str = "disk"):

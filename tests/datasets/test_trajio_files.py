@@ -67,14 +67,20 @@ def test_malformed_csv_names_line_and_field(tmp_path, body, match):
 
 
 def test_pangu_angle_convention():
-    # pitch -90: looking straight down; yaw 90: looking north
+    # pitch -90: looking straight down; yaw 0: looking north, yaw 90: west (counter-clockwise)
     down = site_from_cam_pangu(0.0, -90.0, 0.0)
     assert down.apply([0, 0, 1.0])[0] == pytest.approx([0, 0, -1.0], abs=1e-12)
-    north = site_from_cam_pangu(90.0, 0.0, 0.0)
+    north = site_from_cam_pangu(0.0, 0.0, 0.0)
     assert north.apply([0, 0, 1.0])[0] == pytest.approx([0, 1.0, 0], abs=1e-12)
     assert north.apply([0, -1.0, 0])[0] == pytest.approx([0, 0, 1.0], abs=1e-12)  # image up = up
-    level = site_from_cam_pangu(0.0, 0.0, 0.0)
-    assert level.apply([1.0, 0, 0])[0] == pytest.approx([0, -1.0, 0], abs=1e-12)  # right = south
+    assert north.apply([1.0, 0, 0])[0] == pytest.approx([1.0, 0, 0], abs=1e-12)  # right = east
+    west = site_from_cam_pangu(90.0, 0.0, 0.0)
+    assert west.apply([0, 0, 1.0])[0] == pytest.approx([-1.0, 0, 0], abs=1e-12)
+    # PANGU's public sample client: from (192.257, 192.257, 126.785) yaw 135, pitch -25 looks
+    # at the model origin.
+    p = np.array([192.257, 192.257, 126.785])
+    b = site_from_cam_pangu(135.0, -25.0, 0.0).apply([0, 0, 1.0])[0]
+    assert math.degrees(math.acos(b @ (-p / np.linalg.norm(p)))) < 0.01
     ang = np.array([[30.0, -60.0, 10.0], [-120.0, 20.0, -5.0]])
     back = pangu_angles(site_from_cam_pangu(ang[:, 0], ang[:, 1], ang[:, 2]))
     assert back == pytest.approx(ang, abs=1e-9)

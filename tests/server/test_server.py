@@ -105,7 +105,13 @@ def test_pangu_angles_match_the_public_sample_client():
     assert np.degrees(np.arccos(boresight @ to_origin)) < 0.01
     down = conv.pose_from_euler([0, 0, 600], 0.0, math.radians(-90), 0.0)
     assert np.allclose(down.site_from_cam.apply([0.0, 0.0, 1.0]), [0, 0, -1], atol=1e-12)
+    from lunarsim.datasets.trajio import site_from_cam_pangu
+
+    assert np.allclose(p.site_from_cam.as_matrix(), site_from_cam_pangu(135.0, -25.0, 0.0)[0].as_matrix())
     q = conv.quaternion_of_pose(p)
+    # the quaternion is the camera-base-to-world rotation of the same yaw/pitch/roll
+    base = conv.pose_from_quaternion([0, 0, 0], [1, 0, 0, 0])
+    assert np.allclose(base.site_from_cam.apply([[0, 0, 1], [1, 0, 0]]), [[0, 1, 0], [1, 0, 0]], atol=1e-12)
     assert np.allclose(conv.pose_from_quaternion(p.position_site, q).site_from_cam.as_matrix(),
                        p.site_from_cam.as_matrix(), atol=1e-12)  # fmt: skip
 
