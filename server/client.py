@@ -233,6 +233,27 @@ class Client:
         r, a = codec.decode_floats(self.read(8))
         return float(r), float(a)
 
+    def set_lidar_parameters(self, fx, fy, nx, ny, tx, ty, n, m, t, fl, az, el, th, wx=0.0, wy=0.0, faz=0.0,
+                             fel=0.0, toff=0.0, taz0=0.0, tel0=0.0) -> None:
+        """SetLidarParameters (265): fields of view [deg], beams, sub-samples, scan type, flags..."""
+        self.request(Msg.SET_LIDAR_PARAMETERS, fx, fy, nx, ny, tx, ty, n, m, t, fl, az, el, th, wx, wy, faz, fel,
+                     toff, taz0, tel0, *([0] * 12))  # fmt: skip
+
+    def get_lidar_measurement(self, x, y, z, q0, q1, q2, q3, motion=(0.0,) * 18, *, double: bool = True):
+        """GetLidarMeasurementD (32) or S (34): (parameter words, (B, W N H M, 2) results)."""
+        msg = Msg.GET_LIDAR_MEASUREMENT_D if double else Msg.GET_LIDAR_MEASUREMENT_S
+        self.request(msg, x, y, z, q0, q1, q2, q3, *motion, reply=Reply.LIDAR_MEASUREMENT)
+        words = self.read(32 * 4)
+        data = codec.decode_floats(self.read(self._ulong()))
+        fl = struct.unpack(">I", words[36:40])[0]
+        blocks = bin(fl & 0xF).count("1")
+        return words, data.reshape(blocks, -1, 2) if blocks else data
+
+    def get_view_as_dem(self, cid, nx, ny, dx, dy, rd, *, boulders: bool = False) -> tuple[NDArray, NDArray]:
+        self.request(Msg.GET_VIEW_AS_DEM, cid, int(boulders), nx, ny, dx, dy, rd, reply=Reply.FLOAT_ARRAY)
+        v, ok = self._records(1)
+        return v[:, 0].reshape(ny, nx), ok.reshape(ny, nx)
+
     def get_camera_properties(self, cid: int = 0) -> dict | None:
         """Width, height, fovs [rad], position and [q0..q3]; None for an unknown camera."""
         self.request(Msg.GET_CAMERA_PROPERTIES, cid, reply=Reply.CAMERA_PROPERTIES)

@@ -29,7 +29,7 @@ import numpy as np
 
 from lunarsim.errors import LunarsimError
 
-from . import codec
+from . import codec, lidar
 from . import conventions as conv
 from .codec import ErrorCode, Msg, ProtocolError, Request, Truncated
 from .service import SceneService, View
@@ -41,15 +41,14 @@ IDLE_TIMEOUT_S = 600.0
 
 #: Messages answered with the Error reply "not supported" (their request is read in full).
 UNSUPPORTED = frozenset({
-    Msg.GET_RANGE_TEXTURE, Msg.GET_VIEWPOINT_BY_FRAME, Msg.GET_VIEW_AS_DEM,
-    Msg.GET_LIDAR_MEASUREMENT_S, Msg.GET_LIDAR_MEASUREMENT_D,
+    Msg.GET_RANGE_TEXTURE, Msg.GET_VIEWPOINT_BY_FRAME, Msg.GET_LIDAR_MEASUREMENT, Msg.GET_RADAR_RESPONSE,
+    Msg.GET_JOINTS, Msg.GET_JOINT_CONFIG,
     Msg.SET_AMBIENT_LIGHT, Msg.SET_SUN_COLOUR, Msg.SET_SKY_TYPE, Msg.SET_OBJECT_POSITION_ATTITUDE,
     Msg.SET_STAR_QUATERNION, Msg.SET_STAR_MAGNITUDES, Msg.SET_SECONDARY_BY_DEGREES,
     Msg.SET_GLOBAL_TIME, Msg.SET_OBJECT_VIEW, Msg.SET_SECONDARY_BY_RADIANS, Msg.SET_SKY_RGB,
     Msg.SET_SKY_CIE, Msg.SET_ATMOSPHERE_TAU, Msg.SET_GLOBAL_FOG_MODE, Msg.SET_GLOBAL_FOG_PROPERTIES,
     Msg.SET_ATMOSPHERE_MODE, Msg.BIND_LIGHT_TO_CAMERA, Msg.CONFIGURE_LIGHT_BY_DEGREES,
-    Msg.CONFIGURE_LIGHT_BY_RADIANS, Msg.SET_LIGHT_POSITION_DIRECTION, Msg.SET_LIDAR_PARAMETERS,
-    Msg.SET_CORNER_CUBE_ATTITUDE,
+    Msg.CONFIGURE_LIGHT_BY_RADIANS, Msg.SET_LIGHT_POSITION_DIRECTION, Msg.SET_CORNER_CUBE_ATTITUDE,
 })  # fmt: skip
 
 
@@ -165,6 +164,13 @@ class Session:
             cam = svc.camera(view)
             return codec.camera_properties(cam.width, cam.height, cam.fov_x, cam.fov_y, view.pose.position_site,
                                            conv.quaternion_of_pose(view.pose))  # fmt: skip
+        if m is Msg.SET_LIDAR_PARAMETERS:
+            view.extra["lidar"] = lidar.LidarParameters.from_request(a)
+            return codec.okay()
+        if m in (Msg.GET_LIDAR_MEASUREMENT_S, Msg.GET_LIDAR_MEASUREMENT_D):
+            return lidar.measurement(svc, view, view.extra.get("lidar"), a)
+        if m is Msg.GET_VIEW_AS_DEM:
+            return lidar.view_as_dem(svc, view, a)
         if m is Msg.GET_TIME_TAG:
             t = view.last_image_unix_s
             return codec.double_reply(0.0 if t is None else t * 1e6, t is not None)

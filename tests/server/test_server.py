@@ -213,6 +213,31 @@ def test_elevations_points_and_lidar_are_one_terrain(client):
     assert dem[0, 2] == pytest.approx(z2, abs=1e-4)
 
 
+def test_lidar_scan_and_view_as_dem(client):
+    client.set_viewpoint_by_degrees(10.0, 20.0, 800.0, 0.0, -90.0, 0.0)
+    q = client.get_camera_properties()["quaternion"]
+    r0, c0 = client.get_lidar_pulse_result(10.0, 20.0, 800.0, 0.0, 0.0, -1.0)
+    with pytest.raises(ServerError, match="SET_LIDAR_PARAMETERS"):
+        client.get_lidar_measurement(10.0, 20.0, 800.0, *q)
+    client.set_lidar_parameters(3.0, 1.5, 3, 3, 0, 0, 1, 1, 0, 0b11, 0.0, 0.0, 0.1)
+    for double in (True, False):
+        words, res = client.get_lidar_measurement(10.0, 20.0, 800.0, *q, double=double)
+        assert struct.unpack(">II", words[8:16]) == (3, 3) and res.shape == (2, 9, 2)
+        assert res[0, 4, 0] == pytest.approx(r0, abs=1e-3) and res[0, 4, 1] == pytest.approx(c0, abs=1e-4)
+        assert res[1, 4].tolist() == [0.0, 0.0] and res[1, 0] == pytest.approx([-1.0, 0.5])  # top left first
+        assert (res[0, :, 0] > 700).all() and (res[0, :, 0] < 900).all()
+    with pytest.raises(ServerError, match="instantaneous"):
+        client.get_lidar_measurement(10.0, 20.0, 800.0, *q, (1.0,) + (0.0,) * 17)
+    with pytest.raises(ServerError, match="scan type"):
+        client.set_lidar_parameters(3.0, 1.5, 3, 3, 0, 0, 1, 1, 5, 0b11, 0.0, 0.0, 0.1)
+    dem, ok = client.get_view_as_dem(1, 3, 3, 10.0, 10.0, 800.0)
+    assert ok.all()
+    for (row, col), (x, y) in {(1, 1): (10.0, 20.0), (0, 1): (10.0, 30.0), (1, 2): (20.0, 20.0)}.items():
+        assert dem[row, col] == pytest.approx(client.get_surface_elevation(x, y)[0], abs=1e-3)  # top row: north
+    with pytest.raises(ServerError):
+        client.get_view_as_dem(1, 10**6, 10**6, 1.0, 1.0, 0.0)
+
+
 def test_field_of_view_aspect_and_sun(client):
     client.set_viewpoint_by_degrees(0.0, 0.0, 900.0, 0.0, -90.0, 0.0)
     lit = read_pgm(client.get_image()).astype(float).mean()
@@ -242,7 +267,7 @@ def test_field_of_view_aspect_and_sun(client):
 def test_bad_and_unknown_messages_get_errors_and_the_connection_stays_usable(client):
     cases = [codec.ulong(9999),  # unknown number
              codec.encode_request(Msg.SET_SKY_TYPE, 2),  # known, not supported (body consumed)
-             codec.encode_request(Msg.GET_VIEW_AS_DEM, 1, 0, 8, 8, 1.0, 1.0, 10.0),
+             codec.encode_request(Msg.GET_RADAR_RESPONSE, *[0] * 4, *[0.0] * 15, *[0] * 13),
              codec.encode_request(Msg.SET_VIEWPOINT_BY_DEGREES_D, math.nan, 0, 900, 0, -90, 0),
              codec.encode_request(Msg.SET_VIEWPOINT_BY_QUATERNION_D, 0, 0, 900, 0, 0, 0, 0),
              codec.encode_request(Msg.GET_VIEWPOINT_BY_DEGREES_D, 0, 0, -500, 0, -90, 0),  # underground
