@@ -113,6 +113,10 @@ class Client:
         self.request(Msg.GET_RANGE_IMAGE, offset_m, scale_per_m, reply=Reply.IMAGE)
         return self._blob()
 
+    def get_range_texture(self) -> bytes:
+        self.request(Msg.GET_RANGE_TEXTURE, reply=Reply.IMAGE)
+        return self._blob()
+
     def get_viewpoint_by_degrees_s(self, x, y, z, yaw, pitch, roll) -> bytes:
         self.request(Msg.GET_VIEWPOINT_BY_DEGREES_S, x, y, z, yaw, pitch, roll, reply=Reply.IMAGE)
         return self._blob()

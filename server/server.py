@@ -41,7 +41,7 @@ IDLE_TIMEOUT_S = 600.0
 
 #: Messages answered with the Error reply "not supported" (their request is read in full).
 UNSUPPORTED = frozenset({
-    Msg.GET_RANGE_TEXTURE, Msg.GET_VIEWPOINT_BY_FRAME, Msg.GET_LIDAR_MEASUREMENT, Msg.GET_RADAR_RESPONSE,
+    Msg.GET_VIEWPOINT_BY_FRAME, Msg.GET_LIDAR_MEASUREMENT, Msg.GET_RADAR_RESPONSE,
     Msg.GET_JOINTS, Msg.GET_JOINT_CONFIG,
     Msg.SET_AMBIENT_LIGHT, Msg.SET_SUN_COLOUR, Msg.SET_SKY_TYPE, Msg.SET_OBJECT_POSITION_ATTITUDE,
     Msg.SET_STAR_QUATERNION, Msg.SET_STAR_MAGNITUDES, Msg.SET_SECONDARY_BY_DEGREES,
@@ -136,6 +136,8 @@ class Session:
             return codec.okay() if m in _SET_POSE else codec.image(svc.image(view))
         if m is Msg.GET_VIEWPOINT_BY_CAMERA:
             return codec.image(svc.image(view) if a[0] == 0 else b"")
+        if m is Msg.GET_RANGE_TEXTURE:
+            return codec.image(svc.range_texture())
         if m is Msg.GET_RANGE_IMAGE:
             return codec.image(svc.range_image(view, a[0], a[1]))
         if m in (Msg.SET_FIELD_OF_VIEW_BY_DEGREES, Msg.SET_FIELD_OF_VIEW_BY_RADIANS):

@@ -162,6 +162,10 @@ class SceneService:
             rng = r.ground_truth(view.pose).range_m
         return encode_image(range_levels(rng, offset_m, scale_per_m), 65535, self.image_format)
 
+    def range_texture(self) -> bytes:
+        """The 1-D range texture (65536 x 1): level X stands for range ``o + X / 65535 / k``."""
+        return encode_image(np.arange(65536, dtype=np.uint16).reshape(1, -1), 65535, self.image_format)
+
     def camera(self, view: View) -> Camera:
         return self.renderer(view)[0].camera
 

@@ -153,6 +153,16 @@ def test_image_echo_and_camera(client, scenario):
     assert ok and t > 1.6e15  # microseconds since 1970
 
 
+def test_range_image_levels_and_texture(client):
+    client.set_viewpoint_by_degrees(10.0, 20.0, 800.0, 0.0, -90.0, 0.0)
+    h, _ = client.get_elevation()
+    lv = read_pgm(client.get_range_image(512.0, 1 / 512))
+    centre = lv[11:13, 15:17].astype(float).mean()
+    assert 512.0 + centre / 65535 * 512.0 == pytest.approx(h, abs=5.0)  # nadir: range ~ height
+    tex = read_pgm(client.get_range_texture())
+    assert tex.shape == (1, 65536) and tex[0, 0] == 0 and tex[0, -1] == 65535
+
+
 def test_viewpoint_families_agree(client):
     """Degrees (single, double), radians and quaternions (single, double), set and get, all give
     the same pose: the same camera properties and byte-identical range images."""
