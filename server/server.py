@@ -27,7 +27,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from lunarsim.errors import LunarsimError
+from lunarsim.errors import InputError, LunarsimError
 
 from . import codec, lidar
 from . import conventions as conv
@@ -72,6 +72,9 @@ class Session:
                 pass
         except (Truncated, ConnectionError, TimeoutError, OSError) as e:
             log.info("%s: connection ended (%s)", self.peer, type(e).__name__)
+        except Exception as e:  # never a traceback on a client's account (-v -v: with it)
+            log.error("%s: connection dropped after %s: %s", self.peer, type(e).__name__, e,
+                      exc_info=log.isEnabledFor(logging.DEBUG))  # fmt: skip
 
     def _handshake(self) -> bool:
         (version,) = struct.unpack(">I", self.read(4))
@@ -109,7 +112,8 @@ class Session:
         except MemoryError:
             reply = codec.error(ErrorCode.TOO_LARGE, f"{req.name}: out of memory")
         except Exception as e:  # the server must answer every request, whatever the pipeline does
-            log.exception("%s: %s failed", self.peer, req.name)
+            log.error("%s: %s failed: %s: %s", self.peer, req.name, type(e).__name__, e,
+                      exc_info=log.isEnabledFor(logging.DEBUG))  # fmt: skip
             reply = codec.error(ErrorCode.INTERNAL, f"{req.name}: internal error ({type(e).__name__}: {e})")
         self.write(reply)
         kind = codec.Reply(struct.unpack(">I", reply[:4])[0]).name
@@ -302,8 +306,8 @@ class PanguServer(socketserver.ThreadingTCPServer):
     daemon_threads = True
     allow_reuse_address = True
 
-    def __init__(self, service: SceneService, host: str = "127.0.0.1", port: int = 10363):
-        self.service = service
+    def __init__(self, service: SceneService | None, host: str = "127.0.0.1", port: int = 10363):
+        self.service = service  # may be set after binding; connections wait in the backlog
         super().__init__((host, port), _Handler)
 
     @property
@@ -317,13 +321,13 @@ class PanguServer(socketserver.ThreadingTCPServer):
 
 def serve(scenario, *, host: str = "127.0.0.1", port: int = 10363, image_format: str = "pgm",
           ready: Callable[[PanguServer], None] | None = None) -> None:
-    """Build the scene, then serve PANGU clients until Quit or Ctrl-C."""
-    service = SceneService(scenario, image_format=image_format)
+    """Bind, build the scene, then serve PANGU clients until Quit or Ctrl-C."""
     try:
-        srv = PanguServer(service, host, port)
+        srv = PanguServer(None, host, port)
     except OSError as e:
-        raise LunarsimError(f"--host {host} --port {port}: cannot listen ({e.strerror or e})") from None
+        raise InputError(f"--host {host} --port {port}: cannot listen ({e.strerror or e})") from None
     with srv:
+        service = srv.service = SceneService(scenario, image_format=image_format)
         log.warning("lunarsim serve: PANGU protocol on %s:%d (scene built in %.2f s)", host, srv.port,
                     service.build_s)  # fmt: skip
         if ready is not None:

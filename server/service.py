@@ -124,8 +124,7 @@ class SceneService:
             self._renderers.move_to_end(key)
             return self._renderers[key]
         sc = self.scenario
-        default = fx == float(sc.camera.fx) and fy == float(sc.camera.fy)
-        cam_cfg = sc.camera if default else sc.camera.model_copy(update={"fx_px": fx, "fy_px": fy})
+        cam_cfg = self.camera_config(fx, fy)
         sun_obj = None
         if sun is not None:
             il = sc.illumination
@@ -137,20 +136,40 @@ class SceneService:
         self._renderers[key] = (r, s)
         return r, s
 
+    def camera_config(self, fx: float, fy: float):
+        """``camera`` section with focal lengths fx, fy [px] (the scenario's own when equal)."""
+        cam = self.scenario.camera
+        if fx == float(cam.fx) and fy == float(cam.fy):
+            return cam
+        return cam.model_copy(update={"fx_px": fx, "fy_px": fy})
+
     def renderer(self, view: View):
+        """(Renderer, Sensor) of a view; call with :attr:`lock` held."""
         return self._get(view.fx, view.fy, view.sun)
+
+    def _sensor(self, view: View, shared):
+        """The shared sensor, or the view's own when it auto-exposes (its loop is per client)."""
+        if shared.auto is None:
+            return shared
+        from lunarsim.render.sensor import Sensor
+
+        key = ("sensor", view.fx, view.fy)
+        if key not in view.extra:
+            view.extra[key] = Sensor.from_camera(self.camera_config(view.fx, view.fy), seed=self.scenario.seed)
+        return view.extra[key]
 
     # ------------------------------------------------------------------ images
 
     def image(self, view: View) -> bytes:
         """Sensor image of the view's pose (consumes one frame index)."""
+        requested = time.time()
         with self.lock:
             r, sensor = self.renderer(view)
             k = view.frame
             radiance = r.render(view.pose, frame=k)
-            dn = sensor.capture(radiance, frame_index=k).dn
+        dn = self._sensor(view, sensor).capture(radiance, frame_index=k).dn
         view.frame += 1
-        view.last_image_unix_s = time.time()
+        view.last_image_unix_s = requested
         return encode_image(dn, int(self.scenario.camera.sensor.max_dn), self.image_format)
 
     def range_image(self, view: View, offset_m: float, scale_per_m: float) -> bytes:
@@ -167,7 +186,8 @@ class SceneService:
         return encode_image(np.arange(65536, dtype=np.uint16).reshape(1, -1), 65535, self.image_format)
 
     def camera(self, view: View) -> Camera:
-        return self.renderer(view)[0].camera
+        """The view's camera model (no renderer needed)."""
+        return Camera.from_config(self.camera_config(view.fx, view.fy))
 
     # ------------------------------------------------------------------ ray casts
 

@@ -422,6 +422,12 @@ def test_cli_serve_bad_input_exits_2(tmp_path, capsys):
     cfg.write_text("seed: 1\n", encoding="utf-8")
     assert main(["serve", str(cfg), "--port", "70000"]) == 2
     assert "--port" in capsys.readouterr().err
+    with socket.socket() as busy:  # a taken port is refused before the scene is built
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        assert main(["serve", str(cfg), "--port", str(busy.getsockname()[1])]) == 2
+        err = capsys.readouterr().err
+        assert "cannot listen" in err and "Traceback" not in err
 
 
 def test_cli_serve_runs_logs_and_quits(tmp_path, caplog):
