@@ -7,7 +7,8 @@ Measures, for one scenario (default: the built-in defaults at ``--size`` pixels 
   by a client (start-up + first frame, kernels compiled on the way);
 * ``render_s``       median of ``Renderer.render`` alone (warm, same pose, in-process);
 * ``get_image_s``    median of GetImage round trips (warm): render + sensor + PGM + TCP;
-* ``overhead``       get_image_s / render_s - 1 (issue 15 asks <= 10 % at 1024^2).
+* ``overhead``       get_image_s / render_s - 1 (issue 15 asks <= 10 % at 1024^2);
+* ``new_sun_get_image_s``  the first GetImage after SetSunByDegrees (a renderer is built).
 
 Both timed loops run in the same process on the same renderer, interleaved, so machine load
 affects them alike; ``uptime``'s load average is printed with the result. Usage::
@@ -59,13 +60,17 @@ def main() -> None:
         t = time.perf_counter()
         c.get_image()
         get_s.append(time.perf_counter() - t)
+    c.set_sun_by_degrees(1.495978707e11, 120.0, 25.0)  # a new Sun: a new renderer on the same terrain
+    t = time.perf_counter()
+    c.get_image()
+    new_sun = time.perf_counter() - t
     c.close()
     srv.shutdown()
     rm, gm = statistics.median(render_s), statistics.median(get_s)
     print(json.dumps({
         "size": a.size, "spp": a.spp, "frames": a.frames, "scene_build_s": round(svc.build_s, 3),
         "first_image_s": round(first, 3), "render_s": round(rm, 4), "get_image_s": round(gm, 4),
-        "overhead": round(gm / rm - 1.0, 4), "render_all_s": [round(x, 4) for x in render_s],
+        "overhead": round(gm / rm - 1.0, 4), "new_sun_get_image_s": round(new_sun, 3), "render_all_s": [round(x, 4) for x in render_s],
         "get_image_all_s": [round(x, 4) for x in get_s], "loadavg": os.getloadavg(), "cpus": os.cpu_count(),
     }, indent=2))  # fmt: skip
 

@@ -38,7 +38,7 @@ class Client:
     """A connection to a PANGU-protocol server (handshake on construction)."""
 
     def __init__(self, host: str = "127.0.0.1", port: int = 10363, *, timeout_s: float = 120.0,
-                 version: int = codec.VERSION_MAX):
+                 version: int = codec.VERSION_KNOWN):
         self.sock = socket.create_connection((host, port), timeout=timeout_s)
         self.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         self.send(codec.ulong(version))

@@ -9,6 +9,15 @@ Sources (public, read to learn the wire format; no code copied)
 * ``pan_socket_io.cpp``: the primitive encodings (below).
 * The handshake: the client sends its protocol version as one ulong (``0x114`` = 1.20 for
   that library) and waits for an Okay reply.
+* PANGU.jl (Julia) drives PANGU through its Java client library; it was read for how
+  clients call the messages (camera ids from 0, Sun distance in metres, raw grey images),
+  not for the wire format.
+
+Every message number here is from the header (none guessed). Request layouts not spelled out
+by the public library (or not read: 20-22, 35, 263, 264, 266, 272, 293-299) are not decoded:
+such a request gets the Error reply without its body being consumed. The Java client's later
+camera/detector setters (focal length, detector gain, exposure, ...) have no numbers in the
+1.20 library and are therefore not served.
 
 Primitive encodings (all confirmed in ``pan_socket_io.cpp``)
 -----------------------------------------------------------
@@ -42,9 +51,11 @@ from enum import IntEnum
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-#: Protocol versions we accept in the handshake (1.00 .. 1.20, as ``0x100 + minor``).
+#: Protocol versions we accept in the handshake: any 1.x (``0x100 + minor``). We know 1.20
+#: (``VERSION_KNOWN``); messages added by later 1.x versions get the Error reply.
 VERSION_MIN = 0x100
-VERSION_MAX = 0x114
+VERSION_KNOWN = 0x114
+VERSION_MAX = 0x1FF
 
 #: Largest element count of an array request (elevations, points) or DEM [elements].
 MAX_ELEMENTS = 1 << 20

@@ -85,6 +85,9 @@ class Session:
             return False
         self.write(codec.okay())
         log.info("%s: protocol version 0x%x", self.peer, version)
+        if version > codec.VERSION_KNOWN:
+            log.warning("%s: protocol version 0x%x is newer than 0x%x: its newer messages will be refused",
+                        self.peer, version, codec.VERSION_KNOWN)  # fmt: skip
         return True
 
     def _one(self) -> bool:

@@ -52,7 +52,7 @@ def client(server):
 
 def _raw(server) -> socket.socket:
     s = socket.create_connection(("127.0.0.1", server.port), timeout=30)
-    s.sendall(codec.ulong(codec.VERSION_MAX))
+    s.sendall(codec.ulong(codec.VERSION_KNOWN))
     assert s.recv(4) == codec.ulong(codec.Reply.OKAY)
     return s
 
@@ -126,7 +126,10 @@ def test_flight_file_parsing():
 # --------------------------------------------------------------------------- messages
 
 
-def test_handshake_refuses_unknown_version(server):
+def test_handshake_accepts_1x_and_refuses_other_versions(server):
+    for v in (0x100, 0x114, 0x130):
+        with Client("127.0.0.1", server.port, version=v) as c:
+            assert c.echo(b"v") == b"v"
     s = socket.create_connection(("127.0.0.1", server.port), timeout=30)
     s.sendall(codec.ulong(0x999))
     code, ecode = struct.unpack(">II", s.recv(8))
@@ -338,7 +341,7 @@ def test_fuzzed_connections_do_not_hurt_the_server(server, caplog):
     caplog.set_level(logging.INFO, logger="lunarsim.server")
     for i in range(40):
         s = socket.create_connection(("127.0.0.1", server.port), timeout=30)
-        chunks = [] if i % 5 == 0 else [codec.ulong(codec.VERSION_MAX)]
+        chunks = [] if i % 5 == 0 else [codec.ulong(codec.VERSION_KNOWN)]
         for _ in range(int(rng.integers(1, 6))):
             head = int(rng.choice(known)) if rng.random() < 0.8 else int(rng.integers(0, 2**32))
             chunks.append(codec.ulong(head) + rng.integers(0, 256, int(rng.integers(0, 64)), dtype=np.uint8).tobytes())
