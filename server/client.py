@@ -275,6 +275,22 @@ class Client:
         return v, self.read(1) != b"\0"
 
 
+def fly(client: Client, flight_file, *, offset_m: float | None = None, scale_per_m: float | None = None):
+    """Run a PANGU flight file (``start X Y Z yaw pitch roll`` lines, read by
+    :func:`lunarsim.datasets.trajio.read_pangu_flight`) through a server, line by line.
+
+    Yields (image bytes, range image bytes or None) per line: GetViewpointByDegreesD, then
+    GetRangeImage(offset_m, scale_per_m) when both are given.
+    """
+    from lunarsim.datasets.trajio import read_pangu_flight
+
+    positions, angles = read_pangu_flight(flight_file)
+    for (x, y, z), (yaw, pitch, roll) in zip(positions, angles, strict=True):
+        img = client.get_viewpoint_by_degrees_d(x, y, z, yaw, pitch, roll)
+        rng = None if offset_m is None or scale_per_m is None else client.get_range_image(offset_m, scale_per_m)
+        yield img, rng
+
+
 def read_pgm(data: bytes) -> NDArray:
     """Decode a binary PGM (P5, 8 or 16 bit) into a (H, W) uint8/uint16 array."""
     parts = data.split(maxsplit=4)

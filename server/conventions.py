@@ -52,7 +52,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.spatial.transform import Rotation
 
-from lunarsim.errors import InputError, bad_value
+from lunarsim.errors import bad_value
 from lunarsim.render.camera import Pose
 
 #: Columns: OpenCV camera x (right), y (down), z (boresight) in PANGU's camera base axes
@@ -140,25 +140,3 @@ def lookup_pixels(xy_unit: ArrayLike, width: int, height: int) -> NDArray[np.flo
         raise bad_value("pixel position", xy[np.any((xy < 0) | (xy > 1), axis=1)][0].tolist(),
                         "(x, y) with both in [0, 1]")  # fmt: skip
     return np.column_stack([xy[:, 0] * width - 0.5, (1.0 - xy[:, 1]) * height - 0.5])
-
-
-def parse_flight(text: str) -> list[tuple[float, float, float, float, float, float]]:
-    """PANGU flight file lines ``start X Y Z yaw pitch roll`` (degrees) -> viewpoints.
-
-    Blank lines and ``#`` comments are skipped; any other line is an error naming it.
-    """
-    out = []
-    for i, line in enumerate(text.splitlines(), 1):
-        s = line.split("#", 1)[0].split()
-        if not s:
-            continue
-        if s[0] != "start" or len(s) != 7:
-            raise InputError(f"flight line {i}: {line.strip()!r}: expected 'start X Y Z yaw pitch roll'")
-        try:
-            vals = tuple(float(v) for v in s[1:])
-        except ValueError:
-            raise InputError(f"flight line {i}: {line.strip()!r}: expected six numbers") from None
-        if not all(math.isfinite(v) for v in vals):
-            raise InputError(f"flight line {i}: {line.strip()!r}: expected finite numbers")
-        out.append(vals)
-    return out

@@ -18,7 +18,7 @@ import pytest
 from lunarsim.config import load_scenario
 from lunarsim.server import codec
 from lunarsim.server import conventions as conv
-from lunarsim.server.client import Client, ServerError, read_pgm
+from lunarsim.server.client import Client, ServerError, fly, read_pgm
 from lunarsim.server.codec import ErrorCode, Msg
 from lunarsim.server.server import PanguServer
 from lunarsim.server.service import SceneService, encode_image, range_levels
@@ -114,13 +114,6 @@ def test_pangu_angles_match_the_public_sample_client():
     assert np.allclose(base.site_from_cam.apply([[0, 0, 1], [1, 0, 0]]), [[0, 1, 0], [1, 0, 0]], atol=1e-12)
     assert np.allclose(conv.pose_from_quaternion(p.position_site, q).site_from_cam.as_matrix(),
                        p.site_from_cam.as_matrix(), atol=1e-12)  # fmt: skip
-
-
-def test_flight_file_parsing():
-    assert conv.parse_flight("# c\nstart 1 2 3 4 5 6\n\nstart 0 0 9 0 -90 0 # x\n") == [
-        (1, 2, 3, 4, 5, 6), (0, 0, 9, 0, -90, 0)]  # fmt: skip
-    with pytest.raises(Exception, match="line 1"):
-        conv.parse_flight("view 1 2 3\n")
 
 
 # --------------------------------------------------------------------------- messages
@@ -369,11 +362,12 @@ start -60 80 600 200 -45 -10
 """
 
 
-def test_flight_file_matches_the_pipeline_byte_for_byte(server, scenario):
+def test_flight_file_matches_the_pipeline_byte_for_byte(server, scenario, tmp_path):
     """A flight file through the server equals Renderer + Sensor + ground truth run directly on
     the terrain ``lunarsim render`` builds, frame for frame (the sensor's shot noise is seeded
     by the frame index; read noise, dark current and fixed pattern are off). The range scale
     is a power of two: GetRangeImage carries single-precision floats."""
+    from lunarsim.datasets.trajio import read_pangu_flight
     from lunarsim.render.output import scenario_terrain
     from lunarsim.render.renderer import Renderer
     from lunarsim.render.sensor import Sensor
@@ -384,11 +378,14 @@ def test_flight_file_matches_the_pipeline_byte_for_byte(server, scenario):
         renderer = Renderer(scenario, patch)
     sensor = Sensor.from_camera(scenario.camera, seed=scenario.seed)
     max_dn = scenario.camera.sensor.max_dn
+    flight = tmp_path / "bench.fli"
+    flight.write_text(FLIGHT, encoding="utf-8")
+    positions, angles = read_pangu_flight(flight)
     with Client("127.0.0.1", server.port) as c:
-        for k, (x, y, z, yw, pi, rl) in enumerate(conv.parse_flight(FLIGHT)):
-            img = c.get_viewpoint_by_degrees_d(x, y, z, yw, pi, rl)
-            rng = c.get_range_image(300.0, 1 / 1024)
-            pose = conv.pose_from_euler([x, y, z], *np.radians([yw, pi, rl]))
+        replies = list(fly(c, flight, offset_m=300.0, scale_per_m=1 / 1024))
+        assert len(replies) == 3
+        for k, ((img, rng), p, a) in enumerate(zip(replies, positions, angles, strict=True)):
+            pose = conv.pose_from_euler(p, *np.radians(a))
             with lock:
                 dn = sensor.capture(renderer.render(pose, frame=k), frame_index=k).dn
                 gt = renderer.ground_truth(pose).range_m
