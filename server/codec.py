@@ -497,7 +497,7 @@ def double_reply(value: float, valid: bool) -> bytes:
 def _records(values: NDArray, valid: NDArray) -> bytes:
     """Per element: k PANGU floats then one bool byte."""
     v = np.asarray(values, dtype=np.float32)
-    v = v.reshape(len(v), -1)
+    v = v[:, None] if v.ndim == 1 else v
     n, k = v.shape
     words = np.frombuffer(encode_floats(np.nan_to_num(v, nan=0.0)), dtype=np.uint8).reshape(n, 4 * k)
     flags = np.asarray(valid, dtype=np.uint8).reshape(n, 1)

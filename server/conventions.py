@@ -100,10 +100,11 @@ def pose_from_quaternion(position_site: ArrayLike, q_scalar_first: ArrayLike) ->
     """PANGU viewpoint (position [m], [q0, q1, q2, q3] scalar first) -> :class:`Pose`."""
     p = position(position_site).reshape(3)
     q = _finite("quaternion", q_scalar_first).reshape(4)
-    n = float(np.linalg.norm(q))
-    if not n > 1e-12:
+    big = float(np.max(np.abs(q)))
+    if not big > 0:
         raise bad_value("quaternion", q.tolist(), "a non-zero quaternion [q0, q1, q2, q3]")
-    q = q / n
+    q = q / big  # scaled first: no overflow or underflow in the norm
+    q = q / np.linalg.norm(q)
     return Pose(Rotation.from_quat([q[1], q[2], q[3], q[0]]) * _PANBASE_FROM_CV, p)
 
 

@@ -93,6 +93,16 @@ def test_codec_fuzz_never_raises_anything_else():
             assert isinstance(item, codec.Request | codec.ProtocolError)
 
 
+def test_image_encodings():
+    dn = np.array([[0, 1000], [4095, 2048]], dtype=np.uint16)
+    assert encode_image(dn, 4095, "pgm") == b"P5\n2 2\n4095\n" + dn.astype(">u2").tobytes()
+    assert np.array_equal(read_pgm(encode_image(dn, 4095, "pgm")), dn)
+    grey = np.array([[0, 62], [255, 128]], dtype=np.uint8)  # round(dn * 255 / 4095)
+    assert encode_image(dn, 4095, "raw") == grey.tobytes()
+    assert encode_image(dn, 4095, "ppm") == b"P6\n2 2\n255\n" + np.repeat(grey, 3).tobytes()
+    assert encode_image(grey, 255, "pgm") == b"P5\n2 2\n255\n" + grey.tobytes()
+
+
 # --------------------------------------------------------------------------- conventions
 
 
@@ -349,6 +359,34 @@ def test_fuzzed_connections_do_not_hurt_the_server(server, caplog):
     with Client("127.0.0.1", server.port) as c:
         assert c.echo(b"ok") == b"ok"
         assert read_pgm(c.get_image()).shape == (24, 32)
+    assert not [r for r in caplog.records if r.levelno >= logging.ERROR]
+
+
+def test_session_fuzz_every_stream_gets_well_formed_replies(server, caplog):
+    """Random request streams straight into a Session (no sockets): it never raises, logs no
+    error, and its output parses as a sequence of replies."""
+    from lunarsim.server.server import Session
+
+    rng = np.random.default_rng(11)
+    known = [int(m) for m in Msg if m not in (Msg.QUIT, Msg.GOODBYE)]
+    caplog.set_level(logging.WARNING, logger="lunarsim.server")
+    for _ in range(150):
+        parts = [codec.ulong(codec.VERSION_KNOWN)]
+        for _ in range(int(rng.integers(1, 8))):
+            m = int(rng.choice(known)) if rng.random() < 0.85 else int(rng.integers(0, 2**32))
+            body = rng.integers(0, 256, int(rng.integers(0, 80)), dtype=np.uint8).tobytes()
+            if m in codec.FIXED_LAYOUT and rng.random() < 0.5:  # well-formed with random values
+                layout = codec.FIXED_LAYOUT[Msg(m)]
+                vals = [int(rng.integers(0, 3)) if c in "ub" else float(rng.normal(0, 10 ** rng.uniform(0, 4)))
+                        for c in layout]  # fmt: skip
+                body = codec.encode_request(Msg(m), *vals)[4:]
+            parts.append(codec.ulong(m) + body)
+        out: list[bytes] = []
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # e.g. a Sun below the horizon
+            Session(server.service, codec.bytes_reader(b"".join(parts)), out.append).run()
+        replies = [struct.unpack(">I", r[:4])[0] for r in out]
+        assert replies[0] == codec.Reply.OKAY and all(r in set(codec.Reply) for r in replies)
     assert not [r for r in caplog.records if r.levelno >= logging.ERROR]
 
 
