@@ -27,7 +27,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from lunarsim.errors import InputError, LunarsimError
+from lunarsim.errors import ConfigError, InputError
 
 from . import codec, lidar
 from . import conventions as conv
@@ -106,21 +106,24 @@ class Session:
         if req.msg is Msg.GOODBYE:
             log.info("%s: GOODBYE", self.peer)
             return False
+        why = ""
         try:
             reply = self.dispatch(req)
         except ProtocolError as e:
-            reply = codec.error(e.code, e.message)
-        except LunarsimError as e:
-            reply = codec.error(ErrorCode.BAD_ARGUMENT, f"{req.name}: {e}")
+            reply, why = codec.error(e.code, e.message), e.message
+        except (InputError, ConfigError) as e:
+            reply, why = codec.error(ErrorCode.BAD_ARGUMENT, f"{req.name}: {e}"), str(e)
         except MemoryError:
-            reply = codec.error(ErrorCode.TOO_LARGE, f"{req.name}: out of memory")
+            reply, why = codec.error(ErrorCode.TOO_LARGE, f"{req.name}: out of memory"), "out of memory"
         except Exception as e:  # the server must answer every request, whatever the pipeline does
             log.error("%s: %s failed: %s: %s", self.peer, req.name, type(e).__name__, e,
                       exc_info=log.isEnabledFor(logging.DEBUG))  # fmt: skip
-            reply = codec.error(ErrorCode.INTERNAL, f"{req.name}: internal error ({type(e).__name__}: {e})")
+            why = f"internal error ({type(e).__name__}: {e})"
+            reply = codec.error(ErrorCode.INTERNAL, f"{req.name}: {why}")
         self.write(reply)
         kind = codec.Reply(struct.unpack(">I", reply[:4])[0]).name
-        log.info("%s: %s -> %s, %d bytes, %.3f s", self.peer, req.name, kind, len(reply), time.perf_counter() - t0)
+        log.info("%s: %s -> %s, %d bytes, %.3f s%s", self.peer, req.name, kind, len(reply),
+                 time.perf_counter() - t0, f" ({why})" if why else "")  # fmt: skip
         if req.msg is Msg.QUIT and self.on_quit is not None:
             self.on_quit()
             return False
