@@ -11,7 +11,8 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[2]
-SUBPACKAGES = ("lunarsim", "lunarsim.terrain", "lunarsim.render", "lunarsim.datasets", "lunarsim.nav")
+SUBPACKAGES = ("lunarsim", "lunarsim.terrain", "lunarsim.render", "lunarsim.datasets", "lunarsim.nav",
+               "lunarsim.server")
 
 
 @pytest.fixture(scope="module")
@@ -36,6 +37,7 @@ def test_wheel_lists_every_subpackage(wheel):
     assert "lunarsim/render/backend.py" in names
     assert "lunarsim/terrain/config.py" in names
     assert "lunarsim/datasets/demo.yaml" in names  # lunarsim demo needs its scenario
+    assert "lunarsim/server/codec.py" in names
 
 
 def test_wheel_imports_every_subpackage(wheel, tmp_path):

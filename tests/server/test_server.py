@@ -328,6 +328,10 @@ def test_two_clients_at_once_and_a_client_leaving_mid_image(server):
     quitter = _raw(server)
     quitter.sendall(codec.ulong(Msg.GET_IMAGE))
     quitter.close()  # gone before the reply
+    halfway = _raw(server)
+    halfway.sendall(codec.ulong(Msg.GET_IMAGE) + codec.ulong(Msg.GET_IMAGE))
+    assert len(halfway.recv(10)) > 0
+    halfway.close()  # gone in the middle of the replies (unread data: a reset)
     threads = [threading.Thread(target=run, args=a) for a in (("a", -50.0), ("b", 60.0))]
     for t in threads:
         t.start()
