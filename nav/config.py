@@ -250,11 +250,11 @@ class MatchConfig(Section):
     """Fixes whose geometric dilution of precision - sqrt(trace of the position block of
     (J^T J)^-1), in units of range / focal length (the ground footprint of one pixel) - is
     above this get ``quality = "weak"`` (craters clustered or in a line)."""
-    max_sigma_px: float = Field(2.5, gt=0.0)
+    max_sigma_px: float = Field(4.0, gt=0.0)
     """Fixes whose estimated pixel noise is above this are ``weak`` (a wrong hypothesis whose
     residuals are large), and the refinement's noise-following gate never grows past
     ``inlier_k_sigma`` x this [px]. On the demo, correct fixes had 0.7-1.4 px and wrong ones
-    3.9-14 px."""
+    3.9-14 px; a detector with 2 px of centre noise estimates up to ~2.6 px."""
     max_prior_nees: float = Field(16.27, gt=0.0)
     """Fixes farther from the predicted position than this squared Mahalanobis distance (under
     the prior plus the fix covariance; 16.27 = chi2_3 at 99.9 %) are ``weak``."""

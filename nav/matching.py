@@ -177,10 +177,13 @@ def _one_to_one(cand_d, cand_k, res, ok):
 
 
 def _guided_pairs(rng, n: int, cand_d, cand_k, det_px, ell, tol, rng_m, position_sigma_m: float,
-                  attitude_sigma_rad: float, k: float):
+                  attitude_sigma_rad: float, k: float, radius_px=None):
     """``n`` minimal sets (a, b) of candidate correspondences (distinct detections and craters).
 
-    The first is drawn uniformly; the second among the candidates whose image offset
+    Both are drawn with the weight radius / (candidates of its detection): a detection is
+    picked in proportion to its radius (``radius_px``, uniform without), then one of its
+    candidates uniformly, so distinctive detections (large craters, which the radius test
+    leaves few candidates) lead. The second is drawn among the candidates whose image offset
     (detection minus predicted centre) agrees with the first's: under the prior a pose error
     moves all predictions by nearly one common shift, plus a scale change (range error, at
     most k sigma_pos / range) and a roll (k sigma_att) growing with the distance between the
@@ -191,7 +194,10 @@ def _guided_pairs(rng, n: int, cand_d, cand_k, det_px, ell, tol, rng_m, position
     npair = cand_d.size
     off = det_px[cand_d] - ell[cand_k, :2]
     rel = k * np.hypot(position_sigma_m / np.maximum(rng_m[cand_k], 1e-9), attitude_sigma_rad)
-    a = rng.integers(0, npair, n)
+    per_det = np.bincount(cand_d, minlength=int(cand_d.max()) + 1)[cand_d]
+    size = np.ones(npair) if radius_px is None else np.maximum(np.asarray(radius_px, dtype=np.float64)[cand_d], 1e-6)
+    w = size / per_det
+    a = rng.choice(npair, size=n, p=w / w.sum())
     out_a, out_b = [], []
     for s0 in range(0, n, 64):
         aa = a[s0:s0 + 64]
@@ -199,11 +205,10 @@ def _guided_pairs(rng, n: int, cand_d, cand_k, det_px, ell, tol, rng_m, position
         dev = np.hypot(*(off[None, :, :] - off[aa][:, None, :]).transpose(2, 0, 1))
         ok = dev < tol[cand_d][None, :] + tol[cand_d[aa]][:, None] + np.maximum(rel[aa][:, None], rel[None, :]) * sep
         ok &= (cand_d[None, :] != cand_d[aa][:, None]) & (cand_k[None, :] != cand_k[aa][:, None])
-        cnt = ok.sum(axis=1)
-        has = cnt > 0
-        pick = np.floor(rng.random(aa.size) * np.maximum(cnt, 1)).astype(np.int64)
-        csum = np.cumsum(ok, axis=1)
-        bb = np.argmax(csum > pick[:, None], axis=1)
+        csum = np.cumsum(np.where(ok, w[None, :], 0.0), axis=1)
+        total = csum[:, -1]
+        has = total > 0
+        bb = np.argmax(csum > (rng.random(aa.size) * total)[:, None], axis=1)
         out_a.append(aa[has])
         out_b.append(bb[has])
     return np.concatenate(out_a), np.concatenate(out_b)
@@ -325,7 +330,7 @@ def match_craters(detections: CraterDetections, geom, camera, pose_pred, *, posi
     x_site = geom.center_site
     npair = cand_d.size
     a, b = _guided_pairs(rng, cfg.iterations, cand_d, cand_k, det_px, ell, tol, rng_m, position_sigma_m,
-                         attitude_sigma_rad, cfg.search_k)
+                         attitude_sigma_rad, cfg.search_k, radius_px=det_r)
     if a.size == 0:
         return fail("no usable pair of correspondences", npair)
     ba = _bearings(corr_pairs[a], camera, r_pred_rot)
