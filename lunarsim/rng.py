@@ -38,6 +38,8 @@ STAGES: dict[str, int] = {
     "nav.detect": 30,
     "nav.match": 31,
     "nav.filter": 32,
+    "sweep.design": 40,
+    "sweep.frame": 41,
 }
 
 _MAX_SEED = 2**63 - 1

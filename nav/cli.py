@@ -1,4 +1,5 @@
-"""``lunarsim detect IMAGE`` (baseline detector on one image) and ``lunarsim score DATASET``."""
+"""``lunarsim detect IMAGE`` (baseline detector on one image), ``lunarsim score DATASET`` and
+``lunarsim sweep SWEEP.yaml`` (parameter sweeps, :mod:`lunarsim.nav.sweep`)."""
 
 from __future__ import annotations
 
@@ -108,6 +109,24 @@ def _score(args: argparse.Namespace) -> int:
     return 0
 
 
+def _sweep(args: argparse.Namespace) -> int:
+    from lunarsim.errors import Interrupted
+
+    from .sweep import run_sweep
+
+    try:
+        res = run_sweep(args.sweep, args.output, sets=args.sets, workers=args.workers, max_points=args.max_points,
+                        force=args.force, figures=not args.no_figures)
+    except KeyboardInterrupt:
+        raise Interrupted(f"interrupted; the rows scored so far are kept in {args.output}: run the same command "
+                          "again to finish the sweep") from None
+    kept = res.n_rows - res.scored
+    print(f"{res.path}: {res.n_points} points, {res.n_rows} frames ({res.scored} scored now"
+          f"{f', {kept} kept from an earlier run' if kept else ''}) in {res.seconds:.1f} s")
+    print("wrote " + ", ".join(str(p) for p in res.files))
+    return 0
+
+
 def add_parsers(sub) -> None:
     p = sub.add_parser("detect", help="detect craters in one image (baseline detector), write an overlay")
     p.add_argument("image", metavar="IMAGE", help="8/16-bit PNG or TIFF (gray or RGB)")
@@ -143,3 +162,20 @@ def add_parsers(sub) -> None:
     q.add_argument("--attitude-error-deg", type=float, default=None, metavar="DEG",
                    help="attitude error of the predicted pose [deg] (default nav.matching.attitude_error_deg, 1)")
     q.set_defaults(func=_score)
+
+    w = sub.add_parser("sweep", help="run (or resume) a parameter sweep: generate frames per point, score them, "
+                       "tables and figures",
+                       description="Generate frames over a grid or Latin hypercube of scenario values given in "
+                       "SWEEP.yaml (see lunarsim.nav.sweep and configs/sweeps/), score each with the nav "
+                       "package, write results.csv / results.parquet and figures into DIR. Re-running the "
+                       "same command resumes; a folder of another sweep is refused.")
+    w.add_argument("sweep", metavar="SWEEP.yaml", help="sweep file")
+    w.add_argument("-o", "--output", required=True, metavar="DIR", help="results directory")
+    w.add_argument("--set", dest="sets", action="append", default=[], metavar="PATH=VALUE",
+                   help="override a field of the sweep file, e.g. --set frames_per_point=2 (repeatable)")
+    w.add_argument("--workers", type=int, default=1, metavar="N", help="processes generating and scoring datasets "
+                   "in parallel (default 1)")
+    w.add_argument("--max-points", type=int, default=None, metavar="N", help="run only the first N points now")
+    w.add_argument("--force", action="store_true", help="replace the results of another sweep in DIR")
+    w.add_argument("--no-figures", action="store_true", help="tables only")
+    w.set_defaults(func=_sweep)

@@ -1,0 +1,558 @@
+"""Parameter sweeps: generate frames over a grid or Latin hypercube of scenario values, score them.
+
+A sweep file (YAML) names a base scenario, the parameters (any scenario field by its dotted
+path, as ``--set`` takes it) with their values or ranges, the design, the number of frames per
+point and what to score::
+
+    base: ../demo.yaml            # relative to the sweep file
+    set: [camera.width_px=128]    # fixed overrides applied to every point
+    parameters:
+      illumination.sun_elevation_deg: {range: [2, 90], count: 12}
+      trajectory.motion.altitude_km: {values: [50, 15, 10]}
+    design: grid                  # grid: every combination; lhs: Latin hypercube of `points`
+    frames_per_point: 20
+    start_s: [700, 760]           # image time drawn uniformly per frame (the altitude band)
+    score: [detection, matching]  # detection always; matching / fix: match from a perturbed pose
+    seed: 1
+
+What is randomised per frame
+----------------------------
+Frame k of a point is its own one-image dataset: the scenario's root ``seed`` (terrain,
+sensor noise, render samples) and, when ``start_s`` is given, the image time (hence the
+position and altitude along the trajectory) are drawn from
+``rng_for(sweep seed, "sweep.frame", k)`` - the same for every point (common random numbers:
+differences between points come from the swept value, not from other terrain) - or from
+``(point, k)`` with ``common_random_numbers: false``. Attitude follows the trajectory's
+attitude law at that time.
+
+Datasets are keyed by the scenario without its ``nav`` section, so parameters under ``nav.``
+(e.g. the position-knowledge error ``nav.matching.pose_error_m``) reuse the same frames and
+only re-score them.
+
+Output folder
+-------------
+``sweep.json`` (the resolved sweep, its points and hash), ``datasets/<key>/`` (the frames,
+``lunarsim generate`` datasets), ``points/NNNN/frame_KKKK.json`` (one scored row each, written
+atomically), ``results.csv`` / ``results.parquet`` (one row per point and frame),
+``points.csv`` (pooled per point). A rerun skips every row already scored (resume); a folder
+of another sweep is refused.
+"""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import io
+import itertools
+import json
+import logging
+import math
+import os
+import shutil
+import time
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from lunarsim.errors import ConfigError, InputError, OutputError
+
+log = logging.getLogger(__name__)
+
+SWEEP_FILE = "sweep.json"
+SWEEP_VERSION = 1
+
+#: Scenario fields a sweep sets itself (per frame); they cannot be swept.
+RESERVED = ("seed", "trajectory.images.count")
+
+
+class ParameterSpec(BaseModel):
+    """Values of one swept parameter: a list, or a range [lo, hi] (grid: ``count`` values)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    values: list[Any] | None = Field(None, min_length=1)
+    range: tuple[float, float] | None = None
+    count: int | None = Field(None, ge=1, le=10_000)
+
+    @model_validator(mode="after")
+    def _one(self):
+        if (self.values is None) == (self.range is None):
+            raise ValueError("give exactly one of values: [...] or range: [lo, hi]")
+        if self.range is not None:
+            lo, hi = self.range
+            if not (math.isfinite(lo) and math.isfinite(hi) and lo <= hi):
+                raise ValueError(f"range = {list(self.range)!r}: expected finite [lo, hi] with lo <= hi")
+        if self.values is not None and self.count is not None:
+            raise ValueError("count goes with range, not with values")
+        return self
+
+    def grid(self) -> list[Any]:
+        if self.values is not None:
+            return list(self.values)
+        if self.count is None:
+            raise ValueError("a range needs count in a grid design")
+        lo, hi = self.range
+        return [float(v) for v in np.linspace(lo, hi, self.count)] if self.count > 1 else [float(lo)]
+
+
+class SweepConfig(BaseModel):
+    """A validated sweep file (module docstring)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    name: str = "sweep"
+    base: str
+    """Base scenario YAML, relative to the sweep file."""
+    set: list[str] = Field(default_factory=list)
+    """Fixed ``PATH=VALUE`` overrides of every point (applied before the swept values)."""
+    parameters: dict[str, ParameterSpec] = Field(min_length=1)
+    design: Literal["grid", "lhs"] = "grid"
+    points: int | None = Field(None, ge=1, le=100_000)
+    """lhs: number of points (one per stratum of every parameter)."""
+    frames_per_point: int = Field(1, ge=1, le=10_000)
+    start_s: tuple[float, float] | None = None
+    """Image time drawn uniformly in [lo, hi] per frame [s]; None: the base scenario's."""
+    common_random_numbers: bool = True
+    score: list[Literal["detection", "matching", "fix"]] = Field(default_factory=lambda: ["detection"])
+    detector: Literal["baseline"] = "baseline"
+    seed: int = Field(0, ge=0, le=2**63 - 1)
+    x: str | None = None
+    """Parameter on the figures' x axis (default: the first); the others give one curve each."""
+    contact_points: list[int] | None = None
+    """Point indices shown on the contact sheet (default: first, middle, last)."""
+    producer: str | None = None
+    """Frame producer of lunarsim generate (default: the renderer)."""
+
+    @model_validator(mode="after")
+    def _check(self):
+        if self.design == "lhs":
+            if self.points is None:
+                raise ValueError("design lhs needs points: N")
+            for k, p in self.parameters.items():
+                if p.count is not None:
+                    raise ValueError(f"parameters.{k}.count: lhs draws `points` values; give no count")
+        elif self.points is not None:
+            raise ValueError("points goes with design lhs (a grid has every combination)")
+        else:
+            for k, p in self.parameters.items():
+                if p.range is not None and p.count is None:
+                    raise ValueError(f"parameters.{k}: a range needs count in a grid design")
+        if self.start_s is not None and not (0 <= self.start_s[0] <= self.start_s[1]):
+            raise ValueError(f"start_s = {list(self.start_s)!r}: expected [lo, hi] with 0 <= lo <= hi")
+        for k in self.parameters:
+            if k in RESERVED or (k == "trajectory.images.start_s" and self.start_s is not None):
+                raise ValueError(f"parameters.{k}: set by the sweep per frame; it cannot be swept")
+        if self.x is not None and self.x not in self.parameters:
+            raise ValueError(f"x = {self.x!r}: expected one of the parameters {sorted(self.parameters)}")
+        return self
+
+    @property
+    def match(self) -> bool:
+        return "matching" in self.score or "fix" in self.score
+
+    @property
+    def x_param(self) -> str:
+        return self.x or next(iter(self.parameters))
+
+
+# --------------------------------------------------------------------------- loading and planning
+
+
+@dataclass(frozen=True)
+class Sweep:
+    """A loaded sweep: its config, the base scenario tree and the planned points."""
+
+    config: SweepConfig
+    source: Path
+    base_tree: dict[str, Any]
+    points: list[dict[str, Any]]
+    """Per point the swept values {dotted path: value}."""
+    frames: list[list[dict[str, Any]]]
+    """Per point and frame: ``{"seed", "start_s", "scenario"}`` (scenario: resolved JSON tree)."""
+
+    def doc(self) -> dict[str, Any]:
+        """What ``sweep.json`` holds (everything that decides the results), with its hash."""
+        body = {"version": SWEEP_VERSION, "sweep": self.config.model_dump(mode="json"), "base_tree": self.base_tree,
+                "points": self.points}
+        return {**body, "sha256": _sha(body)}
+
+
+def _sha(obj: Any) -> str:
+    return hashlib.sha256(json.dumps(obj, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
+
+
+def read_sweep_file(path: str | Path, sets: Iterable[str] = ()) -> tuple[SweepConfig, Path]:
+    """Read and validate a sweep YAML (``sets``: ``PATH=VALUE`` overrides of the sweep file)."""
+    from lunarsim.config import format_validation_error, load_tree, parse_yaml
+
+    path = Path(path)
+    tree = load_tree(path)
+    for item in sets:
+        if "=" not in item:
+            raise ConfigError(f"--set {item!r}: expected PATH=VALUE, e.g. frames_per_point=5")
+        k, v = item.split("=", 1)
+        node = tree
+        parts = k.strip().split(".")
+        for p in parts[:-1]:
+            node = node.setdefault(p, {})
+        node[parts[-1]] = parse_yaml(v)
+    try:
+        return SweepConfig.model_validate(tree), path
+    except ValidationError as e:
+        raise ConfigError(format_validation_error(e, tree, str(path), model=SweepConfig)) from None
+
+
+def _lhs(cfg: SweepConfig) -> list[dict[str, Any]]:
+    """Latin hypercube: per parameter, one value in each of the ``points`` equal strata."""
+    from lunarsim.rng import rng_for
+
+    n = cfg.points
+    cols = {}
+    for j, (k, p) in enumerate(cfg.parameters.items()):
+        rng = rng_for(cfg.seed, "sweep.design", j)
+        u = (rng.permutation(n) + rng.random(n)) / n
+        if p.range is not None:
+            lo, hi = p.range
+            cols[k] = [float(lo + ui * (hi - lo)) for ui in u]
+        else:
+            cols[k] = [p.values[min(int(ui * len(p.values)), len(p.values) - 1)] for ui in u]
+    return [{k: cols[k][i] for k in cfg.parameters} for i in range(n)]
+
+
+def plan_points(cfg: SweepConfig) -> list[dict[str, Any]]:
+    """The swept values of every point, in order (grid: the last parameter varies fastest)."""
+    if cfg.design == "lhs":
+        return _lhs(cfg)
+    keys = list(cfg.parameters)
+    return [dict(zip(keys, combo, strict=True)) for combo in itertools.product(*(cfg.parameters[k].grid() for k in keys))]
+
+
+def _override(path: str, value: Any) -> str:
+    return f"{path}={json.dumps(value)}"
+
+
+def load_sweep(path: str | Path, sets: Iterable[str] = ()) -> Sweep:
+    """Load a sweep file, plan its points and validate every point's scenario.
+
+    Raises
+    ------
+    ConfigError
+        Naming the sweep field (``parameters.<path>``) and the value: an unknown scenario
+        path, a value the scenario schema refuses, an empty sweep.
+    """
+    from lunarsim.config import apply_overrides, load_tree, validate
+    from lunarsim.rng import int_seed, rng_for
+
+    cfg, src = read_sweep_file(path, sets)
+    base = (src.parent / cfg.base)
+    tree = load_tree(base)
+    try:
+        fixed = apply_overrides(tree, cfg.set)
+        validate(fixed, source=f"{src}: base {base} with set")
+    except ConfigError as e:
+        raise ConfigError(f"{src}: set: {e}") from None
+    points = plan_points(cfg)
+    for k in cfg.parameters:  # attribute each bad value to its parameter
+        vals = cfg.parameters[k].values if cfg.parameters[k].values is not None else list(cfg.parameters[k].range)
+        for v in vals:
+            try:
+                validate(apply_overrides(fixed, [_override(k, v)]), source=f"base {base}")
+            except ConfigError as e:
+                msg = str(e).replace("--set ", "")
+                raise ConfigError(f"{src}: parameters.{k} = {v!r}: {msg}") from None
+    frames = []
+    for i, pt in enumerate(points):
+        tree_i = apply_overrides(fixed, [_override(k, v) for k, v in pt.items()])
+        row = []
+        for f in range(cfg.frames_per_point):
+            key = (f,) if cfg.common_random_numbers else (i, f)
+            seed = int_seed(cfg.seed, "sweep.frame", *key)
+            sets_f = [f"seed={seed}", "trajectory.images.count=1"]
+            start = None
+            if cfg.start_s is not None:
+                lo, hi = cfg.start_s
+                start = float(lo + rng_for(cfg.seed, "sweep.frame", *key).random() * (hi - lo))
+                sets_f.append(f"trajectory.images.start_s={start!r}")
+            try:
+                sc = validate(apply_overrides(tree_i, sets_f), source=f"base {base}")
+            except ConfigError as e:
+                shown = ", ".join(f"{k} = {v!r}" for k, v in pt.items())
+                raise ConfigError(f"{src}: point {i} ({shown}), frame {f}: {e}") from None
+            row.append({"seed": seed, "start_s": sc.trajectory.images.start_s,
+                        "scenario": sc.model_dump(mode="json")})
+        frames.append(row)
+    return Sweep(cfg, src, tree, points, frames)
+
+
+# --------------------------------------------------------------------------- the results folder
+
+
+def dataset_key(scenario_tree: dict[str, Any], producer: str | None) -> str:
+    """Folder key of a frame's dataset: the scenario without ``nav`` (scoring only)."""
+    return _sha({"scenario": {k: v for k, v in scenario_tree.items() if k != "nav"}, "producer": producer})[:16]
+
+
+def _prepare_dir(out: Path, doc: dict[str, Any], *, force: bool) -> None:
+    """Create ``out`` or check it holds this sweep; refuse anything else (OutputError)."""
+    if out.exists() and not out.is_dir():
+        raise OutputError(f"-o {out}: is a file, expected a results directory")
+    meta = out / SWEEP_FILE
+    if out.exists() and any(out.iterdir()):
+        if not meta.is_file():
+            raise OutputError(f"-o {out}: the directory is not empty and holds no sweep results ({SWEEP_FILE} "
+                              "missing); choose a new or empty directory")
+        try:
+            old = json.loads(meta.read_text(encoding="utf-8"))
+        except (OSError, ValueError) as e:
+            raise OutputError(f"-o {out}/{SWEEP_FILE}: unreadable ({e}); choose another directory") from None
+        if old.get("sha256") != doc["sha256"]:
+            if not force:
+                raise OutputError(f"-o {out}: holds the results of another sweep ({_first_diff(old, doc)}); "
+                                  "nothing was changed: choose another directory, or --force to replace them")
+            for name in ("points", "datasets", "figures"):
+                shutil.rmtree(out / name, ignore_errors=True)
+            for name in ("results.csv", "results.parquet", "points.csv", SWEEP_FILE):
+                (out / name).unlink(missing_ok=True)
+        else:
+            return
+    out.mkdir(parents=True, exist_ok=True)
+    _atomic_text(meta, json.dumps(doc, indent=1) + "\n")
+
+
+def _first_diff(old: dict[str, Any], new: dict[str, Any]) -> str:
+    from lunarsim.datasets.manifest import tree_diff
+
+    a = {"sweep": old.get("sweep"), "base_tree": old.get("base_tree"), "points": old.get("points")}
+    b = {"sweep": new.get("sweep"), "base_tree": new.get("base_tree"), "points": new.get("points")}
+    diff = tree_diff(a, b)
+    return "differs in " + "; ".join(diff[:3]) if diff else "other version"
+
+
+def _atomic_text(path: Path, text: str) -> None:
+    _atomic_bytes(path, text.encode("utf-8"))
+
+
+def _atomic_bytes(path: Path, data: bytes) -> None:
+    from lunarsim.datasets.atomic import write_bytes
+
+    write_bytes(path, data, fsync=False)
+
+
+# --------------------------------------------------------------------------- one dataset, its rows
+
+
+def _row_path(out: Path, point: int, frame: int) -> Path:
+    return out / "points" / f"{point:04d}" / f"frame_{frame:04d}.json"
+
+
+def _ensure_dataset(root: Path, scenario_tree: dict[str, Any], producer: str | None, threads: int | None) -> float:
+    """Generate the one-frame dataset in ``root`` unless complete; returns its generation time [s]."""
+    from lunarsim.config import validate
+    from lunarsim.datasets import manifest as mf
+    from lunarsim.datasets.writer import generate
+
+    tfile = root.parent / f"{root.name}.time.json"
+    if (root / mf.MANIFEST_NAME).is_file() and mf.read(root).get("status") == "complete" and tfile.is_file():
+        return float(json.loads(tfile.read_text())["generate_s"])
+    t0 = time.perf_counter()
+    generate(validate(scenario_tree), root, producer=producer, workers=1, threads=threads,
+             resume=(root / mf.MANIFEST_NAME).is_file(), progress=False, fsync=False)
+    dt = time.perf_counter() - t0
+    _atomic_text(tfile, json.dumps({"generate_s": dt}) + "\n")
+    return dt
+
+
+def run_group(task: dict[str, Any]) -> list[dict[str, Any]]:
+    """Generate one dataset (if needed) and score every (point, frame) row that uses it.
+
+    ``task``: ``out``, ``key``, ``scenario`` (JSON tree), ``producer``, ``match``, ``threads``,
+    ``rows`` (list of ``{"point", "frame", "values", "seed", "start_s", "nav"}``).
+    Runs in a pool worker; picklable in and out.
+    """
+    from lunarsim.nav.config import NavConfig
+
+    from .evaluate import score_dataset
+
+    out = Path(task["out"])
+    ds = out / "datasets" / task["key"]
+    gen_s = _ensure_dataset(ds, task["scenario"], task["producer"], task.get("threads"))
+    rows = []
+    for r in task["rows"]:
+        res = score_dataset(ds, config=NavConfig.model_validate(r["nav"]), match=task["match"])
+        row = _frame_row(r, res, gen_s, task["key"], match=task["match"])
+        p = _row_path(out, r["point"], r["frame"])
+        p.parent.mkdir(parents=True, exist_ok=True)
+        _atomic_text(p, json.dumps(row) + "\n")
+        rows.append(row)
+    return rows
+
+
+def _num(v: Any) -> float:
+    return math.nan if v is None else float(v)
+
+
+def _frame_row(r: dict[str, Any], res: dict[str, Any], gen_s: float, key: str, *, match: bool) -> dict[str, Any]:
+    """One tidy results row (strict setting for detection; identification and fix, NaN when not
+    scored)."""
+    import lunarsim.datasets as lds
+
+    fs = res["frames"]["strict"][0]
+    ident = res["identification"]["frames"][0].row()
+    rec = lds.open(res["dataset"])[0].record
+    row = {"point": r["point"], "frame": r["frame"], **r["values"], "seed": r["seed"], "start_s": r["start_s"],
+           "altitude_m": _num(rec.get("altitude_m")), "dataset": key,
+           "n_detections": fs.n_detections, "n_labels": fs.n_labels, "tp": fs.tp, "fp": fs.fp, "fn": fs.fn}
+    row.update({k: _num(v) for k, v in fs.rates().items()})
+    row["centre_err_px_median"] = float(np.median(fs.centre_err_px)) if fs.centre_err_px.size else math.nan
+    row["radius_err_px_median"] = float(np.median(fs.radius_err_px)) if fs.radius_err_px.size else math.nan
+    row.update({k: ident[k] for k in ("identified", "correct", "wrong")})
+    row.update({k: _num(ident[k]) for k in ("matching_rate", "false_match_rate", "position_error_m", "nees")})
+    if not match:
+        row.update({k: math.nan for k in ("matching_rate", "false_match_rate", "position_error_m", "nees")})
+    row["fix"] = bool(math.isfinite(row["position_error_m"]))
+    row.update(detect_time_s=_num(fs.time_s), match_time_s=_num(ident["match_time_s"]), generate_time_s=gen_s)
+    return row
+
+
+# --------------------------------------------------------------------------- running a sweep
+
+
+@dataclass
+class SweepResult:
+    """What :func:`run_sweep` did."""
+
+    path: Path
+    n_points: int
+    n_rows: int
+    scored: int
+    """Rows scored by this call (the others were kept from an earlier run)."""
+    seconds: float
+    files: list[Path]
+
+
+def _groups(sw: Sweep, out: Path, todo: Sequence[tuple[int, int]], threads: int | None) -> list[dict[str, Any]]:
+    groups: dict[str, dict[str, Any]] = {}
+    for i, f in todo:
+        fr = sw.frames[i][f]
+        key = dataset_key(fr["scenario"], sw.config.producer)
+        g = groups.setdefault(key, {"out": str(out), "key": key, "scenario": fr["scenario"], "threads": threads,
+                                    "producer": sw.config.producer, "match": sw.config.match, "rows": []})
+        g["rows"].append({"point": i, "frame": f, "values": sw.points[i], "seed": fr["seed"],
+                          "start_s": fr["start_s"], "nav": fr["scenario"]["nav"]})
+    return list(groups.values())
+
+
+def run_sweep(path: str | Path, out: str | Path, *, sets: Iterable[str] = (), workers: int = 1,
+              max_points: int | None = None, force: bool = False, figures: bool = True) -> SweepResult:
+    """Run (or resume) a sweep into ``out``; see the module docstring.
+
+    Parameters
+    ----------
+    workers : int
+        Processes scoring datasets in parallel (1: in this process).
+    max_points : int, optional
+        Run only the first N points now (the rest on a later call).
+    """
+    t0 = time.perf_counter()
+    if workers < 1:
+        raise InputError(f"--workers = {workers!r}: expected a positive number of processes")
+    if max_points is not None and max_points < 1:
+        raise InputError(f"--max-points = {max_points!r}: expected a positive number of points")
+    sw = load_sweep(path, sets)
+    out = Path(out)
+    _prepare_dir(out, sw.doc(), force=force)
+    n = len(sw.points) if max_points is None else min(max_points, len(sw.points))
+    todo = [(i, f) for i in range(n) for f in range(sw.config.frames_per_point) if not _row_path(out, i, f).is_file()]
+    tasks = _groups(sw, out, todo, None if workers == 1 else max(1, (os.cpu_count() or 1) // workers))
+    log.info("sweep %s: %d points, %d rows to score in %d datasets", sw.config.name, n, len(todo), len(tasks))
+    if workers == 1 or len(tasks) <= 1:
+        for t in tasks:
+            run_group(t)
+    else:
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor
+
+        with ProcessPoolExecutor(max_workers=min(workers, len(tasks)), mp_context=mp.get_context("spawn")) as ex:
+            for _ in ex.map(run_group, tasks):
+                pass
+    files = write_tables(out, sw, n)
+    if figures:
+        from .sweep_figures import contact_sheet, sweep_figures
+
+        files += sweep_figures(out, sw.config)
+        files += contact_sheet(out, sw, n)
+    return SweepResult(out, n, n * sw.config.frames_per_point, len(todo), time.perf_counter() - t0, files)
+
+
+# --------------------------------------------------------------------------- tables
+
+
+def read_rows(out: Path, n_points: int, frames_per_point: int) -> list[dict[str, Any]]:
+    rows = []
+    for i in range(n_points):
+        for f in range(frames_per_point):
+            p = _row_path(out, i, f)
+            if p.is_file():
+                rows.append(json.loads(p.read_text(encoding="utf-8")))
+    return rows
+
+
+def _csv_bytes(rows: list[dict[str, Any]]) -> bytes:
+    buf = io.StringIO()
+    cols = list(rows[0]) if rows else ["point", "frame"]
+    w = csv.DictWriter(buf, fieldnames=cols, lineterminator="\n")
+    w.writeheader()
+    for r in rows:
+        w.writerow({k: ("" if isinstance(v, float) and not math.isfinite(v) else v) for k, v in r.items()})
+    return buf.getvalue().encode("utf-8")
+
+
+def _ratio(a: float, b: float) -> float:
+    return a / b if b > 0 else math.nan
+
+
+def pooled(rows: list[dict[str, Any]]) -> dict[str, float]:
+    """Pooled rates of a set of frame rows (sums of counts, then ratios) and median errors/times."""
+    s = {k: sum(int(r[k]) for r in rows) for k in ("tp", "fp", "fn", "n_detections", "identified", "correct", "wrong")}
+    out: dict[str, float] = {"frames": len(rows), **s}
+    out["detection_rate"] = _ratio(s["tp"], s["tp"] + s["fn"])
+    out["false_detection_rate"] = _ratio(s["fp"], s["tp"] + s["fp"])
+    scored = all(math.isfinite(_num(r["matching_rate"])) for r in rows)
+    out["matching_rate"] = _ratio(s["correct"], s["n_detections"]) if scored else math.nan
+    out["false_match_rate"] = _ratio(s["wrong"], s["identified"]) if scored else math.nan
+    out["fixes"] = sum(bool(r["fix"]) for r in rows)
+    for k in ("centre_err_px_median", "radius_err_px_median", "position_error_m", "detect_time_s", "match_time_s",
+              "generate_time_s"):
+        v = np.array([_num(r[k]) for r in rows], float)
+        v = v[np.isfinite(v)]
+        out[k if k.endswith("median") else f"{k}_median"] = float(np.median(v)) if v.size else math.nan
+    return out
+
+
+def write_tables(out: Path, sw: Sweep, n_points: int) -> list[Path]:
+    """``results.csv``, ``results.parquet`` (pyarrow) and ``points.csv``, each written atomically."""
+    rows = read_rows(out, n_points, sw.config.frames_per_point)
+    files = [out / "results.csv", out / "points.csv"]
+    _atomic_bytes(files[0], _csv_bytes(rows))
+    pts = []
+    for i in range(n_points):
+        mine = [r for r in rows if r["point"] == i]
+        if mine:
+            pts.append({"point": i, **sw.points[i], **pooled(mine)})
+    _atomic_bytes(files[1], _csv_bytes(pts))
+    try:
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+    except ImportError:
+        log.warning("pyarrow is not installed: results.parquet not written (pip install pyarrow)")
+        return files
+    if rows:
+        buf = pa.BufferOutputStream()
+        pq.write_table(pa.Table.from_pylist(rows), buf)
+        _atomic_bytes(out / "results.parquet", buf.getvalue().to_pybytes())
+        files.append(out / "results.parquet")
+    return files

@@ -1,0 +1,250 @@
+"""Figures of a sweep (``lunarsim sweep``): metrics against the swept value, and a contact sheet.
+
+Read from the results folder's ``results.csv`` only. Each figure is written as PNG (150 dpi)
+and PDF:
+
+* ``a_detection_matching``: detection rate and (when scored) matching rate;
+* ``b_false_rates``: false detection rate and (when scored) false match rate;
+* ``c_crater_accuracy``: median centre and radius error of the true positives [px];
+* ``d_position_fix``: position-fix error [m] (when fixes are scored);
+* ``e_execution_time``: detector, matcher and frame-generation time [s].
+
+The x axis is the sweep's ``x`` parameter (default: the first); every combination of the
+other parameters is one curve. Rates are pooled over a point's frames (sums of counts, then
+the ratio), errors and times are medians of the per-frame values; the bands are 95 %
+bootstrap intervals over the frames (frames resampled with replacement,
+:data:`BOOTSTRAP` times, a fixed seed).
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+BOOTSTRAP = 400
+
+#: Unit suffixes of scenario field names -> axis label units.
+UNITS = {"_deg": "deg", "_km": "km", "_m": "m", "_px": "px", "_s": "s", "_hz": "Hz", "_e": "e-", "_gyr": "Gyr"}
+
+
+def axis_label(path: str) -> str:
+    """``illumination.sun_elevation_deg`` -> ``sun elevation [deg]`` (the unit from the suffix)."""
+    leaf = path.rsplit(".", 1)[-1]
+    for suf, unit in UNITS.items():
+        if leaf.endswith(suf):
+            return f"{leaf[: -len(suf)].replace('_', ' ')} [{unit}]"
+    return leaf.replace("_", " ")
+
+
+def _read(path: Path) -> list[dict[str, str]]:
+    with path.open(encoding="utf-8", newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def _f(v: str) -> float:
+    try:
+        return float(v)
+    except (TypeError, ValueError):
+        return math.nan
+
+
+def _ratio_stat(num: str, den: tuple[str, ...]):
+    def stat(rows: list[dict[str, str]], idx: np.ndarray) -> float:
+        a = sum(_f(rows[i][num]) for i in idx)
+        b = sum(_f(rows[i][k]) for i in idx for k in den)
+        return a / b if b > 0 else math.nan
+
+    return stat
+
+
+def _median_stat(col: str):
+    def stat(rows: list[dict[str, str]], idx: np.ndarray) -> float:
+        v = np.array([_f(rows[i][col]) for i in idx])
+        v = v[np.isfinite(v)]
+        return float(np.median(v)) if v.size else math.nan
+
+    return stat
+
+
+#: metric name -> (label, statistic over frame rows)
+METRICS: dict[str, tuple[str, Any]] = {
+    "detection_rate": ("detection rate", _ratio_stat("tp", ("tp", "fn"))),
+    "matching_rate": ("matching rate", _ratio_stat("correct", ("n_detections",))),
+    "false_detection_rate": ("false detection rate", _ratio_stat("fp", ("tp", "fp"))),
+    "false_match_rate": ("false match rate", _ratio_stat("wrong", ("identified",))),
+    "centre_err_px_median": ("centre error [px]", _median_stat("centre_err_px_median")),
+    "radius_err_px_median": ("radius error [px]", _median_stat("radius_err_px_median")),
+    "position_error_m": ("position-fix error [m]", _median_stat("position_error_m")),
+    "detect_time_s": ("detector time [s]", _median_stat("detect_time_s")),
+    "match_time_s": ("matcher time [s]", _median_stat("match_time_s")),
+    "generate_time_s": ("frame generation time [s]", _median_stat("generate_time_s")),
+}
+
+
+def estimate(rows: list[dict[str, str]], metric: str, *, rng: np.random.Generator, n_boot: int = BOOTSTRAP):
+    """Point estimate and 95 % bootstrap interval (over frames) of one metric."""
+    stat = METRICS[metric][1]
+    idx = np.arange(len(rows))
+    est = stat(rows, idx)
+    if len(rows) < 2:
+        return est, math.nan, math.nan
+    boots = np.array([stat(rows, rng.integers(0, len(rows), len(rows))) for _ in range(n_boot)])
+    boots = boots[np.isfinite(boots)]
+    if not boots.size:
+        return est, math.nan, math.nan
+    lo, hi = np.percentile(boots, [2.5, 97.5])
+    return est, float(lo), float(hi)
+
+
+def curves(rows: list[dict[str, str]], x: str, others: list[str], metric: str):
+    """{curve label: (x values, estimates, lo, hi)} of one metric, one curve per other-parameter combination."""
+    rng = np.random.default_rng(0)
+    groups: dict[tuple, dict[str, list]] = {}
+    for r in rows:
+        groups.setdefault(tuple(r[o] for o in others), {}).setdefault(r[x], []).append(r)
+    out = {}
+    for key, by_x in groups.items():
+        xs = sorted(by_x, key=lambda v: (_f(v), v))
+        stats = np.array([estimate(by_x[v], metric, rng=rng) for v in xs], float).reshape(-1, 3)
+        label = ", ".join(f"{o.rsplit('.', 1)[-1]} = {k}" for o, k in zip(others, key, strict=True)) or "all frames"
+        out[label] = (xs, stats[:, 0], stats[:, 1], stats[:, 2])
+    return out
+
+
+def _plot(ax, rows, x: str, others: list[str], metric: str, style: str, name_prefix: str = "") -> None:
+    for label, (xs, est, lo, hi) in curves(rows, x, others, metric).items():
+        xv = np.array([_f(v) for v in xs])
+        if not np.all(np.isfinite(xv)):  # categorical values
+            xv = np.arange(len(xs), dtype=float)
+            ax.set_xticks(xv, xs)
+        line = ax.plot(xv, est, style, label=f"{name_prefix}{label}")[0]
+        if np.any(np.isfinite(lo)):
+            ax.fill_between(xv, lo, hi, color=line.get_color(), alpha=0.2, linewidth=0)
+
+
+def sweep_figures(out: str | Path, cfg) -> list[Path]:
+    """Write figures (a)-(e) of a sweep folder into ``out/figures`` (PNG + PDF); returns the paths."""
+    from matplotlib.figure import Figure
+
+    out = Path(out)
+    rows = _read(out / "results.csv")
+    if not rows:
+        return []
+    x = cfg.x_param
+    others = [k for k in cfg.parameters if k != x]
+    fig_dir = out / "figures"
+    fig_dir.mkdir(exist_ok=True)
+    panels = {
+        "a_detection_matching": [("detection_rate", "matching_rate" if cfg.match else None)],
+        "b_false_rates": [("false_detection_rate", "false_match_rate" if cfg.match else None)],
+        "c_crater_accuracy": [("centre_err_px_median", "radius_err_px_median")],
+        "d_position_fix": [("position_error_m", None)] if cfg.match else [],
+        "e_execution_time": [("detect_time_s", "match_time_s" if cfg.match else None), ("generate_time_s", None)],
+    }
+    paths = []
+    for name, spec in panels.items():
+        if not spec:
+            continue
+        metrics = [m for pair in spec for m in pair if m]
+        fig = Figure(figsize=(4.2 * len(metrics), 3.6))
+        axes = np.atleast_1d(fig.subplots(1, len(metrics)))
+        for ax, m in zip(axes, metrics, strict=True):
+            _plot(ax, rows, x, others, m, "o-")
+            ax.set_xlabel(axis_label(x))
+            ax.set_ylabel(METRICS[m][0])
+            if m.endswith("rate"):
+                ax.set_ylim(-0.02, 1.02)
+            ax.grid(alpha=0.3)
+            ax.legend(fontsize="small", title="95 % bootstrap band", title_fontsize="x-small")
+        fig.suptitle(f"{cfg.name}: {len(rows)} frames, x = {x}", fontsize="medium")
+        fig.tight_layout()
+        for ext in ("png", "pdf"):
+            p = fig_dir / f"{name}.{ext}"
+            fig.savefig(p, dpi=150)
+            paths.append(p)
+    return paths
+
+
+# --------------------------------------------------------------------------- contact sheet
+
+#: colours of the contact sheet (RGB): detections that are true positives, false alarms, missed labels
+TP_RGB, FP_RGB, MISS_RGB = (40, 220, 40), (255, 40, 40), (255, 210, 0)
+
+
+def _draw(rgb: np.ndarray, u, v, a, b, ang, color) -> None:
+    from skimage.draw import ellipse_perimeter
+
+    h, w = rgb.shape[:2]
+    for uu, vv, aa, bb, t in zip(u, v, a, b, ang, strict=True):
+        if not (np.isfinite(uu) and np.isfinite(vv)) or aa < 1 or bb < 1:
+            continue
+        rr, cc = ellipse_perimeter(int(round(vv)), int(round(uu)), int(round(aa)), int(round(bb)),
+                                   orientation=math.pi / 2 - t, shape=(h, w))
+        rgb[rr, cc] = color
+
+
+def frame_overlay(dataset: str | Path, nav_cfg) -> tuple[np.ndarray, dict[str, int]]:
+    """(H, W, 3) uint8 of a one-frame dataset with TP (green), false alarms (red) and misses (yellow)."""
+    import lunarsim.datasets as lds
+
+    from .detector import BaselineDetector
+    from .evaluate import frame_meta
+    from .scoring import CraterLabels, score_frame
+
+    ds = lds.open(dataset)
+    fr = ds[0]
+    img = np.asarray(fr.image, float)
+    dets = BaselineDetector(nav_cfg.detector).detect(fr.image, frame_meta(fr.record, ds.scenario))
+    labels = CraterLabels.from_table(fr.labels, source=f"{dataset} labels")
+    fs = score_frame(dets, labels, setting="strict", config=nav_cfg)
+    lo, hi = np.percentile(img, (0.5, 99.5))
+    g = np.clip((img - lo) / max(hi - lo, 1e-12) * 255.0, 0, 255).astype(np.uint8)
+    rgb = np.repeat(g[..., None], 3, axis=2)
+    miss = fs.label_care & ~fs.label_found
+    _draw(rgb, *(np.asarray(labels[c], float)[miss] for c in ("u_px", "v_px", "a_px", "b_px", "angle_rad")), MISS_RGB)
+    for status, color in ((0, FP_RGB), (1, TP_RGB)):
+        k = fs.det_status == status
+        _draw(rgb, dets.u_px[k], dets.v_px[k], dets.a_px[k], dets.b_px[k], dets.angle_rad[k], color)
+    return rgb, {"tp": fs.tp, "fp": fs.fp, "fn": fs.fn}
+
+
+def contact_sheet(out: str | Path, sweep, n_points: int) -> list[Path]:
+    """``figures/contact_sheet.png/.pdf``: frame 0 of the chosen points, labelled, detections drawn."""
+    from matplotlib.figure import Figure
+    from matplotlib.patches import Patch
+
+    from lunarsim.nav.config import NavConfig
+
+    from .sweep import dataset_key
+
+    out = Path(out)
+    cfg = sweep.config
+    chosen = cfg.contact_points if cfg.contact_points is not None else sorted({0, (n_points - 1) // 2, n_points - 1})
+    chosen = [i for i in chosen if 0 <= i < n_points]
+    if not chosen:
+        return []
+    fig = Figure(figsize=(3.2 * len(chosen), 4.4), layout="constrained")
+    axes = np.atleast_1d(fig.subplots(1, len(chosen)))
+    for ax, i in zip(axes, chosen, strict=True):
+        fr = sweep.frames[i][0]
+        ds = out / "datasets" / dataset_key(fr["scenario"], cfg.producer)
+        rgb, c = frame_overlay(ds, NavConfig.model_validate(fr["scenario"]["nav"]))
+        ax.imshow(rgb, interpolation="nearest")
+        vals = "\n".join(f"{k.rsplit('.', 1)[-1]} = {v:.4g}" if isinstance(v, float) else f"{k.rsplit('.', 1)[-1]} = {v}"
+                         for k, v in sweep.points[i].items())
+        ax.set_title(f"point {i}: {vals}\nTP {c['tp']}  FP {c['fp']}  miss {c['fn']}", fontsize="small")
+        ax.set_axis_off()
+    fig.legend(handles=[Patch(color=np.array(col) / 255, label=t) for col, t in
+                        ((TP_RGB, "true positive"), (FP_RGB, "false alarm"), (MISS_RGB, "missed crater"))],
+               loc="outside lower center", ncol=3, fontsize="small")
+    (out / "figures").mkdir(exist_ok=True)
+    paths = []
+    for ext in ("png", "pdf"):
+        p = out / "figures" / f"contact_sheet.{ext}"
+        fig.savefig(p, dpi=150)
+        paths.append(p)
+    return paths
