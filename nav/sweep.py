@@ -402,9 +402,11 @@ def _frame_row(r: dict[str, Any], res: dict[str, Any], gen_s: float, key: str, *
 
     fs = res["frames"]["strict"][0]
     ident = res["identification"]["frames"][0].row()
-    rec = lds.open(res["dataset"])[0].record
+    ds = lds.open(res["dataset"])
+    rec = ds[0].record
     row = {"point": r["point"], "frame": r["frame"], **r["values"], "seed": r["seed"], "start_s": r["start_s"],
-           "altitude_m": _num(rec.get("altitude_m")), "dataset": key,
+           "altitude_m": _num(rec.get("altitude_m")), "exposure_s": _num(rec.get("exposure_s")),
+           **blur_px(rec, ds.scenario.camera), "dataset": key,
            "n_detections": fs.n_detections, "n_labels": fs.n_labels, "tp": fs.tp, "fp": fs.fp, "fn": fs.fn}
     row.update({k: _num(v) for k, v in fs.rates().items()})
     row["centre_err_px_median"] = float(np.median(fs.centre_err_px)) if fs.centre_err_px.size else math.nan
@@ -416,6 +418,39 @@ def _frame_row(r: dict[str, Any], res: dict[str, Any], gen_s: float, key: str, *
     row["fix"] = bool(math.isfinite(row["position_error_m"]))
     row.update(detect_time_s=_num(fs.time_s), match_time_s=_num(ident["match_time_s"]), generate_time_s=gen_s)
     return row
+
+
+def blur_px(record: dict[str, Any], camera) -> dict[str, float]:
+    """Motion blur of a frame over its exposure [px], from the shutter-open and -close poses.
+
+    ``blur_translation_px``: image displacement of the boresight ground point
+    (``footprint_center_pf_m_*``) from the camera's motion at fixed (open) attitude;
+    ``blur_rotation_px``: the attitude change times the focal length; ``blur_zoom_px``: the
+    relative range change to that point times the half-diagonal of the image (radial smear at
+    the corners). NaN when the record lacks the poses (e.g. synthetic producers).
+    """
+    from scipy.spatial.transform import Rotation
+
+    def vec(name, axes="xyz"):
+        return np.array([float(record[f"{name}_{a}"]) for a in axes])
+
+    nan = {"blur_translation_px": math.nan, "blur_rotation_px": math.nan, "blur_zoom_px": math.nan}
+    try:
+        g = vec("footprint_center_pf_m")
+        p0, p1 = vec("position_open_pf_m"), vec("position_close_pf_m")
+        r0, r1 = (Rotation.from_quat(vec(q, "xyzw")) for q in ("q_open_pf_from_cam", "q_close_pf_from_cam"))
+    except (KeyError, TypeError, ValueError):
+        return nan
+
+    def uv(rot, p):
+        x = rot.inv().apply(g - p)
+        return np.array([camera.fx * x[0] / x[2], camera.fy * x[1] / x[2]])
+
+    d0, d1 = np.linalg.norm(g - p0), np.linalg.norm(g - p1)
+    half_diag = 0.5 * math.hypot(camera.width_px, camera.height_px)
+    return {"blur_translation_px": float(np.linalg.norm(uv(r0, p1) - uv(r0, p0))),
+            "blur_rotation_px": float((r0.inv() * r1).magnitude() * camera.fx),
+            "blur_zoom_px": float(abs(d1 - d0) / (0.5 * (d0 + d1)) * half_diag)}
 
 
 # --------------------------------------------------------------------------- running a sweep

@@ -1,0 +1,180 @@
+"""``lunarsim sweep``: planning (grid, Latin hypercube), end to end on synthetic frames, resume,
+bad input, and the ready sweep files of configs/sweeps."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+sys.path.insert(0, str(Path(__file__).parent))
+import sweep_producer  # noqa: E402, F401
+
+from lunarsim.cli import main  # noqa: E402
+from lunarsim.errors import ConfigError  # noqa: E402
+from lunarsim.nav.sweep import SweepConfig, load_sweep, plan_points  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[2]
+TIMES = ("detect_time_s", "match_time_s", "generate_time_s")
+
+
+def write_sweep(tmp: Path, name: str = "s.yaml", **over) -> Path:
+    doc = {"base": str(REPO / "configs" / "demo.yaml"), "set": ["camera.width_px=48", "camera.height_px=48"],
+           "parameters": {"illumination.sun_elevation_deg": {"values": [25, 60]}},
+           "frames_per_point": 2, "start_s": [700, 720], "producer": "sweep_producer:SweepSynthProducer",
+           "seed": 5, **over}
+    p = tmp / name
+    p.write_text(yaml.safe_dump(doc), encoding="utf-8")
+    return p
+
+
+def rows(path: Path) -> list[dict[str, str]]:
+    with path.open(newline="", encoding="utf-8") as f:
+        return list(csv.DictReader(f))
+
+
+def no_times(rs):
+    return [{k: v for k, v in r.items() if k not in TIMES} for r in rs]
+
+
+@pytest.fixture(scope="module")
+def done(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("sweep")
+    sw = write_sweep(tmp)
+    out = tmp / "out"
+    assert main(["sweep", str(sw), "-o", str(out)]) == 0
+    return sw, out
+
+
+def test_end_to_end_table_and_figures(done):
+    sw, out = done
+    rs = rows(out / "results.csv")
+    assert [(int(r["point"]), int(r["frame"])) for r in rs] == [(0, 0), (0, 1), (1, 0), (1, 1)]
+    assert [float(r["illumination.sun_elevation_deg"]) for r in rs] == [25, 25, 60, 60]
+    # common random numbers: frame k has the same seed and image time at every point, frames differ
+    assert rs[0]["seed"] == rs[2]["seed"] != rs[1]["seed"] and rs[1]["start_s"] == rs[3]["start_s"]
+    assert all(700 <= float(r["start_s"]) <= 720 for r in rs)
+    for r in rs:
+        tp, fp, fn = int(r["tp"]), int(r["fp"]), int(r["fn"])
+        assert tp + fn > 0 and float(r["detection_rate"]) == pytest.approx(tp / (tp + fn))
+        assert int(r["n_detections"]) >= tp + fp
+        assert r["matching_rate"] == ""  # not scored: empty, not a made-up 0
+        assert float(r["generate_time_s"]) > 0 and float(r["detect_time_s"]) > 0
+    # the two points' datasets differ (sun), frames of one point too
+    assert len({r["dataset"] for r in rs}) == 4
+    pts = rows(out / "points.csv")
+    tp = sum(int(r["tp"]) for r in rs[:2])
+    fn = sum(int(r["fn"]) for r in rs[:2])
+    assert int(pts[0]["frames"]) == 2 and float(pts[0]["detection_rate"]) == pytest.approx(tp / (tp + fn))
+    import pyarrow.parquet as pq
+
+    t = pq.read_table(out / "results.parquet").to_pylist()
+    assert [r["tp"] for r in t] == [int(r["tp"]) for r in rs] and "illumination.sun_elevation_deg" in t[0]
+    figs = out / "figures"
+    for name in ("a_detection_matching", "b_false_rates", "c_crater_accuracy", "e_execution_time", "contact_sheet"):
+        assert (figs / f"{name}.png").stat().st_size > 5000 and (figs / f"{name}.pdf").stat().st_size > 1000
+    assert not (figs / "d_position_fix.png").exists()  # no fix scored
+    meta = json.loads((out / "sweep.json").read_text())
+    assert len(meta["points"]) == 2 and len(meta["sha256"]) == 64
+
+
+def test_resume_keeps_first_point(done, tmp_path):
+    sw, full = done
+    out = tmp_path / "out"
+    assert main(["sweep", str(sw), "-o", str(out), "--max-points", "1", "--no-figures"]) == 0
+    first = out / "points" / "0000" / "frame_0000.json"
+    before = (first.stat().st_mtime_ns, first.read_bytes())
+    assert len(rows(out / "results.csv")) == 2
+    assert main(["sweep", str(sw), "-o", str(out), "--no-figures"]) == 0
+    assert (first.stat().st_mtime_ns, first.read_bytes()) == before  # not recomputed
+    assert no_times(rows(out / "results.csv")) == no_times(rows(full / "results.csv"))
+    # a finished sweep run again scores nothing and rewrites the same table
+    table = (out / "results.csv").read_bytes()
+    assert main(["sweep", str(sw), "-o", str(out), "--no-figures"]) == 0
+    assert (out / "results.csv").read_bytes() == table
+
+
+def _cfg(**over) -> SweepConfig:
+    doc = {"base": "x.yaml", "parameters": {"a.x_deg": {"range": [0, 10], "count": 3},
+                                            "b.y_m": {"values": [1, 2]}}, **over}
+    return SweepConfig.model_validate(doc)
+
+
+def test_grid_and_lhs_designs():
+    g = plan_points(_cfg())
+    assert len(g) == 6 and g[0] == {"a.x_deg": 0.0, "b.y_m": 1} and g[-1] == {"a.x_deg": 10.0, "b.y_m": 2}
+    n = 8
+    cfg = SweepConfig.model_validate({"base": "x.yaml", "design": "lhs", "points": n,
+                                      "parameters": {"a.x_deg": {"range": [2, 90]}, "b.y_m": {"range": [0, 1]}}})
+    pts = plan_points(cfg)
+    assert len(pts) == n and pts == plan_points(cfg)  # deterministic
+    for k, (lo, hi) in (("a.x_deg", (2, 90)), ("b.y_m", (0, 1))):
+        strata = sorted(int((p[k] - lo) / (hi - lo) * n) for p in pts)
+        assert strata == list(range(n)), (k, strata)  # one value in each stratum
+    x = np.array([p["a.x_deg"] for p in pts])
+    y = np.array([p["b.y_m"] for p in pts])
+    assert not np.array_equal(np.argsort(x), np.argsort(y))  # the columns are permuted independently
+    with pytest.raises(ValueError, match="points"):
+        SweepConfig.model_validate({"base": "x", "design": "lhs", "parameters": {"a": {"range": [0, 1]}}})
+
+
+@pytest.mark.parametrize("over, needle", [
+    ({"parameters": {"illumination.sun_elev_deg": {"values": [10]}}}, "parameters.illumination.sun_elev_deg"),
+    ({"parameters": {"illumination.sun_elevation_deg": {"values": [30, 120]}}},
+     "parameters.illumination.sun_elevation_deg = 120"),
+    ({"parameters": {}}, "parameters"),
+    ({"parameters": {"illumination.sun_elevation_deg": {"values": []}}}, "parameters.illumination.sun_elevation_deg"),
+    ({"parameters": {"seed": {"values": [1, 2]}}}, "parameters.seed"),
+    ({"score": ["detection", "tracking"]}, "score"),
+])
+def test_bad_sweep_files_exit_2(tmp_path, capsys, over, needle):
+    sw = write_sweep(tmp_path, **over)
+    out = tmp_path / "out"
+    assert main(["sweep", str(sw), "-o", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert needle in err and "Traceback" not in err, err
+    assert not out.exists()
+
+
+def test_foreign_results_folder_refused(done, tmp_path, capsys):
+    sw, out = done
+    other = write_sweep(tmp_path, "other.yaml", frames_per_point=1)
+    before = {p: p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    assert main(["sweep", str(other), "-o", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "another sweep" in err and "frames_per_point" in err, err
+    assert {p: p.read_bytes() for p in out.rglob("*") if p.is_file()} == before
+    junk = tmp_path / "junk"
+    junk.mkdir()
+    (junk / "notes.txt").write_text("mine")
+    assert main(["sweep", str(other), "-o", str(junk)]) == 2
+    assert "holds no sweep results" in capsys.readouterr().err
+    assert sorted(p.name for p in junk.iterdir()) == ["notes.txt"]
+
+
+def test_ready_sweeps_validate():
+    files = sorted((REPO / "configs" / "sweeps").glob("*.yaml"))
+    names = {f.stem for f in files}
+    assert {"sun_elevation", "image_noise", "viewing_angle", "motion_blur", "position_knowledge",
+            "execution_time"} <= names
+    for f in files:
+        sw = load_sweep(f)
+        assert sw.points and all(len(fr) == sw.config.frames_per_point for fr in sw.frames), f
+    sun = load_sweep(REPO / "configs" / "sweeps" / "sun_elevation.yaml")
+    el = [p["illumination.sun_elevation_deg"] for p in sun.points]
+    assert len(el) == 12 and el[0] == 2 and el[-1] == 90 and sun.config.frames_per_point == 20
+    pk = load_sweep(REPO / "configs" / "sweeps" / "position_knowledge.yaml")
+    assert {p["trajectory.motion.altitude_km"] for p in pk.points} == {50, 15, 10}
+    assert math.isclose(pk.frames[0][0]["scenario"]["trajectory"]["motion"]["altitude_km"], 50)
+
+
+def test_set_override_error_names_field(tmp_path):
+    sw = write_sweep(tmp_path)
+    with pytest.raises(ConfigError, match="frames_per_point"):
+        load_sweep(sw, ["frames_per_point=0"])
