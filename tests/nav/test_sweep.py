@@ -178,3 +178,4 @@ def test_set_override_error_names_field(tmp_path):
     sw = write_sweep(tmp_path)
     with pytest.raises(ConfigError, match="frames_per_point"):
         load_sweep(sw, ["frames_per_point=0"])
+
