@@ -116,7 +116,7 @@ def _sweep(args: argparse.Namespace) -> int:
 
     try:
         res = run_sweep(args.sweep, args.output, sets=args.sets, workers=args.workers, max_points=args.max_points,
-                        force=args.force, figures=not args.no_figures)
+                        force=args.force, figures=not args.no_figures, frames_only=args.frames_only)
     except KeyboardInterrupt:
         raise Interrupted(f"interrupted; the rows scored so far are kept in {args.output}: run the same command "
                           "again to finish the sweep") from None
@@ -178,4 +178,6 @@ def add_parsers(sub) -> None:
     w.add_argument("--max-points", type=int, default=None, metavar="N", help="run only the first N points now")
     w.add_argument("--force", action="store_true", help="replace the results of another sweep in DIR")
     w.add_argument("--no-figures", action="store_true", help="tables only")
+    w.add_argument("--frames-only", action="store_true", help="generate the frames and DIR/frames.csv only (to run "
+                   "your own detector on them, then `detector: FOLDER` in the sweep file), score nothing")
     w.set_defaults(func=_sweep)

@@ -13,6 +13,7 @@ point and what to score::
     frames_per_point: 20
     start_s: [700, 760]           # image time drawn uniformly per frame (the altitude band)
     score: [detection, matching]  # detection always; matching / fix: match from a perturbed pose
+    detector: baseline            # or a folder of detection files per frame (your detector)
     seed: 1
 
 What is randomised per frame
@@ -29,11 +30,20 @@ Datasets are keyed by the scenario without its ``nav`` section, so parameters un
 (e.g. the position-knowledge error ``nav.matching.pose_error_m``) reuse the same frames and
 only re-score them.
 
+Your own detector
+-----------------
+``lunarsim sweep SWEEP.yaml -o DIR --frames-only`` generates every frame and lists them in
+``DIR/frames.csv`` (point, frame, dataset key, image path). Run the detector on those images,
+write ``<folder>/<dataset key>/000000.json`` (:mod:`lunarsim.nav.detections` schema; CSV also
+accepted), set ``detector: <folder>`` in the sweep file (or ``--set detector=<folder>``) and
+run the sweep again into ``DIR``: the frames are reused and scored with those detections.
+(A folder whose rows were scored with another detector is refused without ``--force``.)
+
 Output folder
 -------------
 ``sweep.json`` (the resolved sweep, its points and hash), ``datasets/<key>/`` (the frames,
 ``lunarsim generate`` datasets), ``points/NNNN/frame_KKKK.json`` (one scored row each, written
-atomically), ``results.csv`` / ``results.parquet`` (one row per point and frame),
+atomically), ``frames.csv`` (where each frame's image is), ``results.csv`` / ``results.parquet`` (one row per point and frame),
 ``points.csv`` (pooled per point). A rerun skips every row already scored (resume); a folder
 of another sweep is refused.
 """
@@ -118,7 +128,10 @@ class SweepConfig(BaseModel):
     """Image time drawn uniformly in [lo, hi] per frame [s]; None: the base scenario's."""
     common_random_numbers: bool = True
     score: list[Literal["detection", "matching", "fix"]] = Field(default_factory=lambda: ["detection"])
-    detector: Literal["baseline"] = "baseline"
+    detector: str = "baseline"
+    """``baseline`` or a folder (relative to the sweep file) of detection files per dataset:
+    ``<folder>/<dataset key>/000000.json`` (or ``.csv``; schema :mod:`lunarsim.nav.detections`)
+    for the frame listed in ``frames.csv`` (``lunarsim sweep --frames-only`` writes it)."""
     seed: int = Field(0, ge=0, le=2**63 - 1)
     x: str | None = None
     """Parameter on the figures' x axis (default: the first); the others give one curve each."""
@@ -176,9 +189,10 @@ class Sweep:
 
     def doc(self) -> dict[str, Any]:
         """What ``sweep.json`` holds (everything that decides the results), with its hash."""
-        body = {"version": SWEEP_VERSION, "sweep": self.config.model_dump(mode="json"), "base_tree": self.base_tree,
-                "points": self.points}
-        return {**body, "sha256": _sha(body)}
+        cfg = self.config.model_dump(mode="json")
+        det = cfg.pop("detector")  # not in the hash: frames made with --frames-only are scored later
+        body = {"version": SWEEP_VERSION, "sweep": cfg, "base_tree": self.base_tree, "points": self.points}
+        return {**body, "sha256": _sha(body), "detector": det}
 
 
 def _sha(obj: Any) -> str:
@@ -317,6 +331,11 @@ def _prepare_dir(out: Path, doc: dict[str, Any], *, force: bool) -> None:
                 shutil.rmtree(out / name, ignore_errors=True)
             for name in ("results.csv", "results.parquet", "points.csv", SWEEP_FILE):
                 (out / name).unlink(missing_ok=True)
+        elif old.get("detector") != doc["detector"]:
+            if any((out / "points").glob("*/frame_*.json")) and not force:
+                raise OutputError(f"-o {out}: holds rows scored with detector = {old.get('detector')!r}, not "
+                                  f"{doc['detector']!r}; nothing was changed: choose another directory, or --force")
+            shutil.rmtree(out / "points", ignore_errors=True)
         else:
             return
     out.mkdir(parents=True, exist_ok=True)
@@ -370,7 +389,8 @@ def run_group(task: dict[str, Any]) -> list[dict[str, Any]]:
     """Generate one dataset (if needed) and score every (point, frame) row that uses it.
 
     ``task``: ``out``, ``key``, ``scenario`` (JSON tree), ``producer``, ``match``, ``threads``,
-    ``rows`` (list of ``{"point", "frame", "values", "seed", "start_s", "nav"}``).
+    ``rows`` (list of ``{"point", "frame", "values", "seed", "start_s", "nav"}``), ``detector``
+    (None: the baseline; else the folder of detection files), ``frames_only``.
     Runs in a pool worker; picklable in and out.
     """
     from lunarsim.nav.config import NavConfig
@@ -380,9 +400,17 @@ def run_group(task: dict[str, Any]) -> list[dict[str, Any]]:
     out = Path(task["out"])
     ds = out / "datasets" / task["key"]
     gen_s = _ensure_dataset(ds, task["scenario"], task["producer"], task.get("threads"))
+    if task.get("frames_only"):
+        return []
+    det = task.get("detector") or "baseline"
+    if det != "baseline":
+        det = str(Path(det) / task["key"])
+        if not Path(det).is_dir():
+            raise InputError(f"detector {task['detector']}: no folder {task['key']} of detection files for dataset "
+                             f"{ds} (see {out / 'frames.csv'}); expected {det}/000000.json or .csv")
     rows = []
     for r in task["rows"]:
-        res = score_dataset(ds, config=NavConfig.model_validate(r["nav"]), match=task["match"])
+        res = score_dataset(ds, detector=det, config=NavConfig.model_validate(r["nav"]), match=task["match"])
         row = _frame_row(r, res, gen_s, task["key"], match=task["match"])
         p = _row_path(out, r["point"], r["frame"])
         p.parent.mkdir(parents=True, exist_ok=True)
@@ -469,20 +497,29 @@ class SweepResult:
     files: list[Path]
 
 
-def _groups(sw: Sweep, out: Path, todo: Sequence[tuple[int, int]], threads: int | None) -> list[dict[str, Any]]:
+def _detector_dir(sw: Sweep) -> str | None:
+    if sw.config.detector == "baseline":
+        return None
+    return str((sw.source.parent / sw.config.detector).resolve())
+
+
+def _groups(sw: Sweep, out: Path, todo: Sequence[tuple[int, int]], threads: int | None,
+            frames_only: bool = False) -> list[dict[str, Any]]:
     groups: dict[str, dict[str, Any]] = {}
     for i, f in todo:
         fr = sw.frames[i][f]
         key = dataset_key(fr["scenario"], sw.config.producer)
         g = groups.setdefault(key, {"out": str(out), "key": key, "scenario": fr["scenario"], "threads": threads,
-                                    "producer": sw.config.producer, "match": sw.config.match, "rows": []})
+                                    "producer": sw.config.producer, "match": sw.config.match, "rows": [],
+                                    "detector": _detector_dir(sw), "frames_only": frames_only})
         g["rows"].append({"point": i, "frame": f, "values": sw.points[i], "seed": fr["seed"],
                           "start_s": fr["start_s"], "nav": fr["scenario"]["nav"]})
     return list(groups.values())
 
 
 def run_sweep(path: str | Path, out: str | Path, *, sets: Iterable[str] = (), workers: int = 1,
-              max_points: int | None = None, force: bool = False, figures: bool = True) -> SweepResult:
+              max_points: int | None = None, force: bool = False, figures: bool = True,
+              frames_only: bool = False) -> SweepResult:
     """Run (or resume) a sweep into ``out``; see the module docstring.
 
     Parameters
@@ -491,6 +528,8 @@ def run_sweep(path: str | Path, out: str | Path, *, sets: Iterable[str] = (), wo
         Processes scoring datasets in parallel (1: in this process).
     max_points : int, optional
         Run only the first N points now (the rest on a later call).
+    frames_only : bool
+        Generate the frames and ``frames.csv`` only (for an external detector), score nothing.
     """
     t0 = time.perf_counter()
     if workers < 1:
@@ -498,11 +537,16 @@ def run_sweep(path: str | Path, out: str | Path, *, sets: Iterable[str] = (), wo
     if max_points is not None and max_points < 1:
         raise InputError(f"--max-points = {max_points!r}: expected a positive number of points")
     sw = load_sweep(path, sets)
+    det = _detector_dir(sw)
+    if det is not None and not frames_only and not Path(det).is_dir():
+        raise ConfigError(f"{sw.source}: detector = {sw.config.detector!r}: expected 'baseline' or a folder of "
+                          f"detection files ({det} is not a folder); --frames-only lists the frames to detect on")
     out = Path(out)
     _prepare_dir(out, sw.doc(), force=force)
     n = len(sw.points) if max_points is None else min(max_points, len(sw.points))
-    todo = [(i, f) for i in range(n) for f in range(sw.config.frames_per_point) if not _row_path(out, i, f).is_file()]
-    tasks = _groups(sw, out, todo, None if workers == 1 else max(1, (os.cpu_count() or 1) // workers))
+    todo = [(i, f) for i in range(n) for f in range(sw.config.frames_per_point)
+            if frames_only or not _row_path(out, i, f).is_file()]
+    tasks = _groups(sw, out, todo, None if workers == 1 else max(1, (os.cpu_count() or 1) // workers), frames_only)
     log.info("sweep %s: %d points, %d rows to score in %d datasets", sw.config.name, n, len(todo), len(tasks))
     if workers == 1 or len(tasks) <= 1:
         for t in tasks:
@@ -514,12 +558,16 @@ def run_sweep(path: str | Path, out: str | Path, *, sets: Iterable[str] = (), wo
         with ProcessPoolExecutor(max_workers=min(workers, len(tasks)), mp_context=mp.get_context("spawn")) as ex:
             for _ in ex.map(run_group, tasks):
                 pass
-    files = write_tables(out, sw, n)
+    files = [write_frame_list(out, sw, n)]
+    if frames_only:
+        return SweepResult(out, n, n * sw.config.frames_per_point, 0, time.perf_counter() - t0, files)
+    files += write_tables(out, sw, n)
     if figures:
         from .sweep_figures import contact_sheet, sweep_figures
 
         files += sweep_figures(out, sw.config)
-        files += contact_sheet(out, sw, n)
+        if sw.config.detector == "baseline":  # the sheet draws the baseline's detections
+            files += contact_sheet(out, sw, n)
     return SweepResult(out, n, n * sw.config.frames_per_point, len(todo), time.perf_counter() - t0, files)
 
 
@@ -566,6 +614,23 @@ def pooled(rows: list[dict[str, Any]]) -> dict[str, float]:
         v = v[np.isfinite(v)]
         out[k if k.endswith("median") else f"{k}_median"] = float(np.median(v)) if v.size else math.nan
     return out
+
+
+def write_frame_list(out: Path, sw: Sweep, n_points: int) -> Path:
+    """``frames.csv``: point, frame, swept values, seed, dataset key and image path (relative to
+    ``out``) of every generated frame."""
+    from lunarsim.datasets.writer import image_name
+
+    rows = []
+    for i in range(n_points):
+        for f, fr in enumerate(sw.frames[i]):
+            key = dataset_key(fr["scenario"], sw.config.producer)
+            img = Path("datasets") / key / image_name(0, fr["scenario"]["output"]["image_format"])
+            if (out / img).is_file():
+                rows.append({"point": i, "frame": f, **sw.points[i], "seed": fr["seed"], "dataset": key,
+                             "image": img.as_posix(), "detections": f"{key}/000000.json"})
+    _atomic_bytes(out / "frames.csv", _csv_bytes(rows))
+    return out / "frames.csv"
 
 
 def write_tables(out: Path, sw: Sweep, n_points: int) -> list[Path]:

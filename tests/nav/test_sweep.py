@@ -179,3 +179,37 @@ def test_set_override_error_names_field(tmp_path):
     with pytest.raises(ConfigError, match="frames_per_point"):
         load_sweep(sw, ["frames_per_point=0"])
 
+
+
+def test_external_detector_through_detection_files(tmp_path, capsys):
+    import lunarsim.datasets as lds
+    from lunarsim.nav.detections import CraterDetections
+
+    sw = write_sweep(tmp_path, frames_per_point=1)
+    out = tmp_path / "out"
+    dets = tmp_path / "mydet"
+    assert main(["sweep", str(sw), "-o", str(out), "--set", f"detector={dets}"]) == 2  # no such folder
+    assert "detector" in capsys.readouterr().err and not out.exists()
+    assert main(["sweep", str(sw), "-o", str(out), "--frames-only"]) == 0
+    listed = rows(out / "frames.csv")
+    assert len(listed) == 2 and not (out / "results.csv").exists()
+    for r in listed[:1]:  # "detect" perfectly: the labels themselves
+        assert (out / r["image"]).is_file()
+        lab = lds.open(out / "datasets" / r["dataset"])[0].labels
+        (dets / r["dataset"]).mkdir(parents=True)
+        CraterDetections.from_arrays(lab["u_px"], lab["v_px"], lab["a_px"], lab["b_px"]).write(dets / r["detections"])
+    assert main(["sweep", str(sw), "-o", str(out), "--set", f"detector={dets}", "--no-figures"]) == 2
+    err = capsys.readouterr().err
+    assert listed[1]["dataset"] in err, err  # the second frame has no detections yet: named
+    (dets / listed[1]["dataset"]).mkdir()  # and wrong ones for the second: every crater displaced
+    lab = lds.open(out / "datasets" / listed[1]["dataset"])[0].labels
+    CraterDetections.from_arrays(lab["u_px"] + 12, lab["v_px"], lab["a_px"], lab["b_px"]).write(
+        dets / listed[1]["detections"])
+    assert main(["sweep", str(sw), "-o", str(out), "--set", f"detector={dets}", "--no-figures"]) == 0
+    rs = rows(out / "results.csv")
+    assert float(rs[0]["detection_rate"]) == 1.0 and float(rs[0]["false_detection_rate"]) == 0.0
+    assert float(rs[1]["false_detection_rate"]) > 0.5
+    assert rs[0]["detect_time_s"] == ""  # an external detector's time is unknown
+    # the rows are the external detector's: the baseline may not resume into them
+    assert main(["sweep", str(sw), "-o", str(out), "--no-figures"]) == 2
+    assert "detector" in capsys.readouterr().err
