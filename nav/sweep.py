@@ -200,7 +200,12 @@ def _sha(obj: Any) -> str:
 
 
 def read_sweep_file(path: str | Path, sets: Iterable[str] = ()) -> tuple[SweepConfig, Path]:
-    """Read and validate a sweep YAML (``sets``: ``PATH=VALUE`` overrides of the sweep file)."""
+    """Read and validate a sweep YAML.
+
+    ``sets``: ``PATH=VALUE`` overrides of the sweep file (VALUE parsed as YAML), e.g.
+    ``frames_per_point=2`` or ``parameters.illumination.sun_elevation_deg.count=4`` (the
+    parameter's own dotted path sits between ``parameters.`` and the spec field).
+    """
     from lunarsim.config import format_validation_error, load_tree, parse_yaml
 
     path = Path(path)
@@ -209,10 +214,16 @@ def read_sweep_file(path: str | Path, sets: Iterable[str] = ()) -> tuple[SweepCo
         if "=" not in item:
             raise ConfigError(f"--set {item!r}: expected PATH=VALUE, e.g. frames_per_point=5")
         k, v = item.split("=", 1)
-        node = tree
         parts = k.strip().split(".")
+        if parts[0] == "parameters" and len(parts) > 2:  # parameters.<dotted path>.<values|range|count>
+            parts = ["parameters", ".".join(parts[1:-1]), parts[-1]]
+        elif parts[0] == "parameters" and len(parts) == 2:
+            parts = ["parameters", parts[1]]
+        node = tree
         for p in parts[:-1]:
-            node = node.setdefault(p, {})
+            if not isinstance(node.get(p), dict):
+                node[p] = {}
+            node = node[p]
         node[parts[-1]] = parse_yaml(v)
     try:
         return SweepConfig.model_validate(tree), path

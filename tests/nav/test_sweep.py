@@ -213,3 +213,5 @@ def test_external_detector_through_detection_files(tmp_path, capsys):
     # the rows are the external detector's: the baseline may not resume into them
     assert main(["sweep", str(sw), "-o", str(out), "--no-figures"]) == 2
     assert "detector" in capsys.readouterr().err
+    sw = load_sweep(sw, ["parameters.illumination.sun_elevation_deg.values=[10, 20, 30]", "frames_per_point=1"])
+    assert [p["illumination.sun_elevation_deg"] for p in sw.points] == [10, 20, 30]
