@@ -116,7 +116,8 @@ def _sweep(args: argparse.Namespace) -> int:
 
     try:
         res = run_sweep(args.sweep, args.output, sets=args.sets, workers=args.workers, max_points=args.max_points,
-                        force=args.force, figures=not args.no_figures, frames_only=args.frames_only)
+                        force=args.force, figures=not args.no_figures, frames_only=args.frames_only,
+                        scheduler=args.scheduler)
     except KeyboardInterrupt:
         raise Interrupted(f"interrupted; the rows scored so far are kept in {args.output}: run the same command "
                           "again to finish the sweep") from None
@@ -175,6 +176,8 @@ def add_parsers(sub) -> None:
                    help="override a field of the sweep file, e.g. --set frames_per_point=2 (repeatable)")
     w.add_argument("--workers", type=int, default=1, metavar="N", help="processes generating and scoring datasets "
                    "in parallel (default 1)")
+    w.add_argument("--scheduler", metavar="ADDR", help="Dask: 'local' starts a LocalCluster of --workers processes; "
+                   "tcp://host:port uses an existing cluster (workers must see DIR). Default: a local process pool")
     w.add_argument("--max-points", type=int, default=None, metavar="N", help="run only the first N points now")
     w.add_argument("--force", action="store_true", help="replace the results of another sweep in DIR")
     w.add_argument("--no-figures", action="store_true", help="tables only")

@@ -530,13 +530,17 @@ def _groups(sw: Sweep, out: Path, todo: Sequence[tuple[int, int]], threads: int 
 
 def run_sweep(path: str | Path, out: str | Path, *, sets: Iterable[str] = (), workers: int = 1,
               max_points: int | None = None, force: bool = False, figures: bool = True,
-              frames_only: bool = False) -> SweepResult:
+              frames_only: bool = False, scheduler: str | None = None) -> SweepResult:
     """Run (or resume) a sweep into ``out``; see the module docstring.
 
     Parameters
     ----------
     workers : int
-        Processes scoring datasets in parallel (1: in this process).
+        Processes generating and scoring datasets in parallel (1: in this process); with
+        ``scheduler="local"`` the size of the Dask LocalCluster.
+    scheduler : str, optional
+        ``None``: a local process pool; ``"local"``: a Dask LocalCluster; ``"tcp://host:port"``:
+        an existing Dask cluster (its workers must see ``out``). One task per dataset.
     max_points : int, optional
         Run only the first N points now (the rest on a later call).
     frames_only : bool
@@ -559,7 +563,9 @@ def run_sweep(path: str | Path, out: str | Path, *, sets: Iterable[str] = (), wo
             if frames_only or not _row_path(out, i, f).is_file()]
     tasks = _groups(sw, out, todo, None if workers == 1 else max(1, (os.cpu_count() or 1) // workers), frames_only)
     log.info("sweep %s: %d points, %d rows to score in %d datasets", sw.config.name, n, len(todo), len(tasks))
-    if workers == 1 or len(tasks) <= 1:
+    if scheduler is not None:
+        _run_dask(tasks, scheduler, workers)
+    elif workers == 1 or len(tasks) <= 1:
         for t in tasks:
             run_group(t)
     else:
@@ -580,6 +586,22 @@ def run_sweep(path: str | Path, out: str | Path, *, sets: Iterable[str] = (), wo
         if sw.config.detector == "baseline":  # the sheet draws the baseline's detections
             files += contact_sheet(out, sw, n)
     return SweepResult(out, n, n * sw.config.frames_per_point, len(todo), time.perf_counter() - t0, files)
+
+
+def _run_dask(tasks: list[dict[str, Any]], scheduler: str, workers: int) -> None:
+    from lunarsim.datasets.parallel import _Dask
+
+    if not tasks:
+        return
+    dask = _Dask(scheduler, workers)
+    try:
+        futures = dask.client.map(run_group, tasks, pure=False)
+        try:
+            dask.client.gather(futures)
+        finally:
+            dask.client.cancel(futures)
+    finally:
+        dask.close()
 
 
 # --------------------------------------------------------------------------- tables
