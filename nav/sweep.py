@@ -66,6 +66,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
+import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from lunarsim.errors import ConfigError, InputError, OutputError
@@ -224,7 +225,10 @@ def read_sweep_file(path: str | Path, sets: Iterable[str] = ()) -> tuple[SweepCo
             if not isinstance(node.get(p), dict):
                 node[p] = {}
             node = node[p]
-        node[parts[-1]] = parse_yaml(v)
+        try:
+            node[parts[-1]] = parse_yaml(v)
+        except yaml.YAMLError as e:
+            raise ConfigError(f"--set {item!r}: VALUE is not valid YAML ({getattr(e, 'problem', e)})") from None
     try:
         return SweepConfig.model_validate(tree), path
     except ValidationError as e:
