@@ -215,3 +215,23 @@ def test_external_detector_through_detection_files(tmp_path, capsys):
     assert "detector" in capsys.readouterr().err
     sw = load_sweep(sw, ["parameters.illumination.sun_elevation_deg.values=[10, 20, 30]", "frames_per_point=1"])
     assert [p["illumination.sun_elevation_deg"] for p in sw.points] == [10, 20, 30]
+
+
+def test_figure_curves_one_per_other_value_with_bootstrap_band():
+    from lunarsim.nav.sweep_figures import axis_label, curves
+
+    rng = np.random.default_rng(1)
+    rows_ = []
+    for alt in ("10", "50"):
+        for err in ("10", "100", "1000"):
+            for _ in range(6):
+                tp = int(rng.integers(3, 10)) if alt == "10" else 1
+                rows_.append({"e": err, "alt": alt, "tp": str(tp), "fn": "2", "fp": "1"})
+    c = curves(rows_, "e", ["alt"], "detection_rate")
+    assert sorted(c) == ["alt = 10", "alt = 50"]
+    xs, est, lo, hi = c["alt = 10"]
+    assert xs == ["10", "100", "1000"] and np.all(lo <= est) and np.all(est <= hi) and np.all(hi - lo > 0)
+    xs, est, lo, hi = c["alt = 50"]
+    assert np.allclose(est, 1 / 3) and np.allclose(lo, 1 / 3) and np.allclose(hi, 1 / 3)  # no spread, no band
+    assert axis_label("nav.matching.pose_error_m") == "pose error [m]"
+    assert axis_label("illumination.sun_elevation_deg") == "sun elevation [deg]"
