@@ -250,6 +250,13 @@ class MatchConfig(Section):
     """Fixes whose geometric dilution of precision - sqrt(trace of the position block of
     (J^T J)^-1), in units of range / focal length (the ground footprint of one pixel) - is
     above this get ``quality = "weak"`` (craters clustered or in a line)."""
+    centre_depth_fraction: float = Field(0.35, ge=0.0, le=1.0)
+    """The 3-D point a detected centre images: the rim centre lowered by this fraction of the
+    crater's current depth (a detector that locates the shaded bowl rather than the rim sees
+    a point below the rim plane; 0: the rim centre, as the labels give it). 0.35: the default
+    template detector, measured on the demo (its centres contract towards the principal point
+    as points 0.17-0.54 of the depth below the rim would; with 0.35 the fixes of the first 10
+    demo frames have mean NEES 3.85 instead of 16.2)."""
     max_sigma_px: float = Field(4.0, gt=0.0)
     """Fixes whose estimated pixel noise is above this are ``weak`` (a wrong hypothesis whose
     residuals are large), and the refinement's noise-following gate never grows past

@@ -328,6 +328,11 @@ def match_craters(detections: CraterDetections, geom, camera, pose_pred, *, posi
     r_pred_rot = pose_pred.site_from_cam
     c_pred = pose_pred.position_site
     x_site = geom.center_site
+    if cfg.centre_depth_fraction > 0 and geom.depth_to_diameter is not None:
+        # the point a detection's centre images: the rim centre lowered into the bowl
+        fresh_d = 2.0 * np.sqrt(geom.a_m * geom.b_m) / (1.0 if geom.crest_scale is None else geom.crest_scale)
+        depth = np.nan_to_num(geom.depth_to_diameter * fresh_d)
+        x_site = x_site - cfg.centre_depth_fraction * depth[:, None] * geom.up_site
     npair = cand_d.size
     a, b = _guided_pairs(rng, cfg.iterations, cand_d, cand_k, det_px, ell, tol, rng_m, position_sigma_m,
                          attitude_sigma_rad, cfg.search_k, radius_px=det_r)

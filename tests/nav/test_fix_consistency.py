@@ -200,3 +200,30 @@ def test_fix_quality_flags_large_noise_and_fixes_outside_the_prior():
     assert q == "weak" and "max_sigma_px" in why
     q, why = fix_quality(fit, 40, cfg, prior_offset_m=[450.0, 0.0, 0.0], prior_cov_m2=np.eye(3) * 1e4)
     assert q == "weak" and "max_prior_nees" in why
+
+
+@pytest.mark.parametrize("fraction", [0.0, 0.4])
+def test_detections_of_the_bowl_are_matched_to_a_point_below_the_rim(fraction):
+    # A detector that locates the shaded bowl images a point below the rim plane: at 3 km a
+    # 0.4 x depth offset (d/D 0.15) moves the fix ~6 m up (NEES ~37) unless
+    # the matcher takes the same point (centre_depth_fraction).
+    rng = np.random.default_rng(4)
+    g = crater_field(rng, 400, 2700.0)
+    dd = np.full(len(g), 0.15)
+    geom = CraterGeometry(g.ids, g.center_site, g.e1_site, g.e2_site, g.up_site, g.a_m, g.b_m, dd)
+    truth = Pose.from_view([0.0, 0.0, 0.0], 3000.0, math.radians(10.0), 0.3)
+    e = ellipse_from_conic(image_conics(geom, CAMERA, truth))
+    low = geom.center_site - 0.4 * (dd * 2 * geom.a_m)[:, None] * geom.up_site
+    uv = CAMERA.project_pinhole(truth.cam_from_site(low))
+    ok = np.isfinite(e["u"]) & CAMERA.in_image(uv) & (2 * np.sqrt(e["a"] * e["b"]) >= 8.0)
+    dets = CraterDetections.from_arrays(uv[ok, 0] + rng.normal(0, 0.3, ok.sum()), uv[ok, 1] + rng.normal(0, 0.3, ok.sum()),
+                                        e["a"][ok], e["b"][ok], e["angle"][ok])
+    pred = Pose(truth.site_from_cam, truth.position_site + [40.0, -30.0, 20.0])
+    res = match_craters(dets, geom, CAMERA, pred, position_sigma_m=100.0, attitude_sigma_rad=math.radians(0.1),
+                        config=MatchConfig(centre_depth_fraction=fraction), rng=2)
+    err = res.position_site - truth.position_site
+    nees = float(err @ np.linalg.solve(res.covariance[:3, :3], err))
+    if fraction == 0.4:
+        assert nees < 11.34  # chi2_3 at 99 %
+    else:
+        assert nees > 21.1 and abs(err[2]) > 3.0  # the rim centre is the wrong point (5.6 m high)
