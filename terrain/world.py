@@ -107,6 +107,22 @@ def _crest_heights(h: NDArray, x: NDArray, y: NDArray, res: float, c: NDArray, e
     return out
 
 
+def _points(lat_rad: ArrayLike, lon_rad: ArrayLike, world_map):
+    """Flattened float64 (lat, lon), unit vectors, map (X, Y) and the broadcast shape."""
+    lat, lon = np.broadcast_arrays(np.asarray(lat_rad, dtype=np.float64), np.asarray(lon_rad, dtype=np.float64))
+    shape = lat.shape
+    lat, lon = lat.ravel(), lon.ravel()
+    unit = latlon_to_pf(lat, lon, 0.0, radius_m=1.0)
+    X, Y = world_map.xy_from_unit(unit)
+    return lat, lon, unit, X, Y, shape
+
+
+def _site_of(unit: NDArray, radius_m: float) -> SiteFrame:
+    """The site frame at the mean direction of points (unit vectors)."""
+    centre = unit.mean(axis=0)
+    return SiteFrame.at_pf(centre / np.linalg.norm(centre) * radius_m)
+
+
 class World:
     """The terrain as a function of planet-fixed position.
 
@@ -547,20 +563,9 @@ class World:
         The same function as :meth:`patch` at that resolution (relief, DEM, craters with
         D >= lod_min_cells x resolution, stamped oldest first); boulders are not included.
         """
-        lat = np.asarray(lat_rad, dtype=np.float64)
-        lon = np.asarray(lon_rad, dtype=np.float64)
-        lat, lon = np.broadcast_arrays(lat, lon)
-        res = float(resolution_m)
-        if not (math.isfinite(res) and res > 0):
-            raise InputError(f"resolution_m = {resolution_m!r}: expected a finite number > 0 m")
-        self._ready()
-        shape = lat.shape
-        lat, lon = lat.ravel(), lon.ravel()
-        unit = latlon_to_pf(lat, lon, 0.0, radius_m=1.0)
-        X, Y = self.map.xy_from_unit(unit)
-        out = self.relief.at_points(X, Y, res, self._dem_res())
-        if self.dem is not None:
-            out = out + self.dem.at(lat, lon)
+        res = self._point_resolution(resolution_m)
+        lat, lon, unit, X, Y, shape = _points(lat_rad, lon_rad, self.map)
+        out = self._base_at(lat, lon, X, Y, res)
         if self.sfd is not None and lat.size:
             out = out + self._craters_at(unit, X, Y, res)
         return out.reshape(shape)
@@ -572,68 +577,72 @@ class World:
         are resolved once. The returned ``f(lat, lon)`` gives the same heights as
         ``height_at(lat, lon, resolution_m)``; points outside the region fall back to it.
         """
-        res = float(resolution_m)
-        if not (math.isfinite(res) and res > 0):
-            raise InputError(f"resolution_m = {resolution_m!r}: expected a finite number > 0 m")
-        self._ready()
-        lat, lon = (np.ravel(v).astype(np.float64) for v in np.broadcast_arrays(lat_rad, lon_rad))
-        if self.sfd is None or lat.size == 0:
+        res = self._point_resolution(resolution_m)
+        lat, _, unit, X, Y, _ = _points(lat_rad, lon_rad, self.map)
+        region = None
+        if self.sfd is not None and lat.size:
+            xy = popm.site_coords(_site_of(unit, self.radius_m), unit, self.radius_m)[:, :2]
+            pad = max(float(margin_m), 0.05 * float(np.max(xy.max(axis=0) - xy.min(axis=0))), 4.0 * res)
+            region = self._crater_region(unit, X, Y, res, pad)
+        if region is None:
             return lambda la, lo: self.height_at(la, lo, res)
-        unit = latlon_to_pf(lat, lon, 0.0, radius_m=1.0)
-        centre = unit.mean(axis=0)
-        site = SiteFrame.at_pf(centre / np.linalg.norm(centre) * self.radius_m)
-        xy = popm.site_coords(site, unit, self.radius_m)[:, :2]
-        lo_xy, hi_xy = xy.min(axis=0), xy.max(axis=0)
-        pad = max(float(margin_m), 0.05 * float(np.max(hi_xy - lo_xy)), 4.0 * res)
-        grid = popm._grid_for(np.stack([lo_xy - pad, hi_xy + pad]), max(res, 1e-3))
+        site, grid, stamp = region
         x0, y0, g, ncx, ncy = grid
-        X, Y = self.map.xy_from_unit(unit)
-        # the map box of the grid: the points' box widened by twice the pad (the map is
-        # locally isometric to well within 5 % over a region)
-        box = (X.min() - 2 * pad, X.max() + 2 * pad, Y.min() - 2 * pad, Y.max() + 2 * pad)
-        d_lod = max(self.config.craters.lod_min_cells * res, self.config.craters.d_min_m)
-        pop = self._lod_population(self.population(box, d_lod, self._d_max_stamped()), res)
-        if len(pop) == 0:
-            return lambda la, lo: self.height_at(la, lo, res)
-        cs = self.resolve(pop)
-        _, P, I, rows = self._lod_params(cs, np.arange(len(pop)), site, res)
-        ptr, idx = kernels.cell_lists(P, *grid)
-        tables = morph.basis_tables()
+        up = site.pf_from_site.apply([0.0, 0.0, 1.0])
 
         def at(lat_q: ArrayLike, lon_q: ArrayLike) -> NDArray[np.float64]:
-            la, lo = np.broadcast_arrays(np.asarray(lat_q, dtype=np.float64), np.asarray(lon_q, dtype=np.float64))
-            shape = la.shape
-            la, lo = la.ravel(), lo.ravel()
-            u = latlon_to_pf(la, lo, 0.0, radius_m=1.0)
-            Xq, Yq = self.map.xy_from_unit(u)
-            out = self.relief.at_points(Xq, Yq, res, self._dem_res())
-            if self.dem is not None:
-                out = out + self.dem.at(la, lo)
+            la, lo, u, Xq, Yq, shape = _points(lat_q, lon_q, self.map)
+            out = self._base_at(la, lo, Xq, Yq, res)
             pts = popm.site_coords(site, u, self.radius_m)
             inside = ((pts[:, 0] >= x0) & (pts[:, 0] < x0 + ncx * g) & (pts[:, 1] >= y0) & (pts[:, 1] < y0 + ncy * g)
-                      & (np.einsum("ij,j->i", u, centre / np.linalg.norm(centre)) > 0))
+                      & (u @ up > 0))
             if inside.any():
-                q = pts[inside]
-                cells = popm.point_cells(q[:, :2], grid)
-                out[inside] += kernels.stamp_points(q[:, 0], q[:, 1], q[:, 2], cells, P, I, tables, rows, ptr, idx)
+                out[inside] += stamp(pts[inside])
             if (~inside).any():
                 out[~inside] += self._craters_at(u[~inside], Xq[~inside], Yq[~inside], res)
             return out.reshape(shape)
 
         return at
 
-    def _craters_at(self, unit: NDArray, X: NDArray, Y: NDArray, res: float) -> NDArray[np.float64]:
+    def _point_resolution(self, resolution_m: float) -> float:
+        res = float(resolution_m)
+        if not (math.isfinite(res) and res > 0):
+            raise InputError(f"resolution_m = {resolution_m!r}: expected a finite number > 0 m")
+        self._ready()
+        return res
+
+    def _base_at(self, lat: NDArray, lon: NDArray, X: NDArray, Y: NDArray, res: float) -> NDArray[np.float64]:
+        """Relief (+ DEM) at points, without the stamped craters."""
+        out = self.relief.at_points(X, Y, res, self._dem_res())
+        return out + self.dem.at(lat, lon) if self.dem is not None else out
+
+    def _crater_region(self, unit: NDArray, X: NDArray, Y: NDArray, res: float, pad_m: float = 0.0):
+        """The craters a grid of cell ``res`` stamps around points (unit vectors, map X, Y),
+        resolved once: (site, cell grid over the points' site box widened by ``pad_m``,
+        stamp(points_site) -> crater heights), or None without craters. The map box is
+        widened by twice the pad (the map is locally isometric to well within 5 %)."""
         d_lod = max(self.config.craters.lod_min_cells * res, self.config.craters.d_min_m)
-        pop = self._lod_population(self.population((X.min(), X.max(), Y.min(), Y.max()), d_lod, self._d_max_stamped()), res)
-        out = np.zeros(X.size)
+        box = (X.min() - 2 * pad_m, X.max() + 2 * pad_m, Y.min() - 2 * pad_m, Y.max() + 2 * pad_m)
+        pop = self._lod_population(self.population(box, d_lod, self._d_max_stamped()), res)
         if len(pop) == 0:
-            return out
+            return None
         cs = self.resolve(pop)
-        centre = unit.mean(axis=0)
-        site = SiteFrame.at_pf(centre / np.linalg.norm(centre) * self.radius_m)
+        site = _site_of(unit, self.radius_m)
         _, P, I, rows = self._lod_params(cs, np.arange(len(pop)), site, res)
-        pts = popm.site_coords(site, unit, self.radius_m)
-        grid = popm._grid_for(pts[:, :2], max(res, 1e-3))
+        xy = popm.site_coords(site, unit, self.radius_m)[:, :2]
+        grid = popm._grid_for(np.stack([xy.min(axis=0) - pad_m, xy.max(axis=0) + pad_m]), max(res, 1e-3))
         ptr, idx = kernels.cell_lists(P, *grid)
-        cells = popm.point_cells(pts[:, :2], grid)
-        return kernels.stamp_points(pts[:, 0], pts[:, 1], pts[:, 2], cells, P, I, morph.basis_tables(), rows, ptr, idx)
+        tables = morph.basis_tables()
+
+        def stamp(pts: NDArray) -> NDArray[np.float64]:
+            cells = popm.point_cells(pts[:, :2], grid)
+            return kernels.stamp_points(pts[:, 0], pts[:, 1], pts[:, 2], cells, P, I, tables, rows, ptr, idx)
+
+        return site, grid, stamp
+
+    def _craters_at(self, unit: NDArray, X: NDArray, Y: NDArray, res: float) -> NDArray[np.float64]:
+        region = self._crater_region(unit, X, Y, res)
+        if region is None:
+            return np.zeros(X.size)
+        site, _, stamp = region
+        return stamp(popm.site_coords(site, unit, self.radius_m))
