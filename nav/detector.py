@@ -60,13 +60,9 @@ _EIGHT = np.ones((3, 3), dtype=bool)
 # -- preprocessing ----------------------------------------------------------------------------
 
 
-def normalise_image(image: np.ndarray, cfg: DetectorConfig) -> np.ndarray:
-    """Gray float32 image in [0, 1]: percentile stretch, then Gaussian denoising.
-
-    Parameters
-    ----------
-    image : (H, W) or (H, W, C) array, any numeric dtype (DN or radiance).
-    """
+def _gray_percentiles(image: np.ndarray, cfg: DetectorConfig) -> tuple[np.ndarray, bool, float, float]:
+    """(gray float32 image, all finite, lo, hi): the ``clip_percentiles`` points of an
+    (H, W) or (H, W, C) image, sampled every 4th pixel above 2^16 pixels."""
     img = np.asarray(image)
     if img.ndim == 3 and img.shape[2] in (3, 4):
         img = img[..., :3].mean(axis=2)
@@ -76,6 +72,17 @@ def normalise_image(image: np.ndarray, cfg: DetectorConfig) -> np.ndarray:
     sample = img[::4, ::4] if img.size > 1 << 16 else img
     finite = img.dtype.kind in "iub" or bool(np.isfinite(sample).all())
     lo, hi = np.percentile(sample if finite else sample[np.isfinite(sample)], cfg.clip_percentiles)
+    return img, finite, float(lo), float(hi)
+
+
+def normalise_image(image: np.ndarray, cfg: DetectorConfig) -> np.ndarray:
+    """Gray float32 image in [0, 1]: percentile stretch, then Gaussian denoising.
+
+    Parameters
+    ----------
+    image : (H, W) or (H, W, C) array, any numeric dtype (DN or radiance).
+    """
+    img, finite, lo, hi = _gray_percentiles(image, cfg)
     scale = 1.0 / (hi - lo) if hi > lo else 1.0
     out = np.subtract(img, np.float32(lo), dtype=np.float32)
     if not finite:
@@ -768,17 +775,9 @@ def log_shading(image: np.ndarray, cfg: DetectorConfig) -> np.ndarray:
     The log turns the albedo (maturity haloes, maria/highland units) and the exposure into
     additive terms the band-pass kernel removes, so the response measures shading.
     """
-    img = np.asarray(image)
-    if img.ndim == 3 and img.shape[2] in (3, 4):
-        img = img[..., :3].mean(axis=2)
-    if img.ndim != 2 or min(img.shape) < 8:
-        raise_shape(img.shape)
-    img = img.astype(np.float32, copy=False)
-    sample = img[::4, ::4] if img.size > 1 << 16 else img
-    finite = img.dtype.kind in "iub" or bool(np.isfinite(sample).all())
-    lo, hi = np.percentile(sample if finite else sample[np.isfinite(sample)], cfg.clip_percentiles)
+    img, finite, lo, hi = _gray_percentiles(image, cfg)
     if cfg.log_zero == "dark":  # the radiometric zero is 0 (DN offsets are small)
-        lo = min(0.0, float(lo))
+        lo = min(0.0, lo)
     out = np.subtract(img, np.float32(lo), dtype=np.float32)
     if not finite:
         np.nan_to_num(out, copy=False, nan=0.0)
