@@ -7,8 +7,7 @@ and ``sun_dir_cam_x/y/z`` in the record (nadir camera: image u = camera x, v = c
 
 from __future__ import annotations
 
-import numpy as np
-from nav_synthetic import make_frame
+from nav_synthetic import label_table, make_frame, sun_dir_cam
 
 from lunarsim.datasets.producer import FrameOutput
 
@@ -26,17 +25,9 @@ class NavSynthProducer:
     def produce(self, context, scenario, index: int) -> FrameOutput:
         az, el = 40.0 + 100.0 * index, 35.0 + 10.0 * index
         f = make_frame(seed=scenario.seed * 10 + index, size=(192, 192), n=10, az_deg=az, el_deg=el)
-        lab = f.labels(min_diameter_px=10.0)
-        n = f.u.size
-        labels = {
-            "crater_id": lab["crater_id"], "u_px": f.u, "v_px": f.v, "a_px": f.r, "b_px": f.r,
-            "angle_rad": np.zeros(n), "diameter_px": 2 * f.r, "rim_visible_fraction": np.ones(n),
-            "shadow_fraction": np.full(n, 0.3), "incidence_deg": np.full(n, 90.0 - el),
-            "range_m": np.full(n, 1000.0), "visible": np.ones(n, bool),
-        }
-        a, e = np.radians(az), np.radians(el)
+        labels = label_table(f, el, min_diameter_px=10.0)
         record = {"t_s": float(index), "exposure_s": 1e-3,
-                  "sun_dir_cam": [np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), -np.sin(e)]}
+                  "sun_dir_cam": sun_dir_cam(az, el)}
         return FrameOutput(image=f.image, tables={"labels": labels}, record=record)
 
     def produce_static(self, scenario):

@@ -108,3 +108,21 @@ def make_frame(seed=0, size=(256, 256), n=15, dmin=10.0, dmax=60.0, az_deg=30.0,
     dn = dn + rng.normal(0.0, noise * full, size)
     img = np.clip(np.round(dn), 0, full).astype(np.uint16)
     return SyntheticFrame(img, u, v, r, az, el, h)
+
+
+def label_table(f: SyntheticFrame, el_deg: float, min_diameter_px: float) -> dict:
+    """The frame's craters in the dataset label columns (circles, nadir, 1000 m range)."""
+    lab = f.labels(min_diameter_px=min_diameter_px)
+    n = f.u.size
+    return {
+        "crater_id": lab["crater_id"], "u_px": f.u, "v_px": f.v, "a_px": f.r, "b_px": f.r,
+        "angle_rad": np.zeros(n), "diameter_px": 2 * f.r, "rim_visible_fraction": np.ones(n),
+        "shadow_fraction": np.full(n, 0.3), "incidence_deg": np.full(n, 90.0 - el_deg),
+        "range_m": np.full(n, 1000.0), "visible": np.ones(n, bool),
+    }
+
+
+def sun_dir_cam(az_deg: float, el_deg: float) -> list[float]:
+    """Unit vector towards the Sun in the camera frame of a nadir camera (u = x, v = y)."""
+    a, e = np.radians(az_deg), np.radians(el_deg)
+    return [np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), -np.sin(e)]

@@ -8,8 +8,7 @@ change the frames; the craters and noise come from the scenario seed.
 
 from __future__ import annotations
 
-import numpy as np
-from nav_synthetic import make_frame
+from nav_synthetic import label_table, make_frame, sun_dir_cam
 
 from lunarsim.datasets.producer import FrameOutput
 
@@ -31,17 +30,9 @@ class SweepSynthProducer:
         noise = 0.01 + scenario.camera.sensor.read_noise_e / 1000.0
         f = make_frame(seed=scenario.seed % 2**32 + index, size=(size, size), n=6, dmin=8.0, dmax=20.0,
                        az_deg=az, el_deg=el, noise=noise)
-        lab = f.labels(min_diameter_px=8.0)
-        n = f.u.size
-        labels = {
-            "crater_id": lab["crater_id"], "u_px": f.u, "v_px": f.v, "a_px": f.r, "b_px": f.r,
-            "angle_rad": np.zeros(n), "diameter_px": 2 * f.r, "rim_visible_fraction": np.ones(n),
-            "shadow_fraction": np.full(n, 0.3), "incidence_deg": np.full(n, 90.0 - el),
-            "range_m": np.full(n, 1000.0), "visible": np.ones(n, bool),
-        }
-        a, e = np.radians(az), np.radians(el)
+        labels = label_table(f, el, min_diameter_px=8.0)
         record = {"t_s": scenario.trajectory.images.start_s + index, "exposure_s": 1e-3, "altitude_m": 1000.0,
-                  "sun_dir_cam": [np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), -np.sin(e)]}
+                  "sun_dir_cam": sun_dir_cam(az, el)}
         return FrameOutput(image=f.image, tables={"labels": labels}, record=record)
 
     def produce_static(self, scenario):
