@@ -25,6 +25,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "lunarsim.datasets.cli",
     "lunarsim.terrain.cli",
     "lunarsim.server.cli",
+    "lunarsim.report.cli",
 )
 
 EXIT_USAGE = 2

@@ -12,7 +12,7 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[2]
 SUBPACKAGES = ("lunarsim", "lunarsim.terrain", "lunarsim.render", "lunarsim.datasets", "lunarsim.nav",
-               "lunarsim.server")
+               "lunarsim.server", "lunarsim.report")
 
 
 @pytest.fixture(scope="module")
@@ -38,6 +38,7 @@ def test_wheel_lists_every_subpackage(wheel):
     assert "lunarsim/terrain/config.py" in names
     assert "lunarsim/datasets/demo.yaml" in names  # lunarsim demo needs its scenario
     assert "lunarsim/server/codec.py" in names
+    assert "lunarsim/report/build.py" in names
 
 
 def test_wheel_imports_every_subpackage(wheel, tmp_path):
