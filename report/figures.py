@@ -12,9 +12,12 @@ import math
 
 import numpy as np
 from matplotlib.figure import Figure as MplFigure
+from matplotlib.ticker import MaxNLocator
 
 #: Resolution of the figures the report draws [dots per inch].
 DPI = 110
+#: Crater rims drawn per frame of a contact sheet (the largest visible ones).
+MAX_LABELS = 40
 
 
 def png_bytes(fig: MplFigure) -> bytes:
@@ -40,7 +43,8 @@ def contact_sheet(frames: list[tuple[str, np.ndarray, list[dict[str, str]] | Non
     ----------
     frames : list of (title, image, labels)
         ``image`` is (H, W) float; ``labels`` the rows of the frame's label table (columns
-        ``u_px, v_px, a_px, b_px, angle_rad`` and optionally ``visible``) or None.
+        ``u_px, v_px, a_px, b_px, angle_rad`` and optionally ``visible``) or None. The
+        :data:`MAX_LABELS` largest visible rims of each frame are drawn.
     """
     from matplotlib.patches import Ellipse
 
@@ -51,20 +55,25 @@ def contact_sheet(frames: list[tuple[str, np.ndarray, list[dict[str, str]] | Non
     for i, (title, img, labels) in enumerate(frames):
         ax = fig.add_subplot(rows, cols, i + 1)
         ax.imshow(stretch(img), cmap="gray", vmin=0, vmax=1, interpolation="nearest")
-        for r in labels or []:
-            try:
-                u, v, a, b = (float(r[k]) for k in ("u_px", "v_px", "a_px", "b_px"))
-                ang = float(r.get("angle_rad") or 0.0)
-            except (KeyError, ValueError):
-                continue
-            if str(r.get("visible", "True")).lower() in ("false", "0"):
-                continue
+        for u, v, a, b, ang in _largest_rims(labels or []):
             ax.add_patch(Ellipse((u, v), 2 * a, 2 * b, angle=math.degrees(ang), fill=False,
                                  edgecolor="yellow", linewidth=0.8))
         ax.set_title(title, fontsize=8)
         ax.set_axis_off()
-    fig.suptitle("Example frames (crater labels in yellow)", fontsize=10)
+    fig.suptitle(f"Example frames (the {MAX_LABELS} largest visible labelled rims in yellow)", fontsize=10)
     return png_bytes(fig)
+
+
+def _largest_rims(labels: list[dict[str, str]]) -> list[tuple[float, ...]]:
+    rims = []
+    for r in labels:
+        try:
+            rim = tuple(float(r[k]) for k in ("u_px", "v_px", "a_px", "b_px")) + (float(r.get("angle_rad") or 0.0),)
+        except (KeyError, ValueError):
+            continue
+        if str(r.get("visible", "True")).lower() not in ("false", "0") and all(map(math.isfinite, rim)):
+            rims.append(rim)
+    return sorted(rims, key=lambda rim: -rim[2])[:MAX_LABELS]
 
 
 def lat_lon_deg(x: np.ndarray, y: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -107,6 +116,8 @@ def trajectory(t_s: np.ndarray, altitude_m: np.ndarray, *, lat_deg: np.ndarray |
         ax2.set_xlabel("east longitude [deg]")
         ax2.set_ylabel("latitude [deg]")
         ax2.set_title("ground track", fontsize=9)
+        ax2.ticklabel_format(useOffset=False)
+        ax2.xaxis.set_major_locator(MaxNLocator(4))
         ax2.grid(alpha=0.3)
         ax2.legend(fontsize=8)
     return png_bytes(fig)

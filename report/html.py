@@ -54,7 +54,7 @@ window.addEventListener('load', function () {
 
 
 #: Tables with more rows than this are shown collapsed (``<details>``), a click away.
-COLLAPSE_ROWS = 20
+COLLAPSE_ROWS = 25
 
 
 def data_uri(fig: Figure) -> str:
@@ -80,7 +80,7 @@ def table_html(t: Table, *, header: bool = True, cell_class: str = "") -> str:
             if t.truncated else "")
     table = (f'<div class="tablewrap"><table><caption>{escape(t.title)}</caption>\n{head}\n{body}\n'
              f"</table></div>{more}")
-    if len(t.rows) <= COLLAPSE_ROWS:
+    if len(t.rows) <= COLLAPSE_ROWS or not t.collapsible:
         return table
     return f"<details><summary>{escape(t.title)}: {len(t.rows)} rows</summary>{table}</details>"
 

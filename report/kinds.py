@@ -89,7 +89,8 @@ def figure_files(folder: Path, *, depth: int = 1) -> list[Path]:
         key = (p.parent, p.stem)
         if key not in found or rank[p.suffix.lower()] < rank[found[key].suffix.lower()]:
             found[key] = p
-    return sorted(found.values(), key=lambda p: (len(p.relative_to(folder).parts), str(p)))
+    order = {stem: i for i, stem in enumerate(CAPTIONS)}
+    return sorted(found.values(), key=lambda p: (len(p.relative_to(folder).parts), order.get(p.stem, len(order)), str(p)))
 
 
 def _files(folder: Path, depth: int) -> list[Path]:
@@ -333,7 +334,7 @@ def score_section(src: Sources, folder: Path) -> Section:
     """A ``lunarsim score`` results folder: metrics per setting, identification, frames, plots."""
     doc = src.read_json(folder / "summary.json")
     doc = doc if isinstance(doc, dict) else {}
-    sec = Section("score", f"Scores {Path(str(doc.get('dataset') or folder.name)).name}", folder)
+    sec = Section("score", f"Scores {folder.name} ({doc.get('detector') or 'detector ?'})", folder)
     sec.facts = [("path", str(folder)), ("dataset", fmt_cell(doc.get("dataset"))),
                  ("detector", fmt_cell(doc.get("detector")))]
     summ = doc.get("summary")
@@ -342,7 +343,9 @@ def score_section(src: Sources, folder: Path) -> Section:
     for key, title in (("identification", "Identification and position fixes"), ("matching", "Matching"),
                        ("thresholds", "Thresholds"), ("rules", "Scoring rules")):
         if isinstance(doc.get(key), dict):
-            sec.tables.append(kv_table(f"{title} (summary.json: {key})", flatten(doc[key], limit=60), "summary.json"))
+            t = kv_table(f"{title} (summary.json: {key})", flatten(doc[key], limit=60), "summary.json")
+            sec.tables.append(t if key != "identification" else Table(t.title, t.columns, t.rows, t.total_rows,
+                                                                       t.source, collapsible=False))
     for name in ("frames.csv", "identification.csv"):
         if (folder / name).is_file():
             sec.tables.append(src.csv_table(folder / name, folder))
@@ -357,7 +360,7 @@ def matrix_table(title: str, doc: dict[str, dict[str, Any]], source: str | None 
     for v in doc.values():
         keys += [k for k, x in v.items() if k not in keys and not isinstance(x, (dict, list))]
     rows = [[k] + [fmt_cell(doc[c].get(k, "")) for c in cols] for k in keys]
-    return Table(title, ["metric", *cols], rows, total_rows=len(rows), source=source)
+    return Table(title, ["metric", *cols], rows, total_rows=len(rows), source=source, collapsible=False)
 
 
 # ----------------------------------------------------------------------------- terrain
@@ -376,9 +379,7 @@ def terrain_section(src: Sources, folder: Path) -> Section:
     if (folder / "patch.json").is_file():
         patch = src.read_json(folder / "patch.json")
         if isinstance(patch, dict):
-            sec.facts += [(k, fmt_cell(patch[k]) if not isinstance(patch[k], list) else
-                           ", ".join(fmt_cell(x) for x in patch[k])) for k in ("shape", "resolution_m", "lod", "seed")
-                          if k in patch]
+            sec.facts += [(k, fmt_cell(patch[k])) for k in ("shape", "resolution_m", "lod", "seed") if k in patch]
             if "seed" in patch:
                 sec.seeds = {"root": patch["seed"]}
     if (folder / "terrain_stats.json").is_file():

@@ -59,6 +59,8 @@ class Table:
         Rows of the source table (more than ``len(rows)`` when it was cut short).
     source : str or None
         The file it was read from, relative to its input folder.
+    collapsible : bool
+        Whether a long table may be shown collapsed (False for the key results).
     """
 
     title: str
@@ -66,6 +68,7 @@ class Table:
     rows: list[list[str]]
     total_rows: int = -1
     source: str | None = None
+    collapsible: bool = True
 
     @property
     def truncated(self) -> bool:

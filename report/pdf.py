@@ -38,18 +38,26 @@ def _title_page(title: str, sections: list[Section], prov: dict[str, Any]) -> Mp
 
 
 def _figure_page(fig: Figure, number: int) -> MplFigure:
+    """A page with the figure at the top (full width, its aspect kept) and the caption under it."""
     page = MplFigure(figsize=PAGE_IN)
-    caption = "\n".join(textwrap.wrap(f"Figure {number}. {fig.caption}", 100))
-    page.text(0.07, 0.06, caption, fontsize=9, va="top")
-    ax = page.add_axes((0.05, 0.09, 0.9, 0.86))
-    ax.set_axis_off()
+    img = None
     if fig.raster:
         import matplotlib.image as mpimg
 
         img = mpimg.imread(io.BytesIO(fig.data), format="jpeg" if fig.mime == "image/jpeg" else "png")
+    w_in, h_in = PAGE_IN
+    aspect = img.shape[0] / img.shape[1] if img is not None else 0.5
+    height = min(0.9 * w_in * aspect / h_in, 0.8)  # axes height as a fraction of the page
+    width = height * h_in / (aspect * w_in)
+    top = 0.95
+    ax = page.add_axes(((1 - width) / 2, top - height, width, height))
+    ax.set_axis_off()
+    if img is not None:
         ax.imshow(img, interpolation="antialiased", cmap="gray" if img.ndim == 2 else None)
     else:
         ax.text(0.5, 0.5, f"{fig.mime} figure: shown in index.html only", ha="center", va="center")
+    caption = "\n".join(textwrap.wrap(f"Figure {number}. {fig.caption}", 100))
+    page.text(0.07, top - height - 0.015, caption, fontsize=9, va="top")
     return page
 
 

@@ -117,6 +117,10 @@ def fmt_cell(v: Any) -> str:
         return str(v)
     if isinstance(v, float):
         return f"{v:.4g}" if math.isfinite(v) else str(v)
+    if isinstance(v, dict):
+        return ", ".join(f"{k}={fmt_cell(x)}" for k, x in v.items())
+    if isinstance(v, (list, tuple)):
+        return ", ".join(fmt_cell(x) for x in v)
     s = str(v)
     if not s or s.lstrip("+-").isdigit():
         return s

@@ -293,3 +293,18 @@ def test_no_browser_is_a_clear_error(tmp_path, report, monkeypatch):
 
     with pytest.raises(BackendError, match="chromium not installed"):
         check_in_browser(report / "index.html")
+
+
+def test_report_imports_no_renderer(inputs, tmp_path):
+    """The report reads files only: building one loads neither lunarsim.render nor Mitsuba."""
+    import subprocess
+    import sys
+
+    code = ("import sys; from lunarsim.report import build_report; "
+            "build_report(sys.argv[1:-1], sys.argv[-1]); "
+            "bad = [m for m in sys.modules if m.startswith(('lunarsim.render', 'mitsuba', 'drjit'))]; "
+            "assert not bad, bad; print('ok')")
+    r = subprocess.run([sys.executable, "-c", code, *map(str, inputs), str(tmp_path / "r")],
+                       capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == "ok"
