@@ -124,6 +124,16 @@ def make_terrain(root: Path) -> Path:
     return root
 
 
+def make_sensor(root: Path) -> Path:
+    """As ``lunarsim sensor characterize`` writes it."""
+    write_json(root / "results.json", {"standard": "EMVA 1288 (photon transfer method), lunarsim simulation",
+                                       "system_gain_dn_per_e": 0.25, "read_noise_e": 12.0,
+                                       "levels_dn": list(range(50))})
+    png(root / "photon_transfer.png", 8)
+    png(root / "snr.png", 9)
+    return root
+
+
 def make_montecarlo(root: Path) -> Path:
     """A result kind the report does not know: summary.json, a CSV and PNG + SVG figures."""
     write_json(root / "summary.json", {"runs": 20, "position_error_m": {"median": 12.5, "p90": 40.0}, "seed": 99,
@@ -138,12 +148,12 @@ def make_montecarlo(root: Path) -> Path:
 def inputs(tmp_path_factory) -> list[Path]:
     tmp = tmp_path_factory.mktemp("inputs")
     return [make_dataset(tmp / "ds"), make_score(tmp / "score"), make_sweep(tmp / "sweep"),
-            make_terrain(tmp / "terrain"), make_montecarlo(tmp / "mc")]
+            make_terrain(tmp / "terrain"), make_montecarlo(tmp / "mc"), make_sensor(tmp / "sensor")]
 
 
 #: Figures each input contributes: dataset (contact sheet, trajectory, sensors), score, sweep
-#: (the PDF copy is skipped), terrain, Monte Carlo (PNG + SVG).
-N_FIGURES = 3 + 1 + 1 + 2 + 2
+#: (the PDF copy is skipped), terrain, Monte Carlo (PNG + SVG), sensor.
+N_FIGURES = 3 + 1 + 1 + 2 + 2 + 2
 
 
 @pytest.fixture(scope="module")
@@ -154,7 +164,7 @@ def report(inputs, tmp_path_factory):
 
 
 def test_kinds_are_recognised(inputs):
-    assert [recognise(p) for p in inputs] == ["dataset", "score", "sweep", "terrain", "results"]
+    assert [recognise(p) for p in inputs] == ["dataset", "score", "sweep", "terrain", "results", "sensor"]
 
 
 def test_html_has_every_figure_table_and_section(report, inputs):
@@ -165,7 +175,7 @@ def test_html_has_every_figure_table_and_section(report, inputs):
     assert {m for m, _ in imgs} == {"image/png", "image/svg+xml"}
     embedded = {hashlib.sha256(base64.b64decode(b)).hexdigest() for _, b in imgs}
     for f in ("score/rates_vs_size.png", "sweep/figures/a_detection_matching.png", "terrain/shaded.png",
-              "terrain/sfd_cumulative.png", "mc/errors.png", "mc/nees.svg"):
+              "terrain/sfd_cumulative.png", "mc/errors.png", "mc/nees.svg", "sensor/snr.png"):
         p = inputs[0].parent / f
         assert hashlib.sha256(p.read_bytes()).hexdigest() in embedded, f  # byte-identical
     for s in range(1, len(inputs) + 1):  # table of contents -> sections
@@ -176,6 +186,7 @@ def test_html_has_every_figure_table_and_section(report, inputs):
     assert "<th>metric</th><th>all</th><th>visible</th>" in page
     assert re.search(r"<td[^>]*>detection_rate</td><td[^>]*>0.75</td><td[^>]*>0.8125</td>", page)
     assert "showing 10 of 15 rows of catalog.csv" in page
+    assert "Photon transfer curve (EMVA 1288)" in page and re.search(r"<td[^>]*>read_noise_e</td><td[^>]*>12</td>", page)
     assert "http://" not in page.replace("http://www.w3.org/2000/svg", "") and "https://" not in page
     assert "a_detection_matching.pdf" not in page
 
