@@ -99,8 +99,9 @@ def section_html(sec: Section, first_figure: int) -> str:
     if sec.facts:
         parts.append(table_html(Table("Summary", ["", ""], [[k, v] for k, v in sec.facts]), header=False))
     parts += [f'<p class="note">{escape(n)}</p>' for n in sec.notes]
-    parts += [table_html(t) for t in sec.tables]
-    parts += [figure_html(f, first_figure + i) for i, f in enumerate(sec.figures)]
+    tables = [table_html(t) for t in sec.tables]
+    figures = [figure_html(f, first_figure + i) for i, f in enumerate(sec.figures)]
+    parts += figures + tables if sec.figures_first else tables + figures
     parts.append("</section>")
     return "\n".join(parts)
 

@@ -141,11 +141,11 @@ def dataset_section(src: Sources, folder: Path) -> Section:
                          "expected a lunarsim dataset manifest (format 'lunarsim-dataset')")
     sc = m.get("scenario") or {}
     sec = Section("dataset", f"Dataset {m.get('name') or folder.name}", folder, scenario=sc or None,
-                  versions=_sort_versions(m.get("versions")), seeds=_seeds(m.get("seeds")))
+                  versions=_sort_versions(m.get("versions")), seeds=_seeds(m.get("seeds")), figures_first=True)
     sec.facts = _dataset_facts(m, folder)
     cam = sc.get("camera") or {}
     if cam:
-        sec.tables.append(kv_table("Camera", [(k, v) for k, v in flatten(cam) if not k.startswith("sensor.")][:40]))
+        sec.tables.append(kv_table("Camera", [(k, v) for k, v in flatten(cam) if not k.startswith("sensor.") and v][:40]))
     traj = sc.get("trajectory") or {}
     if traj:
         sec.tables.append(kv_table("Trajectory", flatten(traj, limit=40)))
@@ -374,7 +374,7 @@ def is_terrain(folder: Path) -> bool:
 def terrain_section(src: Sources, folder: Path) -> Section:
     """A ``lunarsim terrain [--plots]`` folder: the patch, its measured statistics (SFD, d/D,
     slopes, Hurst exponent) and the figures."""
-    sec = Section("terrain", f"Terrain {folder.name}", folder)
+    sec = Section("terrain", f"Terrain {folder.name}", folder, figures_first=True)
     sec.facts = [("path", str(folder))]
     if (folder / "patch.json").is_file():
         patch = src.read_json(folder / "patch.json")
@@ -411,7 +411,7 @@ def is_sensor(folder: Path) -> bool:
 def sensor_section(src: Sources, folder: Path) -> Section:
     """A ``lunarsim sensor characterize`` folder: EMVA 1288 results and their curves."""
     doc = src.read_json(folder / "results.json")
-    sec = Section("sensor", f"Sensor characterisation {folder.name}", folder)
+    sec = Section("sensor", f"Sensor characterisation {folder.name}", folder, figures_first=True)
     sec.facts = [("path", str(folder))]
     if isinstance(doc, dict):
         sec.facts.append(("standard", fmt_cell(doc.get("standard"))))

@@ -108,6 +108,8 @@ class Section:
         Seeds recorded by the producer (``root`` and whatever else it lists).
     notes : list of str
         Anything the reader should know (files skipped, tables cut short).
+    figures_first : bool
+        Show the figures before the tables (pictures are the point of the section).
     index : int
         Position in the report (1-based), set by the builder.
     """
@@ -122,6 +124,7 @@ class Section:
     versions: dict[str, str] = field(default_factory=dict)
     seeds: dict[str, Any] = field(default_factory=dict)
     notes: list[str] = field(default_factory=list)
+    figures_first: bool = False
     index: int = 0
 
     @property
