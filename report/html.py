@@ -128,7 +128,8 @@ def provenance_html(sections: list[Section], prov: dict[str, Any]) -> str:
     files = prov["files"]
     parts.append(table_html(Table(f"Input files read ({len(files)}), SHA-256 of their bytes",
                                   ["file", "bytes", "sha256"],
-                                  [[str(f.path), str(f.bytes), f.sha256] for f in files]), cell_class="hash"))
+                                  [[str(f.path), str(f.bytes), f.sha256] for f in files], collapsible=False),
+                            cell_class="hash"))
     parts.append("</section>")
     return "\n".join(parts)
 
