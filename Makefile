@@ -15,7 +15,7 @@ $(STAMP): pyproject.toml Makefile
 	# Check that drjit will get a libLLVM >= 17 (the wheel's, else the system's).
 	$(BIN)/lunarsim doctor --require-llvm
 	# Headless Chromium for the report's browser test (skipped without it); only as root.
-	-command -v chromium >/dev/null || (command -v apt-get >/dev/null && [ "$$(id -u)" = 0 ] && apt-get install -y --no-install-recommends chromium) || true
+	-command -v chromium >/dev/null || (command -v apt-get >/dev/null && [ "$$(id -u)" = 0 ] && (apt-get install -y --no-install-recommends chromium || (apt-get update -qq && apt-get install -y --no-install-recommends chromium))) || true
 	touch $(STAMP)
 
 lint: $(STAMP)
