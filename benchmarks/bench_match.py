@@ -1,12 +1,28 @@
-"""Crater matching + absolute fix: milliseconds per 1024 x 1024 frame (median after warm-up).
+"""Crater matching + absolute fix: seconds per frame (median after warm-up).
 
-Synthetic crater fields (the generator of ``tests/nav/test_matching_pose.py``) seen by a 60 deg
-camera; the predicted pose is off by 100 m and 1 deg. Prints time, matches, candidates and the
-position error in ground pixels. Run: ``.venv/bin/python benchmarks/bench_match.py``.
+Two modes:
+
+* ``DATASET`` given: the frames of a lunarsim dataset (e.g. ``lunarsim demo``'s
+  ``OUT/dataset``), detected once with the baseline detector of the dataset's nav section,
+  then matched as ``lunarsim score --match`` does (:func:`lunarsim.nav.evaluate.match_frame`:
+  perturbed true pose, the dataset's catalog);
+* no dataset: synthetic crater fields (the generator of ``tests/nav/test_matching_pose.py``)
+  seen by a 60 deg 1024^2 camera, the predicted pose off by 100 m and 1 deg.
+
+Prints per frame the detections, candidates, matches and time, and the median. ``--save
+FILE`` writes the per-frame times and results (matched pairs, fix, covariance) as JSON;
+``--baseline FILE`` compares with such a file: speed-up of the medians and whether every
+frame's accepted matches and fix are the same. Run the baseline with the code before a change,
+e.g. from another worktree's environment with this script.
+
+    .venv/bin/python benchmarks/bench_match.py [DATASET] [--frames N] [--repeat 3]
+        [--save after.json] [--baseline before.json]
 """
 
 from __future__ import annotations
 
+import argparse
+import json
 import math
 import os
 import statistics
@@ -17,15 +33,68 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests" / "nav"))
 
 import numpy as np  # noqa: E402
-from test_matching_pose import crater_field, observe, perturbed  # noqa: E402
-
-from lunarsim.nav.matching import match_craters  # noqa: E402
-from lunarsim.render.camera import Camera, Pose  # noqa: E402
 
 
-def main(repeat: int = 7) -> None:
-    print(f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores")
+def _record(res, dets_n: int, times: list[float], err_m: float) -> dict:
+    return {"detections": dets_n, "candidates": int(res.n_candidates), "matches": int(res.n_matches),
+            "time_s": statistics.median(times), "times_s": times, "success": bool(res.success),
+            "quality": res.quality, "reason": res.reason,
+            "pairs": [[int(d), int(k)] for d, k in zip(res.det_index, res.catalog_index, strict=True)],
+            "position_site": None if res.position_site is None else [float(x) for x in res.position_site],
+            "covariance": None if res.covariance is None else np.asarray(res.covariance).tolist(),
+            "position_error_m": err_m}
+
+
+def _timed(fn, repeat: int):
+    fn()  # warm-up
+    ts, out = [], None
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        out = fn()
+        ts.append(time.perf_counter() - t0)
+    return out, ts
+
+
+def dataset_frames(path: str, frames: int | None, repeat: int) -> list[dict]:
+    """Per-frame records of matching the frames of the dataset at ``path``."""
+    from lunarsim.datasets import open_dataset
+    from lunarsim.nav.detector import BaselineDetector
+    from lunarsim.nav.evaluate import _CatalogPf, frame_meta, match_frame
+    from lunarsim.render.camera import Camera
+
+    ds = open_dataset(path)
+    cfg = ds.scenario.nav
+    det = BaselineDetector(cfg.detector)
+    catalog_pf = _CatalogPf(ds.crater_catalog(), ds.scenario.render.label_min_depth_to_diameter)
+    camera = Camera.from_config(ds.scenario.camera)
+    pe, ae = cfg.matching.pose_error_m, cfg.matching.attitude_error_deg
+    out = []
+    for pos in range(len(ds) if frames is None else min(frames, len(ds))):
+        frame = ds[pos]
+        dets = det.detect(frame.image, frame_meta(frame.record, ds.scenario))
+
+        def run(dets=dets, frame=frame):
+            return match_frame(dets, frame.record, catalog_pf, camera, cfg, ds.scenario.seed, frame.index,
+                               pose_error_m=pe, attitude_error_deg=ae)
+
+        (res, p_true), ts = _timed(run, repeat)
+        err = float(np.linalg.norm(res.position_site - p_true)) if res.success else math.nan
+        out.append({"frame": int(frame.index), **_record(res, len(dets), ts, err)})
+        print(f"  frame {frame.index:3d}: {len(dets):4d} detections, {res.n_candidates:5d} candidates, "
+              f"{res.n_matches:4d} matches ({res.reason or res.quality}), error {err:7.2f} m, "
+              f"{1e3 * statistics.median(ts):7.1f} ms", flush=True)
+    return out
+
+
+def synthetic_frames(repeat: int) -> list[dict]:
+    """Per-frame records of matching two synthetic 1024^2 frames (1500 and 3000 craters)."""
+    from test_matching_pose import crater_field, observe, perturbed
+
+    from lunarsim.nav.matching import match_craters
+    from lunarsim.render.camera import Camera, Pose
+
     cam = Camera.from_fov(1024, 1024, math.radians(60.0))
+    out = []
     for seed, alt, off, n in ((0, 5000.0, 0.0, 1500), (1, 3000.0, 30.0, 3000)):
         rng = np.random.default_rng(seed)
         geom = crater_field(rng, n=n, half_m=1.5 * alt)
@@ -37,19 +106,52 @@ def main(repeat: int = 7) -> None:
             return match_craters(dets, geom, cam, pred, position_sigma_m=100.0,
                                  attitude_sigma_rad=math.radians(1.0), rng=seed)
 
-        run()
-        ts, cs = [], []
-        for _ in range(repeat):
-            t0, c0 = time.perf_counter(), time.process_time()
-            res = run()
-            ts.append(time.perf_counter() - t0)
-            cs.append(time.process_time() - c0)
-        gsd = alt / math.cos(math.radians(off)) / cam.fx
+        res, ts = _timed(run, repeat)
         err = float(np.linalg.norm(res.position_site - truth.position_site)) if res.success else math.nan
-        print(f"alt {alt:.0f} m off-nadir {off:.0f} deg: {len(dets)} detections, {len(geom)} catalog craters, "
-              f"{res.n_candidates} candidates, {res.n_matches} matches; "
-              f"{1e3 * statistics.median(ts):.1f} ms wall, {1e3 * statistics.median(cs):.1f} ms cpu; "
-              f"position error {err:.2f} m = {err / gsd:.2f} ground px")
+        out.append({"frame": seed, **_record(res, len(dets), ts, err)})
+        print(f"  alt {alt:.0f} m off-nadir {off:.0f} deg: {len(dets)} detections, {len(geom)} catalog craters, "
+              f"{res.n_candidates} candidates, {res.n_matches} matches, error {err:.2f} m, "
+              f"{1e3 * statistics.median(ts):.1f} ms", flush=True)
+    return out
+
+
+def compare(rows: list[dict], base: list[dict]) -> None:
+    """Print the speed-up of the median time and the frames whose results differ."""
+    by = {r["frame"]: r for r in base}
+    same, diff = 0, []
+    for r in rows:
+        b = by.get(r["frame"])
+        if b is None:
+            continue
+        eq = r["pairs"] == b["pairs"] and r["success"] == b["success"] and r["quality"] == b["quality"]
+        if eq and r["position_site"] is not None:
+            eq = np.allclose(r["position_site"], b["position_site"], rtol=0, atol=1e-6) and np.allclose(
+                r["covariance"], b["covariance"], rtol=1e-6, atol=1e-12)
+        same += eq
+        if not eq:
+            diff.append(r["frame"])
+    t, tb = (statistics.median(x["time_s"] for x in rs) for rs in (rows, [by[r["frame"]] for r in rows if r["frame"] in by]))
+    print(f"baseline median {1e3 * tb:.1f} ms -> {1e3 * t:.1f} ms ({tb / t:.1f}x); "
+          f"{same} frames with the same matches and fix, differing: {diff or 'none'}")
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("dataset", nargs="?", help="dataset directory (default: synthetic frames)")
+    p.add_argument("--frames", type=int, help="first N frames of the dataset")
+    p.add_argument("--repeat", type=int, default=3, help="timed runs per frame after one warm-up")
+    p.add_argument("--save", help="write the per-frame records to this JSON file")
+    p.add_argument("--baseline", help="JSON file of an earlier --save to compare with")
+    a = p.parse_args(argv)
+    print(f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores")
+    rows = dataset_frames(a.dataset, a.frames, a.repeat) if a.dataset else synthetic_frames(a.repeat)
+    ts = [r["time_s"] for r in rows]
+    print(f"median {1e3 * statistics.median(ts):.1f} ms per frame over {len(rows)} frames "
+          f"(max {1e3 * max(ts):.1f} ms); load average {os.getloadavg()[0]:.2f}")
+    if a.save:
+        Path(a.save).write_text(json.dumps(rows, indent=1))
+    if a.baseline:
+        compare(rows, json.loads(Path(a.baseline).read_text()))
 
 
 if __name__ == "__main__":

@@ -128,20 +128,78 @@ class MatchResult:
         return CraterDetections(**t)
 
 
-def _pinhole_predictions(geom, camera, pose):
-    """Predicted ellipse centre, projected 3-D centre, radius [px] and range [m] (pinhole)."""
+def _pinhole_predictions(geom, camera, pose, keep=None):
+    """Predicted ellipse centre, projected 3-D centre, radius [px] and range [m] (pinhole).
+
+    ``keep`` : (K,) bool, optional
+        Craters whose image conic is computed; the others get NaN ellipses and ``ok`` False
+        (their centres and ranges are still given).
+    """
     from lunarsim.render.labels import ellipse_from_conic, image_conics
 
     p_cam = pose.cam_from_site(geom.center_site)
     rng_m = np.linalg.norm(p_cam, axis=1)
     front = p_cam[:, 2] > 0
     ctr = camera.project_pinhole(p_cam)
+    sub = geom if keep is None else geom.subset(np.flatnonzero(keep))
     with np.errstate(invalid="ignore", divide="ignore"):
-        e = ellipse_from_conic(image_conics(geom, camera, pose))
+        e = ellipse_from_conic(image_conics(sub, camera, pose))
     ell = np.stack([e["u"], e["v"]], 1)
     r = np.sqrt(e["a"] * e["b"])
+    if keep is not None:
+        ell_all, r_all = np.full((len(geom), 2), np.nan), np.full(len(geom), np.nan)
+        ell_all[keep], r_all[keep] = ell, r
+        ell, r = ell_all, r_all
     ok = front & np.all(np.isfinite(ell), axis=1) & np.isfinite(r) & np.all(np.isfinite(ctr), axis=1)
     return ell, ctr, r, rng_m, ok
+
+
+def _may_be_searched(geom, camera, pose, margin_px: np.ndarray, min_diameter_px: float) -> np.ndarray:
+    """(K,) bool: craters that can pass the search-space test (a superset of those that do).
+
+    A rim point X = C + D (|D| <= A, A the larger semi-axis) images within
+    ``B = f A (1 + |c_xy| / c_z) / (c_z - A)`` pixels of the image of the centre C (camera
+    coordinates c, c_z > A), so the rim's image ellipse - its centre, and its semi-axes - lie
+    within B of it. Craters whose centre image is farther than ``margin + B`` outside the image,
+    or with ``2 B`` below ``min_diameter_px``, are left out before their conics are computed;
+    craters with c_z <= A are kept (no bound: the exact test decides).
+    """
+    c = pose.cam_from_site(geom.center_site)
+    a = np.maximum(geom.a_m, geom.b_m)
+    f = max(camera.fx, camera.fy)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        near = ~(c[:, 2] > 1.001 * a + 1e-9)
+        zc = np.where(near, 1.0, c[:, 2])
+        b = f * a * (1.0 + np.hypot(c[:, 0], c[:, 1]) / zc) / np.where(near, 1.0, zc - a)
+        u, v = camera.fx * c[:, 0] / zc + camera.cx, camera.fy * c[:, 1] / zc + camera.cy
+        g = margin_px + b + 1.0
+        inside = (u > -g) & (u < camera.width - 1 + g) & (v > -g) & (v < camera.height - 1 + g)
+    return near | (inside & (2.0 * b + 1.0 >= min_diameter_px))
+
+
+def _candidates(det_px, det_r, ell, r_pred, search_px, ratio_max: float):
+    """Candidate correspondences: pairs (detection i, crater j) with
+    ``|det_i - ell_j| < search_px_j + det_r_i / 2`` and radius ratio within ``ratio_max``.
+
+    Found with a k-d tree over the predicted centres (a ball of the largest reach per
+    detection), then tested with the exact expressions. Returns ``(cand_d, cand_j)`` sorted by
+    detection, then crater (the order of ``np.nonzero`` on the dense test).
+    """
+    from scipy.spatial import cKDTree
+
+    if len(ell) == 0 or len(det_px) == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    reach = float(np.max(search_px)) + 0.5 * det_r
+    lists = cKDTree(ell).query_ball_point(det_px, reach * (1.0 + 1e-9) + 1e-9)
+    n = np.fromiter((len(x) for x in lists), np.int64, len(lists))
+    d = np.repeat(np.arange(len(det_px)), n)
+    j = np.fromiter((x for lst in lists for x in lst), np.int64, int(n.sum()))
+    dist = np.hypot(det_px[d, 0] - ell[j, 0], det_px[d, 1] - ell[j, 1])
+    ratio = det_r[d] / r_pred[j]
+    ok = (dist < search_px[j] + 0.5 * det_r[d]) & (ratio < ratio_max) & (ratio > 1.0 / ratio_max)
+    d, j = d[ok], j[ok]
+    order = np.lexsort((j, d))
+    return d[order], j[order]
 
 
 def _bearings(points_px: np.ndarray, camera, site_from_cam: Rotation) -> np.ndarray:
@@ -190,7 +248,20 @@ def _guided_pairs(rng, n: int, cand_d, cand_k, det_px, ell, tol, rng_m, position
     two detections. Two correct correspondences always pass, so the draw keeps every
     hypothesis uniform sampling can make while drawing a wrong second one far less often
     (in a crowded crater field uniform pairs are almost never both right).
+
+    The agreement tests, the cumulative weights and the inverse-CDF draw of the second pair run
+    in a compiled kernel (:func:`lunarsim.nav.match_kernels.guided_second`: once per distinct
+    first pair, the draws that repeat it bisect its cumulative weights), with the same
+    arithmetic and random numbers as the dense formulation over all pairs.
+
+    Returns
+    -------
+    a, b : (M,) int64
+        Indices into the candidate pairs, M <= n (first pairs without a compatible second one
+        are dropped).
     """
+    from .match_kernels import guided_second
+
     npair = cand_d.size
     off = det_px[cand_d] - ell[cand_k, :2]
     rel = k * np.hypot(position_sigma_m / np.maximum(rng_m[cand_k], 1e-9), attitude_sigma_rad)
@@ -198,20 +269,15 @@ def _guided_pairs(rng, n: int, cand_d, cand_k, det_px, ell, tol, rng_m, position
     size = np.ones(npair) if radius_px is None else np.maximum(np.asarray(radius_px, dtype=np.float64)[cand_d], 1e-6)
     w = size / per_det
     a = rng.choice(npair, size=n, p=w / w.sum())
-    out_a, out_b = [], []
-    for s0 in range(0, n, 64):
-        aa = a[s0:s0 + 64]
-        sep = np.hypot(*(det_px[cand_d][None, :, :] - det_px[cand_d[aa]][:, None, :]).transpose(2, 0, 1))
-        dev = np.hypot(*(off[None, :, :] - off[aa][:, None, :]).transpose(2, 0, 1))
-        ok = dev < tol[cand_d][None, :] + tol[cand_d[aa]][:, None] + np.maximum(rel[aa][:, None], rel[None, :]) * sep
-        ok &= (cand_d[None, :] != cand_d[aa][:, None]) & (cand_k[None, :] != cand_k[aa][:, None])
-        csum = np.cumsum(np.where(ok, w[None, :], 0.0), axis=1)
-        total = csum[:, -1]
-        has = total > 0
-        bb = np.argmax(csum > (rng.random(aa.size) * total)[:, None], axis=1)
-        out_a.append(aa[has])
-        out_b.append(bb[has])
-    return np.concatenate(out_a), np.concatenate(out_b)
+    thr = np.concatenate([rng.random(min(64, n - s0)) for s0 in range(0, n, 64)])  # drawn as 64-blocks were
+    sep = np.hypot(det_px[None, :, 0] - det_px[:, None, 0], det_px[None, :, 1] - det_px[:, None, 1])
+    order = np.argsort(a, kind="stable")
+    second = np.empty(n, np.int64)
+    second[order] = guided_second(a[order], thr[order], np.ascontiguousarray(cand_d, dtype=np.int64),
+                                  np.ascontiguousarray(cand_k, dtype=np.int64), np.ascontiguousarray(off),
+                                  np.ascontiguousarray(tol[cand_d], dtype=np.float64), rel, sep, w)
+    has = second >= 0
+    return a[has].astype(np.int64), second[has]
 
 
 def _so3_right_jacobian(phi: np.ndarray) -> np.ndarray:
@@ -305,7 +371,11 @@ def match_craters(detections: CraterDetections, geom, camera, pose_pred, *, posi
     if n == 0 or len(geom) == 0:
         return fail("no detections" if n == 0 else "empty catalog")
     # -- 1. search-space reduction
-    ell, ctr, r_pred, rng_m, ok = _pinhole_predictions(geom, camera, pose_pred)
+    rng0 = np.linalg.norm(geom.center_site - pose_pred.position_site, axis=1)
+    sig_px = camera.fx * np.sqrt((position_sigma_m / np.maximum(rng0, 1e-9)) ** 2 + attitude_sigma_rad**2)
+    margin = cfg.search_k * sig_px
+    pre = _may_be_searched(geom, camera, pose_pred, margin, cfg.min_diameter_px)
+    ell, ctr, r_pred, rng_m, ok = _pinhole_predictions(geom, camera, pose_pred, keep=pre)
     sig_px = camera.fx * np.sqrt((position_sigma_m / np.maximum(rng_m, 1e-9)) ** 2 + attitude_sigma_rad**2)
     margin = cfg.search_k * sig_px
     ok &= (ell[:, 0] > -margin) & (ell[:, 0] < camera.width - 1 + margin)
@@ -313,11 +383,8 @@ def match_craters(detections: CraterDetections, geom, camera, pose_pred, *, posi
     kk = np.flatnonzero(ok)
     det_px = camera.undistort(np.column_stack([detections.u_px, detections.v_px]), check=False)
     det_r = detections.radius_px
-    d = np.hypot(det_px[:, None, 0] - ell[None, kk, 0], det_px[:, None, 1] - ell[None, kk, 1])
-    ratio = det_r[:, None] / r_pred[None, kk]
-    cand = (d < cfg.search_k * sig_px[None, kk] + 0.5 * det_r[:, None]) & (ratio < cfg.radius_ratio_max) & (ratio > 1.0 / cfg.radius_ratio_max)
-    cand_d, cj = np.nonzero(cand)
-    cand_k = kk[cj]
+    cand_d, cand_k = _candidates(det_px, det_r, ell[kk], r_pred[kk], cfg.search_k * sig_px[kk], cfg.radius_ratio_max)
+    cand_k = kk[cand_k]
     if cand_d.size < 2:
         return fail("fewer than two candidate correspondences", int(cand_d.size))
     # -- 2. centre correction (predicted perspective offset of the ellipse centre)
@@ -353,10 +420,7 @@ def match_craters(detections: CraterDetections, geom, camera, pose_pred, *, posi
     if pos_h.shape[0] == 0:
         return fail("no hypothesis inside the position prior", npair)
     # per-detection corrected points for verification (pair-specific offsets folded in)
-    counts, ressum = np.zeros(0, np.int64), np.zeros(0)
-    for s0 in range(0, pos_h.shape[0], 128):
-        c_, r_ = _verify_pairs(pos_h[s0:s0 + 128], cand_d, cand_k, corr_pairs, tol, x_site, camera, r_pred_rot)
-        counts, ressum = np.r_[counts, c_], np.r_[ressum, r_]
+    counts, ressum = _verify_pairs(pos_h, cand_d, cand_k, corr_pairs, tol, x_site, camera, r_pred_rot)
     best = int(np.lexsort((ressum, -counts))[0])
     if counts[best] < cfg.min_inliers:
         return fail(f"best hypothesis verified {int(counts[best])} matches (< {cfg.min_inliers})", npair)
@@ -366,18 +430,19 @@ def match_craters(detections: CraterDetections, geom, camera, pose_pred, *, posi
     sel, prev = np.zeros(0, np.int64), None
     fit = None
     sigma = cfg.centre_sigma_px
+    # per-crater quantities once per distinct crater of the pairs (uk), gathered per pair (inv)
+    uk, inv = np.unique(cand_k, return_inverse=True)
+    geom_u, x_u, det_c, tol_c = geom.subset(uk), x_site[uk], det_px[cand_d], tol[cand_d]
     for it in range(cfg.refine_rounds + 5):
-        ell_c, ctr_c, _, _, okc = _pinhole_predictions(geom.subset(np.unique(cand_k)), camera, _pose(pose_pred, rot, pos))
-        off = np.zeros_like(offset)
-        off[np.unique(cand_k)] = np.where(okc[:, None], ell_c - ctr_c, 0.0)
-        corr_now = det_px[cand_d] - off[cand_k]
-        proj = _project(x_site[cand_k], camera, rot, pos)
+        ell_c, ctr_c, _, _, okc = _pinhole_predictions(geom_u, camera, _pose(pose_pred, rot, pos))
+        corr_now = det_c - np.where(okc[:, None], ell_c - ctr_c, 0.0)[inv]
+        proj = _project(x_u, camera, rot, pos)[inv]
         resid = np.hypot(*(proj - corr_now).T)
-        cat_var = _catalog_var_px(x_site[cand_k], camera, rot, pos, cfg.catalog_sigma_m)
-        inl = resid < tol[cand_d]
+        inl = resid < tol_c
         if fit is not None:  # innovation gate: noise plus the uncertainty of the current fix
-            inl |= _innovation_m2(proj - corr_now, x_site[cand_k], camera, rot, pos, six, fit.covariance,
-                                  sigma**2 + cat_var) < cfg.inlier_k_sigma**2
+            cat_var = _catalog_var_px(x_u, camera, rot, pos, cfg.catalog_sigma_m)
+            inl |= _innovation_m2(proj - corr_now, x_u, camera, rot, pos, six, fit.covariance,
+                                  sigma**2 + cat_var, index=inv) < cfg.inlier_k_sigma**2
         sel = _one_to_one(cand_d, cand_k, resid, inl)
         if sel.size < cfg.min_inliers:
             break
@@ -444,11 +509,19 @@ def _catalog_var_px(x_site, camera, site_from_cam, position, sigma_m: float) -> 
     return 0.5 * sigma_m**2 * np.einsum("nij,nij->n", jx, jx)
 
 
-def _innovation_m2(res_px, x_site, camera, site_from_cam, position, six_dof: bool, cov, var_px) -> np.ndarray:
-    """(N,) squared Mahalanobis norm of residuals (N, 2) under S = var_px I + J P J^T."""
+def _innovation_m2(res_px, x_site, camera, site_from_cam, position, six_dof: bool, cov, var_px,
+                   index=None) -> np.ndarray:
+    """(N,) squared Mahalanobis norm of residuals (N, 2) under S = var_px I + J P J^T.
+
+    With ``index`` ((N,) int), ``x_site`` and ``var_px`` are given per distinct point and
+    residual n belongs to point ``index[n]`` (S is formed once per point).
+    """
     jx, jt = _point_jacobians(x_site, camera, site_from_cam, position)
     j = np.concatenate([-jx, jt], axis=2) if six_dof else -jx
-    s = np.einsum("nij,jk,nlk->nil", j, cov, j) + np.asarray(var_px)[:, None, None] * np.eye(2)
+    s = np.einsum("nij,jk,nlk->nil", j, cov, j) + np.broadcast_to(np.asarray(var_px, dtype=np.float64),
+                                                                  (len(x_site),))[:, None, None] * np.eye(2)
+    if index is not None:
+        s = s[index]
     det = s[:, 0, 0] * s[:, 1, 1] - s[:, 0, 1] * s[:, 1, 0]
     a, b = res_px[:, 0], res_px[:, 1]
     with np.errstate(invalid="ignore", divide="ignore"):
@@ -564,20 +637,39 @@ def fix_quality(fit: FixFit, n_matches: int, config: MatchConfig, *, prior_offse
 
 
 def _verify_pairs(pos_h, cand_d, cand_k, corr_pairs, tol, x_site, camera, r_pred: Rotation):
-    """Inlier counts (unique detections) and residual sums for position hypotheses (H, 3)."""
-    m = r_pred.inv().as_matrix()
-    p = (x_site[cand_k][None, :, :] - pos_h[:, None, :]) @ m.T  # (H, C, 3)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        z = np.where(p[..., 2] > 0, p[..., 2], np.nan)
-        u = camera.fx * p[..., 0] / z + camera.cx
-        v = camera.fy * p[..., 1] / z + camera.cy
-    res = np.hypot(u - corr_pairs[None, :, 0], v - corr_pairs[None, :, 1])
-    ok = res < tol[cand_d][None, :]
-    n_det = int(cand_d.max()) + 1
-    hit = np.zeros((pos_h.shape[0], n_det), bool)
-    hh, cc = np.nonzero(ok)
-    hit[hh, cand_d[cc]] = True
-    return hit.sum(1), np.where(ok, res, 0.0).sum(1)
+    """Inlier counts and residual sums of position hypotheses (with the predicted attitude).
+
+    Parameters
+    ----------
+    pos_h : (H, 3) float64
+        Hypothesised camera centres, site frame [m].
+    cand_d, cand_k : (C,) int64
+        Candidate pairs: detection and catalog rows.
+    corr_pairs : (C, 2) float64
+        Per pair, the detected centre corrected by the crater's predicted centre offset [px].
+    tol : (N,) float64
+        Inlier tolerance of each detection [px].
+
+    Returns
+    -------
+    counts : (H,) int64
+        Detections with at least one pair reprojecting within its tolerance.
+    ressum : (H,) float64
+        Sum of the residuals [px] of all such pairs.
+
+    Compiled (:func:`lunarsim.nav.match_kernels.verify_positions`): each catalog point is
+    projected once per hypothesis, not once per pair, and a pair is tested with one loop step.
+    """
+    from .match_kernels import verify_positions
+
+    m = np.ascontiguousarray(r_pred.inv().as_matrix())
+    uk, inv = np.unique(cand_k, return_inverse=True)
+    n_det = int(cand_d.max()) + 1 if cand_d.size else 0
+    return verify_positions(np.ascontiguousarray(pos_h, dtype=np.float64), m, float(camera.fx), float(camera.fy),
+                            float(camera.cx), float(camera.cy), np.ascontiguousarray(x_site[uk], dtype=np.float64),
+                            inv.astype(np.int64), np.ascontiguousarray(cand_d, dtype=np.int64),
+                            np.ascontiguousarray(corr_pairs, dtype=np.float64),
+                            np.ascontiguousarray(tol[cand_d], dtype=np.float64), n_det)
 
 
 def _pose(template, rot: Rotation, pos: np.ndarray):
