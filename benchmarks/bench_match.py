@@ -16,7 +16,7 @@ frame's accepted matches and fix are the same. Run the baseline with the code be
 e.g. from another worktree's environment with this script.
 
     .venv/bin/python benchmarks/bench_match.py [DATASET] [--frames N] [--repeat 3]
-        [--save after.json] [--baseline before.json]
+        [--save after.json] [--baseline before.json] [--set stop_confidence=0]
 """
 
 from __future__ import annotations
@@ -35,9 +35,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests" / "nav"))
 import numpy as np  # noqa: E402
 
 
-def _record(res, dets_n: int, times: list[float], err_m: float) -> dict:
+def _record(res, dets_n: int, times: tuple[list[float], list[float]], err_m: float) -> dict:
     return {"detections": dets_n, "candidates": int(res.n_candidates), "matches": int(res.n_matches),
-            "time_s": statistics.median(times), "times_s": times, "success": bool(res.success),
+            "time_s": statistics.median(times[0]), "times_s": times[0], "cpu_s": statistics.median(times[1]),
+            "success": bool(res.success),
             "quality": res.quality, "reason": res.reason,
             "pairs": [[int(d), int(k)] for d, k in zip(res.det_index, res.catalog_index, strict=True)],
             "position_site": None if res.position_site is None else [float(x) for x in res.position_site],
@@ -46,17 +47,20 @@ def _record(res, dets_n: int, times: list[float], err_m: float) -> dict:
 
 
 def _timed(fn, repeat: int):
-    fn()  # warm-up
-    ts, out = [], None
-    for _ in range(repeat):
-        t0 = time.perf_counter()
+    """(last result, ([wall s], [cpu s])) of ``repeat`` calls after a warm-up (0: the warm-up itself)."""
+    ts, cs, out = [], [], None
+    for i in range(repeat + 1):
+        t0, c0 = time.perf_counter(), time.process_time()
         out = fn()
-        ts.append(time.perf_counter() - t0)
-    return out, ts
+        if i > 0 or repeat == 0:
+            ts.append(time.perf_counter() - t0)
+            cs.append(time.process_time() - c0)
+    return out, (ts, cs)
 
 
-def dataset_frames(path: str, frames: int | None, repeat: int) -> list[dict]:
-    """Per-frame records of matching the frames of the dataset at ``path``."""
+def dataset_frames(path: str, frames: int | None, repeat: int, sets: dict | None = None) -> list[dict]:
+    """Per-frame records of matching the frames of the dataset at ``path`` (``sets``: nav.matching
+    fields to override, as strings)."""
     from lunarsim.datasets import open_dataset
     from lunarsim.nav.detector import BaselineDetector
     from lunarsim.nav.evaluate import _CatalogPf, frame_meta, match_frame
@@ -64,6 +68,9 @@ def dataset_frames(path: str, frames: int | None, repeat: int) -> list[dict]:
 
     ds = open_dataset(path)
     cfg = ds.scenario.nav
+    if sets:
+        m = type(cfg.matching).model_validate({**cfg.matching.model_dump(), **sets})
+        cfg = cfg.model_copy(update={"matching": m})
     det = BaselineDetector(cfg.detector)
     catalog_pf = _CatalogPf(ds.crater_catalog(), ds.scenario.render.label_min_depth_to_diameter)
     camera = Camera.from_config(ds.scenario.camera)
@@ -82,7 +89,7 @@ def dataset_frames(path: str, frames: int | None, repeat: int) -> list[dict]:
         out.append({"frame": int(frame.index), **_record(res, len(dets), ts, err)})
         print(f"  frame {frame.index:3d}: {len(dets):4d} detections, {res.n_candidates:5d} candidates, "
               f"{res.n_matches:4d} matches ({res.reason or res.quality}), error {err:7.2f} m, "
-              f"{1e3 * statistics.median(ts):7.1f} ms", flush=True)
+              f"{1e3 * statistics.median(ts[0]):7.1f} ms wall, {1e3 * statistics.median(ts[1]):7.1f} ms cpu", flush=True)
     return out
 
 
@@ -111,7 +118,7 @@ def synthetic_frames(repeat: int) -> list[dict]:
         out.append({"frame": seed, **_record(res, len(dets), ts, err)})
         print(f"  alt {alt:.0f} m off-nadir {off:.0f} deg: {len(dets)} detections, {len(geom)} catalog craters, "
               f"{res.n_candidates} candidates, {res.n_matches} matches, error {err:.2f} m, "
-              f"{1e3 * statistics.median(ts):.1f} ms", flush=True)
+              f"{1e3 * statistics.median(ts[0]):.1f} ms wall, {1e3 * statistics.median(ts[1]):.1f} ms cpu", flush=True)
     return out
 
 
@@ -130,24 +137,30 @@ def compare(rows: list[dict], base: list[dict]) -> None:
         same += eq
         if not eq:
             diff.append(r["frame"])
-    t, tb = (statistics.median(x["time_s"] for x in rs) for rs in (rows, [by[r["frame"]] for r in rows if r["frame"] in by]))
-    print(f"baseline median {1e3 * tb:.1f} ms -> {1e3 * t:.1f} ms ({tb / t:.1f}x); "
-          f"{same} frames with the same matches and fix, differing: {diff or 'none'}")
+    pairs = [(r, by[r["frame"]]) for r in rows if r["frame"] in by]
+    for key in ("time_s", "cpu_s"):
+        t, tb = (statistics.median(p[i][key] for p in pairs) for i in (0, 1))
+        print(f"{key[:-2]}: baseline median {1e3 * tb:.1f} ms -> {1e3 * t:.1f} ms ({tb / t:.1f}x)")
+    print(f"{same} frames with the same matches and fix, differing: {diff or 'none'}")
 
 
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("dataset", nargs="?", help="dataset directory (default: synthetic frames)")
     p.add_argument("--frames", type=int, help="first N frames of the dataset")
-    p.add_argument("--repeat", type=int, default=3, help="timed runs per frame after one warm-up")
+    p.add_argument("--repeat", type=int, default=3, help="timed runs per frame after one warm-up (0: time the warm-up)")
     p.add_argument("--save", help="write the per-frame records to this JSON file")
     p.add_argument("--baseline", help="JSON file of an earlier --save to compare with")
+    p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                   help="override a nav.matching field of the dataset's scenario (repeatable)")
     a = p.parse_args(argv)
     print(f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores")
-    rows = dataset_frames(a.dataset, a.frames, a.repeat) if a.dataset else synthetic_frames(a.repeat)
-    ts = [r["time_s"] for r in rows]
-    print(f"median {1e3 * statistics.median(ts):.1f} ms per frame over {len(rows)} frames "
-          f"(max {1e3 * max(ts):.1f} ms); load average {os.getloadavg()[0]:.2f}")
+    sets = dict(x.split("=", 1) for x in a.set)
+    rows = dataset_frames(a.dataset, a.frames, a.repeat, sets) if a.dataset else synthetic_frames(a.repeat)
+    ts, cs = [r["time_s"] for r in rows], [r["cpu_s"] for r in rows]
+    print(f"median {1e3 * statistics.median(ts):.1f} ms wall (max {1e3 * max(ts):.1f}), "
+          f"{1e3 * statistics.median(cs):.1f} ms cpu per frame over {len(rows)} frames; "
+          f"load average {os.getloadavg()[0]:.2f}")
     if a.save:
         Path(a.save).write_text(json.dumps(rows, indent=1))
     if a.baseline:

@@ -26,7 +26,7 @@ _JIT = dict(nogil=True, cache=True, fastmath=False, error_model="numpy")
 
 
 @numba.njit(**_JIT)
-def guided_second(first, thr, cand_d, cand_k, off, tol_p, rel, sep_det, w):  # pragma: no cover - compiled
+def guided_second(first, thr, cand_d, cand_k, off_u, off_v, tol_p, rel, sep_det, w):  # pragma: no cover - compiled
     """Second correspondence of each guided minimal set (:func:`lunarsim.nav.matching._guided_pairs`).
 
     Parameters
@@ -37,7 +37,7 @@ def guided_second(first, thr, cand_d, cand_k, off, tol_p, rel, sep_det, w):  # p
         Uniform [0, 1) number of each draw.
     cand_d, cand_k : (C,) int64
         Detection and catalog row of each pair.
-    off : (C, 2) float64
+    off_u, off_v : (C,) float64
         Image offset of each pair, detection minus predicted centre [px].
     tol_p, rel : (C,) float64
         Per pair, the detection's tolerance [px] and the relative spread k sigma / range.
@@ -50,33 +50,48 @@ def guided_second(first, thr, cand_d, cand_k, off, tol_p, rel, sep_det, w):  # p
     -------
     second : (M,) int64
         The drawn second pair, -1 where no pair agrees with the first (zero total weight).
+
+    Per distinct first pair a, pair b agrees when ``hypot(off_b - off_a) < tol_b + tol_a +
+    max(rel_a, rel_b) sep(a, b)`` (and detection and crater differ); the test runs on squared
+    distances (a loop the compiler vectorises) and only pairs within 0.1 % of the limit are
+    decided by ``hypot`` itself. The draw is the first agreeing pair whose cumulative weight
+    exceeds ``thr`` times the total (bisection).
     """
     m = first.size
     c = cand_d.size
     out = np.full(m, -1, np.int64)
     idx = np.empty(c, np.int64)
     csum = np.empty(c, np.float64)
+    code = np.empty(c, np.uint8)
+    sep = np.empty(c)
+    lim = np.empty(c)
     i = 0
     while i < m:
         a = first[i]
         da, ka = cand_d[a], cand_k[a]
-        oa0, oa1, ta, ra = off[a, 0], off[a, 1], tol_p[a], rel[a]
+        ua, va, ta, ra = off_u[a], off_v[a], tol_p[a], rel[a]
+        row = sep_det[da]
+        for b in range(c):
+            sep[b] = row[cand_d[b]]
+        for b in range(c):  # 2: inside, 1: within 0.1 % of the limit, 0: outside or excluded
+            lb = tol_p[b] + ta + max(ra, rel[b]) * sep[b]
+            lim[b] = lb
+            d0 = off_u[b] - ua
+            d1 = off_v[b] - va
+            q = d0 * d0 + d1 * d1
+            l2 = lb * lb
+            code[b] = ((q < 0.999 * l2) + (q < 1.001 * l2)) * ((cand_d[b] != da) & (cand_k[b] != ka))
         n = 0
         s = 0.0
-        for b in range(c):  # branch-free on the common path: the agreement is a coin flip
-            db = cand_d[b]
-            lim = tol_p[b] + ta + max(ra, rel[b]) * sep_det[da, db]
-            d0 = off[b, 0] - oa0
-            d1 = off[b, 1] - oa1
-            q = d0 * d0 + d1 * d1
-            lim2 = lim * lim
-            ok = (q < 0.999 * lim2) and db != da and cand_k[b] != ka
-            if not ok and q <= 1.001 * lim2 and db != da and cand_k[b] != ka:
-                ok = math.hypot(d0, d1) < lim  # near the limit: hypot decides (sqrt(q) may differ by 1 ulp)
-            s += w[b] * ok  # adds w[b] or exactly 0.0
-            idx[n] = b
-            csum[n] = s
-            n += ok
+        for b in range(c):
+            k = code[b]
+            if k:
+                if k == 1 and not math.hypot(off_u[b] - ua, off_v[b] - va) < lim[b]:
+                    continue
+                s += w[b]  # sequential, as np.cumsum
+                idx[n] = b
+                csum[n] = s
+                n += 1
         j = i
         while j < m and first[j] == a:  # every draw of this first pair
             if n > 0 and s > 0:

@@ -234,8 +234,21 @@ def _one_to_one(cand_d, cand_k, res, ok):
     return np.asarray(sel, dtype=np.int64)
 
 
+#: Draws of the hypothesise-and-verify loop are made, verified and checked for the early stop
+#: in blocks of this many.
+_DRAW_BLOCK = 64
+
+
 def _guided_pairs(rng, n: int, cand_d, cand_k, det_px, ell, tol, rng_m, position_sigma_m: float,
                   attitude_sigma_rad: float, k: float, radius_px=None):
+    """All blocks of :func:`_guided_pair_blocks`, concatenated: ``(a, b)``, (M,) int64 each."""
+    blocks = list(_guided_pair_blocks(rng, n, cand_d, cand_k, det_px, ell, tol, rng_m, position_sigma_m,
+                                      attitude_sigma_rad, k, radius_px=radius_px))
+    return tuple(np.concatenate([x[i] for x in blocks]) if blocks else np.zeros(0, np.int64) for i in (0, 1))
+
+
+def _guided_pair_blocks(rng, n: int, cand_d, cand_k, det_px, ell, tol, rng_m, position_sigma_m: float,
+                        attitude_sigma_rad: float, k: float, radius_px=None):
     """``n`` minimal sets (a, b) of candidate correspondences (distinct detections and craters).
 
     Both are drawn with the weight radius / (candidates of its detection): a detection is
@@ -254,11 +267,16 @@ def _guided_pairs(rng, n: int, cand_d, cand_k, det_px, ell, tol, rng_m, position
     first pair, the draws that repeat it bisect its cumulative weights), with the same
     arithmetic and random numbers as the dense formulation over all pairs.
 
+    All random numbers are drawn at the call (the first pairs, then one uniform number per draw
+    in blocks of ``_DRAW_BLOCK``); the second pairs are computed block by block as the
+    generator is consumed, so a caller that stops early skips their cost and the blocks it does
+    take are those of the full sequence.
+
     Returns
     -------
-    a, b : (M,) int64
-        Indices into the candidate pairs, M <= n (first pairs without a compatible second one
-        are dropped).
+    iterator of (a, b), (M,) int64 each
+        Per block of draws: indices into the candidate pairs, M <= the block's draws (first
+        pairs without a compatible second one are dropped).
     """
     from .match_kernels import guided_second
 
@@ -269,15 +287,63 @@ def _guided_pairs(rng, n: int, cand_d, cand_k, det_px, ell, tol, rng_m, position
     size = np.ones(npair) if radius_px is None else np.maximum(np.asarray(radius_px, dtype=np.float64)[cand_d], 1e-6)
     w = size / per_det
     a = rng.choice(npair, size=n, p=w / w.sum())
-    thr = np.concatenate([rng.random(min(64, n - s0)) for s0 in range(0, n, 64)])  # drawn as 64-blocks were
+    thr = [rng.random(min(_DRAW_BLOCK, n - s0)) for s0 in range(0, n, _DRAW_BLOCK)]
     sep = np.hypot(det_px[None, :, 0] - det_px[:, None, 0], det_px[None, :, 1] - det_px[:, None, 1])
-    order = np.argsort(a, kind="stable")
-    second = np.empty(n, np.int64)
-    second[order] = guided_second(a[order], thr[order], np.ascontiguousarray(cand_d, dtype=np.int64),
-                                  np.ascontiguousarray(cand_k, dtype=np.int64), np.ascontiguousarray(off),
-                                  np.ascontiguousarray(tol[cand_d], dtype=np.float64), rel, sep, w)
-    has = second >= 0
-    return a[has].astype(np.int64), second[has]
+    args = (np.ascontiguousarray(cand_d, dtype=np.int64), np.ascontiguousarray(cand_k, dtype=np.int64),
+            np.ascontiguousarray(off[:, 0]), np.ascontiguousarray(off[:, 1]),
+            np.ascontiguousarray(tol[cand_d], dtype=np.float64), rel, sep, w)
+
+    def blocks():
+        for blk, s0 in enumerate(range(0, n, _DRAW_BLOCK)):
+            aa = a[s0:s0 + _DRAW_BLOCK]
+            order = np.argsort(aa, kind="stable")
+            second = np.empty(aa.size, np.int64)
+            second[order] = guided_second(aa[order], thr[blk][order], *args)
+            has = second >= 0
+            yield aa[has].astype(np.int64), second[has]
+
+    return blocks()
+
+
+def _draws_needed(inliers: int, n_det: int, confidence: float, iterations: int) -> int:
+    """Draws after which the hypothesise-and-verify loop stops (``MatchConfig.stop_confidence``).
+
+    A minimal set is two correspondences; with an inlier share ``e = inliers / n_det`` (the
+    best hypothesis so far, a lower bound) a uniform draw is all-inlier with probability
+    ``e^2``, so ``log(1 - confidence) / log(1 - e^2)`` draws hold one with that confidence
+    (the guided draw of the second correspondence only raises the chance). ``confidence`` 0:
+    never stop early (``iterations``).
+    """
+    if not confidence > 0 or n_det <= 0:
+        return iterations
+    e2 = min(inliers / n_det, 1.0) ** 2
+    if e2 >= 1.0:
+        return 0
+    if e2 <= 0.0:
+        return iterations
+    return min(iterations, math.ceil(math.log(1.0 - confidence) / math.log(1.0 - e2)))
+
+
+def _position_hypotheses(a, b, corr_pairs, cand_k, x_site, camera, r_pred: Rotation, c_pred, gate: float):
+    """(H, 3) camera centres [m] of minimal sets (a, b), with the predicted attitude.
+
+    Each is the point closest to the two bearing lines through the craters' 3-D points; sets
+    whose lines are (nearly) parallel or whose point lies farther than ``gate`` [m] from the
+    predicted position ``c_pred`` are dropped.
+    """
+    if a.size == 0:
+        return np.zeros((0, 3))
+    ba = _bearings(corr_pairs[a], camera, r_pred)
+    bb = _bearings(corr_pairs[b], camera, r_pred)
+    eye = np.eye(3)
+    pa = eye - ba[:, :, None] * ba[:, None, :]
+    pb = eye - bb[:, :, None] * bb[:, None, :]
+    lhs = pa + pb
+    rhs = np.einsum("hij,hj->hi", pa, x_site[cand_k[a]]) + np.einsum("hij,hj->hi", pb, x_site[cand_k[b]])
+    well = np.abs(np.linalg.det(lhs)) > 1e-6
+    pos_h = np.linalg.solve(np.where(well[:, None, None], lhs, eye), np.where(well[:, None], rhs, 0.0)[..., None])[..., 0]
+    keep = well & (np.linalg.norm(pos_h - c_pred, axis=1) < gate)
+    return pos_h[keep]
 
 
 def _so3_right_jacobian(phi: np.ndarray) -> np.ndarray:
@@ -401,31 +467,33 @@ def match_craters(detections: CraterDetections, geom, camera, pose_pred, *, posi
         depth = np.nan_to_num(geom.depth_to_diameter * fresh_d)
         x_site = x_site - cfg.centre_depth_fraction * depth[:, None] * geom.up_site
     npair = cand_d.size
-    a, b = _guided_pairs(rng, cfg.iterations, cand_d, cand_k, det_px, ell, tol, rng_m, position_sigma_m,
-                         attitude_sigma_rad, cfg.search_k, radius_px=det_r)
-    if a.size == 0:
-        return fail("no usable pair of correspondences", npair)
-    ba = _bearings(corr_pairs[a], camera, r_pred_rot)
-    bb = _bearings(corr_pairs[b], camera, r_pred_rot)
-    eye = np.eye(3)
-    pa = eye - ba[:, :, None] * ba[:, None, :]
-    pb = eye - bb[:, :, None] * bb[:, None, :]
-    lhs = pa + pb
-    rhs = np.einsum("hij,hj->hi", pa, x_site[cand_k[a]]) + np.einsum("hij,hj->hi", pb, x_site[cand_k[b]])
-    well = np.abs(np.linalg.det(lhs)) > 1e-6
-    pos_h = np.linalg.solve(np.where(well[:, None, None], lhs, eye), np.where(well[:, None], rhs, 0.0)[..., None])[..., 0]
+    blocks = _guided_pair_blocks(rng, cfg.iterations, cand_d, cand_k, det_px, ell, tol, rng_m, position_sigma_m,
+                                 attitude_sigma_rad, cfg.search_k, radius_px=det_r)
     gate = cfg.search_k * math.sqrt(3.0) * math.hypot(position_sigma_m, float(np.median(rng_m[kk])) * attitude_sigma_rad) + 1.0
-    keep = well & (np.linalg.norm(pos_h - c_pred, axis=1) < gate)
-    pos_h = pos_h[keep]
-    if pos_h.shape[0] == 0:
+    n_sets = n_hyp = drawn = 0
+    best_count, best_res, best_pos = -1, math.inf, None
+    n_cand_det = int(np.unique(cand_d).size)
+    for a, b in blocks:  # the best hypothesis: most inliers, then least residual, then drawn first
+        drawn = min(drawn + _DRAW_BLOCK, cfg.iterations)
+        n_sets += a.size
+        pos_h = _position_hypotheses(a, b, corr_pairs, cand_k, x_site, camera, r_pred_rot, c_pred, gate)
+        if pos_h.shape[0]:
+            n_hyp += pos_h.shape[0]
+            counts, ressum = _verify_pairs(pos_h, cand_d, cand_k, corr_pairs, tol, x_site, camera, r_pred_rot)
+            j = int(np.lexsort((ressum, -counts))[0])
+            if counts[j] > best_count or (counts[j] == best_count and ressum[j] < best_res):
+                best_count, best_res, best_pos = int(counts[j]), float(ressum[j]), pos_h[j]
+        if best_count >= cfg.min_inliers and drawn >= _draws_needed(best_count, n_cand_det, cfg.stop_confidence,
+                                                                    cfg.iterations):
+            break
+    if n_sets == 0:
+        return fail("no usable pair of correspondences", npair)
+    if n_hyp == 0:
         return fail("no hypothesis inside the position prior", npair)
-    # per-detection corrected points for verification (pair-specific offsets folded in)
-    counts, ressum = _verify_pairs(pos_h, cand_d, cand_k, corr_pairs, tol, x_site, camera, r_pred_rot)
-    best = int(np.lexsort((ressum, -counts))[0])
-    if counts[best] < cfg.min_inliers:
-        return fail(f"best hypothesis verified {int(counts[best])} matches (< {cfg.min_inliers})", npair)
+    if best_count < cfg.min_inliers:
+        return fail(f"best hypothesis verified {best_count} matches (< {cfg.min_inliers})", npair)
     # -- 4. refine: least squares and re-verification, the gate following the estimated noise
-    rot, pos = r_pred_rot, pos_h[best]
+    rot, pos = r_pred_rot, best_pos
     six = False
     sel, prev = np.zeros(0, np.int64), None
     fit = None
@@ -468,10 +536,10 @@ def match_craters(detections: CraterDetections, geom, camera, pose_pred, *, posi
     had[cand_d] = True
     outlier = had & (cid < 0)
     order = np.argsort(det_i, kind="stable")
-    log.debug("match: %d candidates, %d hypotheses, %d matches, rms %.2f px", npair, pos_h.shape[0], sel.size, rms)
+    log.debug("match: %d candidates, %d hypotheses, %d matches, rms %.2f px", npair, n_hyp, sel.size, rms)
     return MatchResult(det_i[order], cat_i[order], cid, outlier, True, pos, rot, cov, six, rms,
-                       time.perf_counter() - t0, npair, "", {"hypotheses": int(pos_h.shape[0]),
-                                                             "best_hypothesis_inliers": int(counts[best])},
+                       time.perf_counter() - t0, npair, "", {"hypotheses": n_hyp, "draws": drawn,
+                                                             "best_hypothesis_inliers": best_count},
                        quality=quality, quality_reason=why, sigma_px=fit.sigma_px, dof=fit.dof, gdop=fit.gdop)
 
 

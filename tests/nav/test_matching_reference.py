@@ -15,6 +15,7 @@ import pytest
 from test_matching_pose import crater_field, observe, perturbed
 
 import lunarsim.nav.matching as M
+from lunarsim.nav.config import MatchConfig
 from lunarsim.render.camera import Camera, Pose
 
 
@@ -81,24 +82,31 @@ def scene(seed, alt_m=3000.0, off_deg=30.0, n=3000, n_false=80, sigma_m=100.0):
     return geom, cam, dets, pred
 
 
-def run(geom, cam, dets, pred, seed, sigma_m=100.0):
+def run(geom, cam, dets, pred, seed, sigma_m=100.0, **config):
     return M.match_craters(dets, geom, cam, pred, position_sigma_m=sigma_m, attitude_sigma_rad=math.radians(1.0),
-                           rng=seed)
+                           rng=seed, config=MatchConfig(**config))
+
+
+def ref_guided_pair_blocks(rng, n, *args, **kw):
+    """The dense draws as one block (the reference has no early stop: use stop_confidence = 0)."""
+    return iter([ref_guided_pairs(rng, n, *args, **kw)])
 
 
 @pytest.mark.parametrize("seed, alt_m, off_deg, n, n_false", [(0, 5000.0, 0.0, 1500, 40), (1, 3000.0, 30.0, 3000, 40),
                                                               (2, 2000.0, 45.0, 2000, 300)])
 def test_fast_matcher_accepts_the_reference_matches_and_fix(monkeypatch, seed, alt_m, off_deg, n, n_false):
     geom, cam, dets, pred = scene(seed, alt_m, off_deg, n, n_false)
-    fast = run(geom, cam, dets, pred, seed)
+    fast = run(geom, cam, dets, pred, seed, stop_confidence=0.0)
     with monkeypatch.context() as mp:
-        mp.setattr(M, "_guided_pairs", ref_guided_pairs)
+        mp.setattr(M, "_guided_pair_blocks", ref_guided_pair_blocks)
         mp.setattr(M, "_verify_pairs", ref_verify_pairs)
         mp.setattr(M, "_candidates", ref_candidates)
         mp.setattr(M, "_may_be_searched", ref_may_be_searched)
-        ref = run(geom, cam, dets, pred, seed)
+        ref = run(geom, cam, dets, pred, seed, stop_confidence=0.0)
     assert ref.success and fast.success
-    assert fast.n_candidates == ref.n_candidates and fast.extra == ref.extra
+    assert fast.n_candidates == ref.n_candidates
+    assert fast.extra["hypotheses"] == ref.extra["hypotheses"]
+    assert fast.extra["best_hypothesis_inliers"] == ref.extra["best_hypothesis_inliers"]
     np.testing.assert_array_equal(fast.det_index, ref.det_index)
     np.testing.assert_array_equal(fast.catalog_index, ref.catalog_index)
     np.testing.assert_array_equal(fast.catalog_id, ref.catalog_id)
@@ -161,3 +169,26 @@ def test_candidate_search_and_catalog_cull_equal_the_dense_ones():
     keep = M._may_be_searched(geom, cam, pred, margin, 6.0)
     assert np.all(keep[exact])
     assert keep.sum() < 0.8 * len(geom)
+
+
+def test_draws_needed_follows_the_inlier_share():
+    assert M._draws_needed(50, 100, 0.0, 1000) == 1000  # 0: never stop early
+    assert M._draws_needed(50, 100, 0.999, 1000) == math.ceil(math.log(0.001) / math.log(0.75))  # 25
+    assert M._draws_needed(5, 100, 0.999, 1000) == 1000  # e^2 = 0.0025: more than allowed
+    assert M._draws_needed(100, 100, 0.999, 1000) == 0
+    assert M._draws_needed(0, 100, 0.999, 1000) == 1000
+
+
+@pytest.mark.parametrize("seed", [1, 5])
+def test_early_stop_keeps_the_fix_and_draws_fewer_hypotheses(seed):
+    """The default early stop ends after a fraction of the draws; its fix is the full loop's to a
+    small fraction of its sigma (the refinement converges to the same matches from another start)."""
+    geom, cam, dets, pred = scene(seed, 3000.0, 20.0, 3000, 150)
+    full = run(geom, cam, dets, pred, seed, stop_confidence=0.0)
+    fast = run(geom, cam, dets, pred, seed)
+    assert full.success and fast.success
+    assert fast.extra["draws"] < 0.5 * full.extra["draws"]
+    same = np.intersect1d(fast.det_index * 10**6 + fast.catalog_index, full.det_index * 10**6 + full.catalog_index)
+    assert same.size >= full.n_matches - 2
+    sig = np.sqrt(np.diag(full.covariance)[:3])
+    assert np.all(np.abs(fast.position_site - full.position_site) < 0.2 * sig)
