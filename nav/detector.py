@@ -144,18 +144,17 @@ def gaussian_blur(img: np.ndarray, sigma: float, truncate: float = 3.0) -> np.nd
 
     Same result as ``scipy.ndimage.gaussian_filter(img, sigma, mode="nearest", truncate=...)``
     to float32 rounding, but the pass along the columns is a weighted sum of shifted, contiguous
-    rows (scipy's pass along axis 0 walks strided lines and is several times slower).
+    rows (scipy's pass along axis 0 walks strided lines and is several times slower), in one
+    compiled pass (:func:`lunarsim.nav.kernels.gaussian_columns`).
     """
     img = np.asarray(img, dtype=np.float32)
     w = _gaussian_kernel(sigma, truncate).astype(np.float32)
     r = w.size // 2
     if r == 0:
         return img.copy()
-    h = img.shape[0]
-    pad = np.concatenate([np.repeat(img[:1], r, 0), img, np.repeat(img[-1:], r, 0)])
-    out = pad[r:r + h] * w[r]
-    for k in range(r):
-        out += w[k] * (pad[k:k + h] + pad[2 * r - k:2 * r - k + h])
+    from .kernels import gaussian_columns
+
+    out = gaussian_columns(img, w)  # = pad[r:r + h] w_r + sum_k w_k (pad[k:k + h] + pad[2r - k:2r - k + h])
     return ndi.correlate1d(out, w, axis=1, mode="nearest", output=out)
 
 
@@ -703,8 +702,7 @@ def refine_ellipses(img: np.ndarray, ell: np.ndarray, sun: np.ndarray, cfg: Dete
         half = cfg.refine_search_px + 0.1 * r
         off = half[:, None, None] * steps[None, None, :]  # (M, 1, S)
         q = pts[:, :, None, :] + off[..., None] * nrm[:, :, None, :]  # (M, K, S, 2)
-        prof = ndi.map_coordinates(img, [q[..., 1].ravel(), q[..., 0].ravel()], order=1,
-                                   mode="nearest").reshape(q.shape[:3])
+        prof = _sample(img, q[..., 1], q[..., 0]).reshape(q.shape[:3])
         side = np.sign(nrm[..., 0] * sun[0] + nrm[..., 1] * sun[1])  # (M, K)
         g = np.diff(prof, axis=2) * side[..., None]  # outward derivative (per step), signed
         kb = np.clip(np.argmax(g, axis=2), 1, mid.size - 2)[..., None]
@@ -788,7 +786,14 @@ def log_shading(image: np.ndarray, cfg: DetectorConfig) -> np.ndarray:
 
 
 def _directional_laplacian(img: np.ndarray, sun: np.ndarray) -> np.ndarray:
-    """d/ds of the 5-point Laplacian of ``img`` (central differences, edges replicated)."""
+    """d/ds of the 5-point Laplacian of ``img`` (central differences, edges replicated).
+
+    float32 images: one compiled pass (:func:`lunarsim.nav.kernels.directional_laplacian`,
+    the same float32 operations as the array expression below, which other dtypes use)."""
+    if img.dtype == np.float32:
+        from .kernels import directional_laplacian
+
+        return directional_laplacian(img, np.float32(0.5 * sun[0]), np.float32(0.5 * sun[1]))
     p = np.pad(img, 2, mode="edge")
     lap = p[:-2, 1:-1] + p[2:, 1:-1] + p[1:-1, :-2] + p[1:-1, 2:] - 4.0 * p[1:-1, 1:-1]
     du = lap[1:-1, 2:] - lap[1:-1, :-2]
@@ -815,30 +820,13 @@ def _stack_maxima(stack: np.ndarray, threshold: float):
 
     Returns scale index (sub-sample), row, column (sub-pixel) and the value.
     """
-    # only pixels >= 2 from the edge (there the replicated border makes spurious maxima): the
-    # maxima of each scale's plane first (dense), then the few left against the scales beside
-    h, w = stack.shape[1:]
-    ks, vs, us = [], [], []
-    for kk in range(1, stack.shape[0] - 1):
-        a = stack[kk]
-        c = a[2:-2, 2:-2]
-        m = c > threshold
-        for dv in (-1, 0, 1):
-            for du in (-1, 0, 1):
-                if dv or du:
-                    m &= c >= a[2 + dv:h - 2 + dv, 2 + du:w - 2 + du]
-        v, u = np.nonzero(m)
-        ks.append(np.full(v.size, kk))
-        vs.append(v + 2)
-        us.append(u + 2)
-    k, v, u = np.concatenate(ks), np.concatenate(vs), np.concatenate(us)
+    # only pixels >= 2 from the edge (there the replicated border makes spurious maxima), one
+    # compiled pass (the same tests as comparing shifted planes: c > threshold, c >= each of
+    # the 26 neighbours)
+    from .kernels import stack_maxima
+
+    k, v, u = stack_maxima(np.ascontiguousarray(stack, dtype=np.float32), np.float32(threshold))
     val = stack[k, v, u]
-    peak = np.ones(k.size, bool)
-    for dk in (-1, 1):
-        for dv in (-1, 0, 1):
-            for du in (-1, 0, 1):
-                peak &= val >= stack[k + dk, v + dv, u + du]
-    k, v, u, val = k[peak], v[peak], u[peak], val[peak]
     fu = _parabolic(stack[k, v, u - 1], val, stack[k, v, u + 1])
     fv = _parabolic(stack[k, v - 1, u], val, stack[k, v + 1, u])
     fk = _parabolic(stack[k - 1, v, u], val, stack[k + 1, v, u])
@@ -991,6 +979,18 @@ class RimProfile:
     g_anti: np.ndarray
 
 
+def _sample(img: np.ndarray, v: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """(N,) bilinear samples of ``img`` at rows ``v``, columns ``u`` (any shape, flattened), edges
+    replicated: ``ndi.map_coordinates(img, [v, u], order=1, mode="nearest")`` (compiled for
+    float32 images, :func:`lunarsim.nav.kernels.bilinear`)."""
+    v, u = np.ravel(v).astype(np.float64), np.ravel(u).astype(np.float64)
+    if img.dtype != np.float32 or img.ndim != 2 or min(img.shape) < 1:
+        return ndi.map_coordinates(img, [v, u], order=1, mode="nearest")
+    from .kernels import bilinear
+
+    return bilinear(img, v, u)
+
+
 def rim_profiles(img: np.ndarray, u, v, r, sun: np.ndarray, cfg: DetectorConfig) -> RimProfile:
     """Crest radius on each side of the Sun axis from the signed radial derivative.
 
@@ -1014,7 +1014,7 @@ def rim_profiles(img: np.ndarray, u, v, r, sun: np.ndarray, cfg: DetectorConfig)
     rho = r[:, None] * t[None, :]
     uu = u[:, None, None] + rho[:, None, :] * np.cos(phi)[None, :, None]
     vv = v[:, None, None] + rho[:, None, :] * np.sin(phi)[None, :, None]
-    prof = ndi.map_coordinates(img, [vv.ravel(), uu.ravel()], order=1, mode="nearest").reshape(m, K, J)
+    prof = _sample(img, vv, uu).reshape(m, K, J)
     g = np.diff(prof, axis=2)
     w = c  # signed weights: + sun side, - far side
     sun_w, anti_w = np.maximum(w, 0.0), np.maximum(-w, 0.0)

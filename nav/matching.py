@@ -263,7 +263,7 @@ def _guided_pair_blocks(rng, n: int, cand_d, cand_k, det_px, ell, tol, rng_m, po
     (in a crowded crater field uniform pairs are almost never both right).
 
     The agreement tests, the cumulative weights and the inverse-CDF draw of the second pair run
-    in a compiled kernel (:func:`lunarsim.nav.match_kernels.guided_second`: once per distinct
+    in a compiled kernel (:func:`lunarsim.nav.kernels.guided_second`: once per distinct
     first pair, the draws that repeat it bisect its cumulative weights), with the same
     arithmetic and random numbers as the dense formulation over all pairs.
 
@@ -278,7 +278,7 @@ def _guided_pair_blocks(rng, n: int, cand_d, cand_k, det_px, ell, tol, rng_m, po
         Per block of draws: indices into the candidate pairs, M <= the block's draws (first
         pairs without a compatible second one are dropped).
     """
-    from .match_kernels import guided_second
+    from .kernels import guided_second
 
     npair = cand_d.size
     off = det_px[cand_d] - ell[cand_k, :2]
@@ -725,10 +725,10 @@ def _verify_pairs(pos_h, cand_d, cand_k, corr_pairs, tol, x_site, camera, r_pred
     ressum : (H,) float64
         Sum of the residuals [px] of all such pairs.
 
-    Compiled (:func:`lunarsim.nav.match_kernels.verify_positions`): each catalog point is
+    Compiled (:func:`lunarsim.nav.kernels.verify_positions`): each catalog point is
     projected once per hypothesis, not once per pair, and a pair is tested with one loop step.
     """
-    from .match_kernels import verify_positions
+    from .kernels import verify_positions
 
     m = np.ascontiguousarray(r_pred.inv().as_matrix())
     uk, inv = np.unique(cand_k, return_inverse=True)
