@@ -217,12 +217,14 @@ class MatchConfig(Section):
     iterations: int = Field(1000, ge=1)
     """Hypotheses drawn by the hypothesise-and-verify loop (two correspondences each, the
     second guided by the first: :func:`lunarsim.nav.matching._guided_pairs`)."""
-    stop_confidence: float = Field(0.999, ge=0.0, lt=1.0)
+    stop_confidence: float = Field(0.0, ge=0.0, lt=1.0)
     """Stop drawing hypotheses (in blocks of 64) once the best so far makes an all-inlier
     minimal set this likely among the draws made (:func:`lunarsim.nav.matching._draws_needed`);
-    0: always draw ``iterations``. On the demo (~500 detections) 0.999 stops after 64-576
-    draws and halves the matching time; 28 of 30 frames keep their matches (fixes within
-    3 mm: the least-squares end point), two swap a match (fix 0.17 and 0.24 m away)."""
+    0 (default): always draw ``iterations``. On the demo (~500 detections) 0.999 stops after
+    64-576 draws and halves the matching time; the refinement then starts from another
+    hypothesis: 28 of 30 frames keep their matches (fixes within 3 mm, the least-squares end
+    point), two swap a match (0.17 and 0.24 m); false-match rate 0.0620 -> 0.0618, median fix
+    error 2.68 -> 2.68 m, mean NEES 3.866 -> 3.883."""
     inlier_px: float = Field(2.0, gt=0.0)
     """Verification tolerance on the reprojected crater centre [px] ..."""
     inlier_rel: float = Field(0.15, ge=0.0)

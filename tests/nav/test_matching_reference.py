@@ -181,11 +181,12 @@ def test_draws_needed_follows_the_inlier_share():
 
 @pytest.mark.parametrize("seed", [1, 5])
 def test_early_stop_keeps_the_fix_and_draws_fewer_hypotheses(seed):
-    """The default early stop ends after a fraction of the draws; its fix is the full loop's to a
-    small fraction of its sigma (the refinement converges to the same matches from another start)."""
+    """The early stop ends after a fraction of the draws; its fix is the full loop's to a small
+    fraction of its sigma (the refinement converges to the same matches from another start)."""
     geom, cam, dets, pred = scene(seed, 3000.0, 20.0, 3000, 150)
-    full = run(geom, cam, dets, pred, seed, stop_confidence=0.0)
-    fast = run(geom, cam, dets, pred, seed)
+    full = run(geom, cam, dets, pred, seed)
+    assert full.extra["draws"] == MatchConfig().iterations  # the default draws them all
+    fast = run(geom, cam, dets, pred, seed, stop_confidence=0.999)
     assert full.success and fast.success
     assert fast.extra["draws"] < 0.5 * full.extra["draws"]
     same = np.intersect1d(fast.det_index * 10**6 + fast.catalog_index, full.det_index * 10**6 + full.catalog_index)
