@@ -181,19 +181,17 @@ def _candidates(det_px, det_r, ell, r_pred, search_px, ratio_max: float):
     """Candidate correspondences: pairs (detection i, crater j) with
     ``|det_i - ell_j| < search_px_j + det_r_i / 2`` and radius ratio within ``ratio_max``.
 
-    Found with a k-d tree over the predicted centres (a ball of the largest reach per
-    detection), then tested with the exact expressions. Returns ``(cand_d, cand_j)`` sorted by
+    Found with k-d trees (pairs within the largest reach), then tested with the exact
+    expressions. Returns ``(cand_d, cand_j)`` sorted by
     detection, then crater (the order of ``np.nonzero`` on the dense test).
     """
     from scipy.spatial import cKDTree
 
     if len(ell) == 0 or len(det_px) == 0:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
-    reach = float(np.max(search_px)) + 0.5 * det_r
-    lists = cKDTree(ell).query_ball_point(det_px, reach * (1.0 + 1e-9) + 1e-9)
-    n = np.fromiter((len(x) for x in lists), np.int64, len(lists))
-    d = np.repeat(np.arange(len(det_px)), n)
-    j = np.fromiter((x for lst in lists for x in lst), np.int64, int(n.sum()))
+    reach = float(np.max(search_px)) + 0.5 * float(np.max(det_r))
+    near = cKDTree(det_px).sparse_distance_matrix(cKDTree(ell), reach * (1.0 + 1e-9) + 1e-9, output_type="ndarray")
+    d, j = near["i"].astype(np.int64), near["j"].astype(np.int64)
     dist = np.hypot(det_px[d, 0] - ell[j, 0], det_px[d, 1] - ell[j, 1])
     ratio = det_r[d] / r_pred[j]
     ok = (dist < search_px[j] + 0.5 * det_r[d]) & (ratio < ratio_max) & (ratio > 1.0 / ratio_max)
@@ -248,7 +246,7 @@ def _guided_pairs(rng, n: int, cand_d, cand_k, det_px, ell, tol, rng_m, position
 
 
 def _guided_pair_blocks(rng, n: int, cand_d, cand_k, det_px, ell, tol, rng_m, position_sigma_m: float,
-                        attitude_sigma_rad: float, k: float, radius_px=None):
+                        attitude_sigma_rad: float, k: float, radius_px=None, block: int = _DRAW_BLOCK):
     """``n`` minimal sets (a, b) of candidate correspondences (distinct detections and craters).
 
     Both are drawn with the weight radius / (candidates of its detection): a detection is
@@ -268,9 +266,9 @@ def _guided_pair_blocks(rng, n: int, cand_d, cand_k, det_px, ell, tol, rng_m, po
     arithmetic and random numbers as the dense formulation over all pairs.
 
     All random numbers are drawn at the call (the first pairs, then one uniform number per draw
-    in blocks of ``_DRAW_BLOCK``); the second pairs are computed block by block as the
-    generator is consumed, so a caller that stops early skips their cost and the blocks it does
-    take are those of the full sequence.
+    in chunks of ``_DRAW_BLOCK``); the second pairs are computed ``block`` draws at a time as
+    the iterator is consumed, so a caller that stops early skips their cost, and the draws do
+    not depend on ``block``.
 
     Returns
     -------
@@ -287,18 +285,18 @@ def _guided_pair_blocks(rng, n: int, cand_d, cand_k, det_px, ell, tol, rng_m, po
     size = np.ones(npair) if radius_px is None else np.maximum(np.asarray(radius_px, dtype=np.float64)[cand_d], 1e-6)
     w = size / per_det
     a = rng.choice(npair, size=n, p=w / w.sum())
-    thr = [rng.random(min(_DRAW_BLOCK, n - s0)) for s0 in range(0, n, _DRAW_BLOCK)]
+    thr = np.concatenate([rng.random(min(_DRAW_BLOCK, n - s0)) for s0 in range(0, n, _DRAW_BLOCK)])
     sep = np.hypot(det_px[None, :, 0] - det_px[:, None, 0], det_px[None, :, 1] - det_px[:, None, 1])
     args = (np.ascontiguousarray(cand_d, dtype=np.int64), np.ascontiguousarray(cand_k, dtype=np.int64),
             np.ascontiguousarray(off[:, 0]), np.ascontiguousarray(off[:, 1]),
             np.ascontiguousarray(tol[cand_d], dtype=np.float64), rel, sep, w)
 
     def blocks():
-        for blk, s0 in enumerate(range(0, n, _DRAW_BLOCK)):
-            aa = a[s0:s0 + _DRAW_BLOCK]
+        for s0 in range(0, n, block):
+            aa = a[s0:s0 + block]
             order = np.argsort(aa, kind="stable")
             second = np.empty(aa.size, np.int64)
-            second[order] = guided_second(aa[order], thr[blk][order], *args)
+            second[order] = guided_second(aa[order], thr[s0:s0 + block][order], *args)
             has = second >= 0
             yield aa[has].astype(np.int64), second[has]
 
@@ -468,13 +466,14 @@ def match_craters(detections: CraterDetections, geom, camera, pose_pred, *, posi
         x_site = x_site - cfg.centre_depth_fraction * depth[:, None] * geom.up_site
     npair = cand_d.size
     blocks = _guided_pair_blocks(rng, cfg.iterations, cand_d, cand_k, det_px, ell, tol, rng_m, position_sigma_m,
-                                 attitude_sigma_rad, cfg.search_k, radius_px=det_r)
+                                 attitude_sigma_rad, cfg.search_k, radius_px=det_r,
+                                 block=_DRAW_BLOCK if cfg.stop_confidence > 0 else cfg.iterations)
     gate = cfg.search_k * math.sqrt(3.0) * math.hypot(position_sigma_m, float(np.median(rng_m[kk])) * attitude_sigma_rad) + 1.0
     n_sets = n_hyp = drawn = 0
     best_count, best_res, best_pos = -1, math.inf, None
     n_cand_det = int(np.unique(cand_d).size)
     for a, b in blocks:  # the best hypothesis: most inliers, then least residual, then drawn first
-        drawn = min(drawn + _DRAW_BLOCK, cfg.iterations)
+        drawn = min(drawn + (_DRAW_BLOCK if cfg.stop_confidence > 0 else cfg.iterations), cfg.iterations)
         n_sets += a.size
         pos_h = _position_hypotheses(a, b, corr_pairs, cand_k, x_site, camera, r_pred_rot, c_pred, gate)
         if pos_h.shape[0]:

@@ -87,7 +87,7 @@ def run(geom, cam, dets, pred, seed, sigma_m=100.0, **config):
                            rng=seed, config=MatchConfig(**config))
 
 
-def ref_guided_pair_blocks(rng, n, *args, **kw):
+def ref_guided_pair_blocks(rng, n, *args, block=None, **kw):
     """The dense draws as one block (the reference has no early stop: use stop_confidence = 0)."""
     return iter([ref_guided_pairs(rng, n, *args, **kw)])
 
@@ -141,6 +141,10 @@ def test_guided_draws_and_verification_equal_the_dense_ones():
     assert a.size > 400
     np.testing.assert_array_equal(a, ra)
     np.testing.assert_array_equal(b, rb)
+    blocks = list(M._guided_pair_blocks(np.random.default_rng(7), *args, radius_px=dets.radius_px, block=500))
+    assert len(blocks) == 1
+    np.testing.assert_array_equal(blocks[0][0], ra)
+    np.testing.assert_array_equal(blocks[0][1], rb)
     # hypotheses about the prediction (some near the truth), a few behind the craters
     rng = np.random.default_rng(1)
     pos_h = pred.position_site + rng.normal(0.0, 60.0, (300, 3))
