@@ -10,7 +10,9 @@ its uncertainty:
    least ``min_diameter_px`` across are kept. A detection and a catalog crater are a candidate
    correspondence when the predicted centre lies within ``search_k`` sigma of the detection
    (sigma = f sqrt(sigma_pos^2 / range^2 + sigma_att^2) pixels) and their radii agree to a
-   factor ``radius_ratio_max``.
+   factor ``radius_ratio_max``. Conics are computed only for craters a conservative bound
+   (:func:`_may_be_searched`) does not rule out, pairs are found with k-d trees
+   (:func:`_candidates`).
 2. **Crater-centre correction.** Under perspective the centre of the rim's image ellipse is
    not the image of the crater centre. The offset predicted by the conic (ellipse centre minus
    projected 3-D centre) is subtracted from each detected centre, so that the measurements
@@ -21,7 +23,10 @@ its uncertainty:
    closest to the two bearing lines); hypotheses outside the position prior are dropped; each
    is verified by reprojecting all candidates and counting detections that land within
    ``inlier_px + inlier_rel * r``. The best one (most inliers, then least residual) wins.
-   False detections and catalog gaps only lower the count of a hypothesis.
+   False detections and catalog gaps only lower the count of a hypothesis. The draws and the
+   verification run as compiled loops (:mod:`lunarsim.nav.kernels`) with the decisions of the
+   dense formulation; with ``stop_confidence`` > 0 the loop ends early once an all-inlier
+   set has been drawn with that confidence (RANSAC bound, :func:`_draws_needed`).
 4. **Absolute measurement.** Non-linear least squares on the reprojection of the corrected
    centres: position and attitude (6 dof) with at least ``min_inliers_attitude`` matches,
    else position only. Verification and refinement alternate ``refine_rounds`` times (and on
