@@ -38,6 +38,7 @@ simple synthetic shadings are handled alike. All parameters: :class:`~lunarsim.n
 
 from __future__ import annotations
 
+import itertools
 import logging
 import math
 import time
@@ -566,32 +567,30 @@ def pair_objects(shade: Objects, lit: Objects, sun: np.ndarray, cfg: DetectorCon
     if ns == 0 or nl == 0:
         z = np.zeros(0, np.int64)
         return z, z, np.zeros(0)
-    ii, jj, cc = [], [], []
-    chunk = max(1, 2_000_000 // nl)
-    for s0 in range(0, ns, chunk):
-        cs, As = shade.centre[s0:s0 + chunk], shade.area[s0:s0 + chunk]
-        d = lit.centre[None, :, :] - cs[:, None, :]
-        R = np.sqrt((As[:, None] + lit.area[None, :]) / np.pi)
-        along = -(d[..., 0] * sun[0] + d[..., 1] * sun[1]) / R
-        lateral = np.abs(d[..., 0] * sun[1] - d[..., 1] * sun[0]) / R
-        ok = (along >= cfg.pair_along_min) & (along <= cfg.pair_along_max) & (lateral <= cfg.pair_lateral_max)
-        i, j = np.nonzero(ok)
-        cost = (cfg.w_along * np.abs(along[i, j] - cfg.pair_along_ref) + cfg.w_lateral * lateral[i, j]
-                + cfg.w_area * np.abs(np.log(As[i] / lit.area[j])))
-        good = cost <= cfg.max_pair_cost
-        ii.append(i[good] + s0)
-        jj.append(j[good])
-        cc.append(cost[good])
-    i, j, cost = np.concatenate(ii), np.concatenate(jj), np.concatenate(cc)
+    from scipy.spatial import cKDTree
+
+    from .kernels import greedy_one_to_one
+
+    # a pair lies within R sqrt(along^2 + lateral^2) of each other, R <= sqrt((A_s + max A_l) / pi):
+    # k-d tree candidates, then the exact tests on those pairs only
+    reach = math.hypot(max(abs(cfg.pair_along_min), abs(cfg.pair_along_max)), cfg.pair_lateral_max)
+    r_max = np.sqrt((shade.area + float(np.max(lit.area))) / np.pi) * reach
+    lists = cKDTree(lit.centre).query_ball_point(shade.centre, r_max * (1.0 + 1e-9) + 1e-9)
+    cnt = np.fromiter((len(x) for x in lists), np.int64, ns)
+    i = np.repeat(np.arange(ns), cnt)
+    j = np.fromiter(itertools.chain.from_iterable(lists), np.int64, int(cnt.sum()))
+    As, d = shade.area[i], lit.centre[j] - shade.centre[i]
+    R = np.sqrt((As + lit.area[j]) / np.pi)
+    along = -(d[:, 0] * sun[0] + d[:, 1] * sun[1]) / R
+    lateral = np.abs(d[:, 0] * sun[1] - d[:, 1] * sun[0]) / R
+    ok = (along >= cfg.pair_along_min) & (along <= cfg.pair_along_max) & (lateral <= cfg.pair_lateral_max)
+    i, j, As, along, lateral = i[ok], j[ok], As[ok], along[ok], lateral[ok]
+    cost = (cfg.w_along * np.abs(along - cfg.pair_along_ref) + cfg.w_lateral * lateral
+            + cfg.w_area * np.abs(np.log(As / lit.area[j])))
+    good = cost <= cfg.max_pair_cost
+    i, j, cost = i[good], j[good], cost[good]
     order = np.lexsort((j, i, cost))
-    used_s = np.zeros(ns, bool)
-    used_l = np.zeros(nl, bool)
-    sel = []
-    for k in order:
-        if not used_s[i[k]] and not used_l[j[k]]:
-            used_s[i[k]] = used_l[j[k]] = True
-            sel.append(k)
-    sel = np.asarray(sel, dtype=np.int64)
+    sel = greedy_one_to_one(order.astype(np.int64), i, j, ns, nl)
     return i[sel].astype(np.int64), j[sel].astype(np.int64), cost[sel]
 
 

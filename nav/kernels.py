@@ -301,3 +301,20 @@ def bilinear(img, v, u):  # pragma: no cover - compiled
         t += float(img[y1, x1]) * tv * tu
         out[i] = t
     return out
+
+
+@numba.njit(**_JIT)
+def greedy_one_to_one(order, i, j, ni, nj):  # pragma: no cover - compiled
+    """Positions (into ``order``'s pairs) of the greedy one-to-one selection: pairs
+    ``(i[k], j[k])`` taken in ``order``, each kept when neither of its ends is used yet."""
+    used_i = np.zeros(ni, np.bool_)
+    used_j = np.zeros(nj, np.bool_)
+    sel = np.empty(order.size, np.int64)
+    n = 0
+    for k in order:
+        if not used_i[i[k]] and not used_j[j[k]]:
+            used_i[i[k]] = True
+            used_j[j[k]] = True
+            sel[n] = k
+            n += 1
+    return sel[:n]
