@@ -17,8 +17,10 @@ scale-space maxima and the profile sampling of :mod:`lunarsim.nav.detector` in o
 instead of one array pass per term, with the operations of the numpy / scipy code they
 replace in the same order (bit-identical results).
 
-Kernels are compiled on first use and cached on disk (``cache=True``); they are serial (the
-callers' frames are small, and the detector runs its own second thread).
+Kernels are compiled on first use and cached on disk (``cache=True``). The two matching
+kernels run chunks of first pairs / hypotheses in parallel (numba threads); every output
+element is written by one thread from its own inputs, so results do not depend on the thread
+count. The detector's kernels are serial (the detector runs its own second thread).
 """
 
 from __future__ import annotations
@@ -31,8 +33,8 @@ import numpy as np
 _JIT = dict(nogil=True, cache=True, fastmath=False, error_model="numpy")
 
 
-@numba.njit(**_JIT)
-def guided_second(first, thr, cand_d, cand_k, off_u, off_v, tol_p, rel, sep_det, w):  # pragma: no cover - compiled
+@numba.njit(parallel=True, **_JIT)
+def guided_second(first, thr, cand_d, cand_k, off_u, off_v, tol_p, rel, sep_det, w, chunks=8):  # pragma: no cover
     """Second correspondence of each guided minimal set (:func:`lunarsim.nav.matching._guided_pairs`).
 
     Parameters
@@ -51,6 +53,8 @@ def guided_second(first, thr, cand_d, cand_k, off_u, off_v, tol_p, rel, sep_det,
         Distance between detections [px].
     w : (C,) float64
         Draw weight of each pair.
+    chunks : int
+        Parallel work units (runs of equal first pairs are never split).
 
     Returns
     -------
@@ -66,57 +70,64 @@ def guided_second(first, thr, cand_d, cand_k, off_u, off_v, tol_p, rel, sep_det,
     m = first.size
     c = cand_d.size
     out = np.full(m, -1, np.int64)
-    idx = np.empty(c, np.int64)
-    csum = np.empty(c, np.float64)
-    code = np.empty(c, np.uint8)
-    sep = np.empty(c)
-    lim = np.empty(c)
-    i = 0
-    while i < m:
-        a = first[i]
-        da, ka = cand_d[a], cand_k[a]
-        ua, va, ta, ra = off_u[a], off_v[a], tol_p[a], rel[a]
-        row = sep_det[da]
-        for b in range(c):
-            sep[b] = row[cand_d[b]]
-        for b in range(c):  # 2: inside, 1: within 0.1 % of the limit, 0: outside or excluded
-            lb = tol_p[b] + ta + max(ra, rel[b]) * sep[b]
-            lim[b] = lb
-            d0 = off_u[b] - ua
-            d1 = off_v[b] - va
-            q = d0 * d0 + d1 * d1
-            l2 = lb * lb
-            code[b] = ((q < 0.999 * l2) + (q < 1.001 * l2)) * ((cand_d[b] != da) & (cand_k[b] != ka))
-        n = 0
-        s = 0.0
-        for b in range(c):
-            k = code[b]
-            if k:
-                if k == 1 and not math.hypot(off_u[b] - ua, off_v[b] - va) < lim[b]:
-                    continue
-                s += w[b]  # sequential, as np.cumsum
-                idx[n] = b
-                csum[n] = s
-                n += 1
-        j = i
-        while j < m and first[j] == a:  # every draw of this first pair
-            if n > 0 and s > 0:
-                t = thr[j] * s
-                lo, hi = 0, n  # first position with csum > t
-                while lo < hi:
-                    mid = (lo + hi) // 2
-                    if csum[mid] > t:
-                        hi = mid
-                    else:
-                        lo = mid + 1
-                out[j] = idx[min(lo, n - 1)]
-            j += 1
-        i = j
+    # runs of equal first pairs, split into chunks (one buffer set each) run in parallel
+    starts = np.empty(m + 1, np.int64)
+    nr = 0
+    for i in range(m):
+        if i == 0 or first[i] != first[i - 1]:
+            starts[nr] = i
+            nr += 1
+    starts[nr] = m
+    nchunk = max(1, min(nr, chunks))
+    for t in numba.prange(nchunk):
+        idx = np.empty(c, np.int64)
+        csum = np.empty(c, np.float64)
+        code = np.empty(c, np.uint8)
+        sep = np.empty(c)
+        lim = np.empty(c)
+        for run in range(t * nr // nchunk, (t + 1) * nr // nchunk):
+            i = starts[run]
+            a = first[i]
+            da, ka = cand_d[a], cand_k[a]
+            ua, va, ta, ra = off_u[a], off_v[a], tol_p[a], rel[a]
+            row = sep_det[da]
+            for b in range(c):
+                sep[b] = row[cand_d[b]]
+            for b in range(c):  # 2: inside, 1: within 0.1 % of the limit, 0: outside or excluded
+                lb = tol_p[b] + ta + max(ra, rel[b]) * sep[b]
+                lim[b] = lb
+                d0 = off_u[b] - ua
+                d1 = off_v[b] - va
+                q = d0 * d0 + d1 * d1
+                l2 = lb * lb
+                code[b] = ((q < 0.999 * l2) + (q < 1.001 * l2)) * ((cand_d[b] != da) & (cand_k[b] != ka))
+            n = 0
+            s = 0.0
+            for b in range(c):
+                k = code[b]
+                if k:
+                    if k == 1 and not math.hypot(off_u[b] - ua, off_v[b] - va) < lim[b]:
+                        continue
+                    s += w[b]  # sequential, as np.cumsum
+                    idx[n] = b
+                    csum[n] = s
+                    n += 1
+            for j in range(i, starts[run + 1]):  # every draw of this first pair
+                if n > 0 and s > 0:
+                    tt = thr[j] * s
+                    lo, hi = 0, n  # first position with csum > tt
+                    while lo < hi:
+                        mid = (lo + hi) // 2
+                        if csum[mid] > tt:
+                            hi = mid
+                        else:
+                            lo = mid + 1
+                    out[j] = idx[min(lo, n - 1)]
     return out
 
 
-@numba.njit(**_JIT)
-def verify_positions(pos_h, m, fx, fy, cx, cy, x_u, inv, cand_d, corr, tol_d, n_det):  # pragma: no cover - compiled
+@numba.njit(parallel=True, **_JIT)
+def verify_positions(pos_h, m, fx, fy, cx, cy, x_u, inv, cand_d, corr, tol_d, n_det, chunks=8):  # pragma: no cover
     """Inlier counts and residual sums of position hypotheses (:func:`lunarsim.nav.matching._verify_pairs`).
 
     Parameters
@@ -139,6 +150,8 @@ def verify_positions(pos_h, m, fx, fy, cx, cy, x_u, inv, cand_d, corr, tol_d, n_
         Tolerance of each pair's detection [px].
     n_det : int
         Number of detections (bound of ``cand_d``).
+    chunks : int
+        Parallel work units (of consecutive hypotheses).
 
     Returns
     -------
@@ -150,41 +163,43 @@ def verify_positions(pos_h, m, fx, fy, cx, cy, x_u, inv, cand_d, corr, tol_d, n_
     nh, nk, nc = pos_h.shape[0], x_u.shape[0], cand_d.size
     counts = np.zeros(nh, np.int64)
     ressum = np.zeros(nh, np.float64)
-    u = np.empty(nk)
-    v = np.empty(nk)
-    seen = np.full(n_det, -1, np.int64)
-    for h in range(nh):
-        c0, c1, c2 = pos_h[h, 0], pos_h[h, 1], pos_h[h, 2]
-        for k in range(nk):
-            e0, e1, e2 = x_u[k, 0] - c0, x_u[k, 1] - c1, x_u[k, 2] - c2
-            p0 = e0 * m[0, 0] + e1 * m[0, 1] + e2 * m[0, 2]
-            p1 = e0 * m[1, 0] + e1 * m[1, 1] + e2 * m[1, 2]
-            z = e0 * m[2, 0] + e1 * m[2, 1] + e2 * m[2, 2]
-            if z > 0:
-                u[k] = fx * p0 / z + cx
-                v[k] = fy * p1 / z + cy
-            else:
-                u[k] = np.nan
-                v[k] = np.nan
-        cnt = 0
-        acc = 0.0
-        for j in range(nc):
-            t = tol_d[j]
-            du = u[inv[j]] - corr[j, 0]
-            if not abs(du) < t:  # also NaN
-                continue
-            dv = v[inv[j]] - corr[j, 1]
-            if not abs(dv) < t:
-                continue
-            r = math.hypot(du, dv)
-            if r < t:
-                acc += r
-                d = cand_d[j]
-                if seen[d] != h:
-                    seen[d] = h
-                    cnt += 1
-        counts[h] = cnt
-        ressum[h] = acc
+    nchunk = max(1, min(nh, chunks))
+    for t in numba.prange(nchunk):  # chunks of hypotheses, one buffer set each
+        u = np.empty(nk)
+        v = np.empty(nk)
+        seen = np.full(n_det, -1, np.int64)
+        for h in range(t * nh // nchunk, (t + 1) * nh // nchunk):
+            c0, c1, c2 = pos_h[h, 0], pos_h[h, 1], pos_h[h, 2]
+            for k in range(nk):
+                e0, e1, e2 = x_u[k, 0] - c0, x_u[k, 1] - c1, x_u[k, 2] - c2
+                p0 = e0 * m[0, 0] + e1 * m[0, 1] + e2 * m[0, 2]
+                p1 = e0 * m[1, 0] + e1 * m[1, 1] + e2 * m[1, 2]
+                z = e0 * m[2, 0] + e1 * m[2, 1] + e2 * m[2, 2]
+                if z > 0:
+                    u[k] = fx * p0 / z + cx
+                    v[k] = fy * p1 / z + cy
+                else:
+                    u[k] = np.nan
+                    v[k] = np.nan
+            cnt = 0
+            acc = 0.0
+            for j in range(nc):
+                tj = tol_d[j]
+                du = u[inv[j]] - corr[j, 0]
+                if not abs(du) < tj:  # also NaN
+                    continue
+                dv = v[inv[j]] - corr[j, 1]
+                if not abs(dv) < tj:
+                    continue
+                r = math.hypot(du, dv)
+                if r < tj:
+                    acc += r
+                    d = cand_d[j]
+                    if seen[d] != h:
+                        seen[d] = h
+                        cnt += 1
+            counts[h] = cnt
+            ressum[h] = acc
     return counts, ressum
 
 

@@ -237,6 +237,13 @@ def _one_to_one(cand_d, cand_k, res, ok):
     return np.asarray(sel, dtype=np.int64)
 
 
+def _chunks() -> int:
+    """Work units of the parallel matching kernels: 4 per numba thread (load balance)."""
+    import numba
+
+    return 4 * numba.get_num_threads()
+
+
 #: Draws of the hypothesise-and-verify loop are made, verified and checked for the early stop
 #: in blocks of this many.
 _DRAW_BLOCK = 64
@@ -301,7 +308,7 @@ def _guided_pair_blocks(rng, n: int, cand_d, cand_k, det_px, ell, tol, rng_m, po
             aa = a[s0:s0 + block]
             order = np.argsort(aa, kind="stable")
             second = np.empty(aa.size, np.int64)
-            second[order] = guided_second(aa[order], thr[s0:s0 + block][order], *args)
+            second[order] = guided_second(aa[order], thr[s0:s0 + block][order], *args, _chunks())
             has = second >= 0
             yield aa[has].astype(np.int64), second[has]
 
@@ -741,7 +748,7 @@ def _verify_pairs(pos_h, cand_d, cand_k, corr_pairs, tol, x_site, camera, r_pred
                             float(camera.cx), float(camera.cy), np.ascontiguousarray(x_site[uk], dtype=np.float64),
                             inv.astype(np.int64), np.ascontiguousarray(cand_d, dtype=np.int64),
                             np.ascontiguousarray(corr_pairs, dtype=np.float64),
-                            np.ascontiguousarray(tol[cand_d], dtype=np.float64), n_det)
+                            np.ascontiguousarray(tol[cand_d], dtype=np.float64), n_det, _chunks())
 
 
 def _pose(template, rot: Rotation, pos: np.ndarray):

@@ -132,7 +132,7 @@ def camera_inside(cam, uv, margin):
             & (uv[:, 1] > -margin) & (uv[:, 1] < cam.height - 1 + margin))
 
 
-def test_guided_draws_and_verification_equal_the_dense_ones():
+def test_guided_draws_and_verification_equal_the_dense_ones(monkeypatch):
     geom, cam, dets, pred, ell, ctr, rng_m, det_px, cd, ck = _pairs(3)
     tol = 2.0 + 0.15 * dets.radius_px
     args = (500, cd, ck, det_px, ell, tol, rng_m, 100.0, math.radians(1.0), 3.0)
@@ -155,6 +155,14 @@ def test_guided_draws_and_verification_equal_the_dense_ones():
     assert c.max() > 20
     np.testing.assert_array_equal(c, rc)
     np.testing.assert_allclose(s, rs, rtol=1e-12, atol=1e-9)
+    # the parallel kernels' results do not depend on how the work is split
+    for chunks in (1, 5):
+        monkeypatch.setattr(M, "_chunks", lambda chunks=chunks: chunks)
+        a1, b1 = M._guided_pairs(np.random.default_rng(7), *args, radius_px=dets.radius_px)
+        np.testing.assert_array_equal(b1, b)
+        c1, s1 = M._verify_pairs(pos_h, cd, ck, corr, tol, geom.center_site, cam, pred.site_from_cam)
+        np.testing.assert_array_equal(c1, c)
+        np.testing.assert_array_equal(s1, s)
 
 
 def test_candidate_search_and_catalog_cull_equal_the_dense_ones():
