@@ -38,6 +38,7 @@ simple synthetic shadings are handled alike. All parameters: :class:`~lunarsim.n
 
 from __future__ import annotations
 
+import itertools
 import logging
 import math
 import time
@@ -144,18 +145,17 @@ def gaussian_blur(img: np.ndarray, sigma: float, truncate: float = 3.0) -> np.nd
 
     Same result as ``scipy.ndimage.gaussian_filter(img, sigma, mode="nearest", truncate=...)``
     to float32 rounding, but the pass along the columns is a weighted sum of shifted, contiguous
-    rows (scipy's pass along axis 0 walks strided lines and is several times slower).
+    rows (scipy's pass along axis 0 walks strided lines and is several times slower), in one
+    compiled pass (:func:`lunarsim.nav.kernels.gaussian_columns`).
     """
     img = np.asarray(img, dtype=np.float32)
     w = _gaussian_kernel(sigma, truncate).astype(np.float32)
     r = w.size // 2
     if r == 0:
         return img.copy()
-    h = img.shape[0]
-    pad = np.concatenate([np.repeat(img[:1], r, 0), img, np.repeat(img[-1:], r, 0)])
-    out = pad[r:r + h] * w[r]
-    for k in range(r):
-        out += w[k] * (pad[k:k + h] + pad[2 * r - k:2 * r - k + h])
+    from .kernels import gaussian_columns
+
+    out = gaussian_columns(img, w)  # = pad[r:r + h] w_r + sum_k w_k (pad[k:k + h] + pad[2r - k:2r - k + h])
     return ndi.correlate1d(out, w, axis=1, mode="nearest", output=out)
 
 
@@ -567,32 +567,30 @@ def pair_objects(shade: Objects, lit: Objects, sun: np.ndarray, cfg: DetectorCon
     if ns == 0 or nl == 0:
         z = np.zeros(0, np.int64)
         return z, z, np.zeros(0)
-    ii, jj, cc = [], [], []
-    chunk = max(1, 2_000_000 // nl)
-    for s0 in range(0, ns, chunk):
-        cs, As = shade.centre[s0:s0 + chunk], shade.area[s0:s0 + chunk]
-        d = lit.centre[None, :, :] - cs[:, None, :]
-        R = np.sqrt((As[:, None] + lit.area[None, :]) / np.pi)
-        along = -(d[..., 0] * sun[0] + d[..., 1] * sun[1]) / R
-        lateral = np.abs(d[..., 0] * sun[1] - d[..., 1] * sun[0]) / R
-        ok = (along >= cfg.pair_along_min) & (along <= cfg.pair_along_max) & (lateral <= cfg.pair_lateral_max)
-        i, j = np.nonzero(ok)
-        cost = (cfg.w_along * np.abs(along[i, j] - cfg.pair_along_ref) + cfg.w_lateral * lateral[i, j]
-                + cfg.w_area * np.abs(np.log(As[i] / lit.area[j])))
-        good = cost <= cfg.max_pair_cost
-        ii.append(i[good] + s0)
-        jj.append(j[good])
-        cc.append(cost[good])
-    i, j, cost = np.concatenate(ii), np.concatenate(jj), np.concatenate(cc)
+    from scipy.spatial import cKDTree
+
+    from .kernels import greedy_one_to_one
+
+    # a pair lies within R sqrt(along^2 + lateral^2) of each other, R <= sqrt((A_s + max A_l) / pi):
+    # k-d tree candidates, then the exact tests on those pairs only
+    reach = math.hypot(max(abs(cfg.pair_along_min), abs(cfg.pair_along_max)), cfg.pair_lateral_max)
+    r_max = np.sqrt((shade.area + float(np.max(lit.area))) / np.pi) * reach
+    lists = cKDTree(lit.centre).query_ball_point(shade.centre, r_max * (1.0 + 1e-9) + 1e-9)
+    cnt = np.fromiter((len(x) for x in lists), np.int64, ns)
+    i = np.repeat(np.arange(ns), cnt)
+    j = np.fromiter(itertools.chain.from_iterable(lists), np.int64, int(cnt.sum()))
+    As, d = shade.area[i], lit.centre[j] - shade.centre[i]
+    R = np.sqrt((As + lit.area[j]) / np.pi)
+    along = -(d[:, 0] * sun[0] + d[:, 1] * sun[1]) / R
+    lateral = np.abs(d[:, 0] * sun[1] - d[:, 1] * sun[0]) / R
+    ok = (along >= cfg.pair_along_min) & (along <= cfg.pair_along_max) & (lateral <= cfg.pair_lateral_max)
+    i, j, As, along, lateral = i[ok], j[ok], As[ok], along[ok], lateral[ok]
+    cost = (cfg.w_along * np.abs(along - cfg.pair_along_ref) + cfg.w_lateral * lateral
+            + cfg.w_area * np.abs(np.log(As / lit.area[j])))
+    good = cost <= cfg.max_pair_cost
+    i, j, cost = i[good], j[good], cost[good]
     order = np.lexsort((j, i, cost))
-    used_s = np.zeros(ns, bool)
-    used_l = np.zeros(nl, bool)
-    sel = []
-    for k in order:
-        if not used_s[i[k]] and not used_l[j[k]]:
-            used_s[i[k]] = used_l[j[k]] = True
-            sel.append(k)
-    sel = np.asarray(sel, dtype=np.int64)
+    sel = greedy_one_to_one(order.astype(np.int64), i, j, ns, nl)
     return i[sel].astype(np.int64), j[sel].astype(np.int64), cost[sel]
 
 
@@ -703,8 +701,7 @@ def refine_ellipses(img: np.ndarray, ell: np.ndarray, sun: np.ndarray, cfg: Dete
         half = cfg.refine_search_px + 0.1 * r
         off = half[:, None, None] * steps[None, None, :]  # (M, 1, S)
         q = pts[:, :, None, :] + off[..., None] * nrm[:, :, None, :]  # (M, K, S, 2)
-        prof = ndi.map_coordinates(img, [q[..., 1].ravel(), q[..., 0].ravel()], order=1,
-                                   mode="nearest").reshape(q.shape[:3])
+        prof = _sample(img, q[..., 1], q[..., 0]).reshape(q.shape[:3])
         side = np.sign(nrm[..., 0] * sun[0] + nrm[..., 1] * sun[1])  # (M, K)
         g = np.diff(prof, axis=2) * side[..., None]  # outward derivative (per step), signed
         kb = np.clip(np.argmax(g, axis=2), 1, mid.size - 2)[..., None]
@@ -788,7 +785,14 @@ def log_shading(image: np.ndarray, cfg: DetectorConfig) -> np.ndarray:
 
 
 def _directional_laplacian(img: np.ndarray, sun: np.ndarray) -> np.ndarray:
-    """d/ds of the 5-point Laplacian of ``img`` (central differences, edges replicated)."""
+    """d/ds of the 5-point Laplacian of ``img`` (central differences, edges replicated).
+
+    float32 images: one compiled pass (:func:`lunarsim.nav.kernels.directional_laplacian`,
+    the same float32 operations as the array expression below, which other dtypes use)."""
+    if img.dtype == np.float32:
+        from .kernels import directional_laplacian
+
+        return directional_laplacian(img, np.float32(0.5 * sun[0]), np.float32(0.5 * sun[1]))
     p = np.pad(img, 2, mode="edge")
     lap = p[:-2, 1:-1] + p[2:, 1:-1] + p[1:-1, :-2] + p[1:-1, 2:] - 4.0 * p[1:-1, 1:-1]
     du = lap[1:-1, 2:] - lap[1:-1, :-2]
@@ -815,30 +819,13 @@ def _stack_maxima(stack: np.ndarray, threshold: float):
 
     Returns scale index (sub-sample), row, column (sub-pixel) and the value.
     """
-    # only pixels >= 2 from the edge (there the replicated border makes spurious maxima): the
-    # maxima of each scale's plane first (dense), then the few left against the scales beside
-    h, w = stack.shape[1:]
-    ks, vs, us = [], [], []
-    for kk in range(1, stack.shape[0] - 1):
-        a = stack[kk]
-        c = a[2:-2, 2:-2]
-        m = c > threshold
-        for dv in (-1, 0, 1):
-            for du in (-1, 0, 1):
-                if dv or du:
-                    m &= c >= a[2 + dv:h - 2 + dv, 2 + du:w - 2 + du]
-        v, u = np.nonzero(m)
-        ks.append(np.full(v.size, kk))
-        vs.append(v + 2)
-        us.append(u + 2)
-    k, v, u = np.concatenate(ks), np.concatenate(vs), np.concatenate(us)
+    # only pixels >= 2 from the edge (there the replicated border makes spurious maxima), one
+    # compiled pass (the same tests as comparing shifted planes: c > threshold, c >= each of
+    # the 26 neighbours)
+    from .kernels import stack_maxima
+
+    k, v, u = stack_maxima(np.ascontiguousarray(stack, dtype=np.float32), np.float32(threshold))
     val = stack[k, v, u]
-    peak = np.ones(k.size, bool)
-    for dk in (-1, 1):
-        for dv in (-1, 0, 1):
-            for du in (-1, 0, 1):
-                peak &= val >= stack[k + dk, v + dv, u + du]
-    k, v, u, val = k[peak], v[peak], u[peak], val[peak]
     fu = _parabolic(stack[k, v, u - 1], val, stack[k, v, u + 1])
     fv = _parabolic(stack[k, v - 1, u], val, stack[k, v + 1, u])
     fk = _parabolic(stack[k - 1, v, u], val, stack[k + 1, v, u])
@@ -991,6 +978,18 @@ class RimProfile:
     g_anti: np.ndarray
 
 
+def _sample(img: np.ndarray, v: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """(N,) bilinear samples of ``img`` at rows ``v``, columns ``u`` (any shape, flattened), edges
+    replicated: ``ndi.map_coordinates(img, [v, u], order=1, mode="nearest")`` (compiled for
+    float32 images, :func:`lunarsim.nav.kernels.bilinear`)."""
+    v, u = np.ravel(v).astype(np.float64), np.ravel(u).astype(np.float64)
+    if img.dtype != np.float32 or img.ndim != 2 or min(img.shape) < 1:
+        return ndi.map_coordinates(img, [v, u], order=1, mode="nearest")
+    from .kernels import bilinear
+
+    return bilinear(img, v, u)
+
+
 def rim_profiles(img: np.ndarray, u, v, r, sun: np.ndarray, cfg: DetectorConfig) -> RimProfile:
     """Crest radius on each side of the Sun axis from the signed radial derivative.
 
@@ -1014,7 +1013,7 @@ def rim_profiles(img: np.ndarray, u, v, r, sun: np.ndarray, cfg: DetectorConfig)
     rho = r[:, None] * t[None, :]
     uu = u[:, None, None] + rho[:, None, :] * np.cos(phi)[None, :, None]
     vv = v[:, None, None] + rho[:, None, :] * np.sin(phi)[None, :, None]
-    prof = ndi.map_coordinates(img, [vv.ravel(), uu.ravel()], order=1, mode="nearest").reshape(m, K, J)
+    prof = _sample(img, vv, uu).reshape(m, K, J)
     g = np.diff(prof, axis=2)
     w = c  # signed weights: + sun side, - far side
     sun_w, anti_w = np.maximum(w, 0.0), np.maximum(-w, 0.0)
