@@ -16,6 +16,8 @@ from pydantic import Field, model_validator
 
 from lunarsim.schema import Section
 
+from .tracking import TrackerConfig
+
 #: number of confidence features of the template detector (``nav.detector.CONFIDENCE_FEATURES``)
 N_CONFIDENCE_FEATURES = 7
 
@@ -311,6 +313,7 @@ class NavConfig(Section):
     detector: DetectorConfig = Field(default_factory=DetectorConfig)
     matching: MatchConfig = Field(default_factory=MatchConfig)
     scoring: ScoringConfig = Field(default_factory=ScoringConfig)
+    tracker: TrackerConfig = Field(default_factory=TrackerConfig)
 
     @model_validator(mode="before")
     @classmethod

@@ -127,6 +127,7 @@ class TrackerConfig(Section):
     pyramid_levels: int = Field(3, ge=0, le=8)
     """Pyramid levels above the full-resolution image (0: single level)."""
     max_iterations: int = Field(30, ge=1)
+    """Most Kanade-Lucas iterations per pyramid level."""
     epsilon_px: float = Field(0.01, gt=0.0)
     """Kanade-Lucas stops when an update is smaller than this."""
     fb_max_px: float = Field(0.5, gt=0.0)
@@ -148,6 +149,7 @@ class TrackerConfig(Section):
     ransac_px: float = Field(1.0, gt=0.0)
     """RANSAC inlier threshold (epipolar distance, or homography transfer error)."""
     ransac_confidence: float = Field(0.999, gt=0.0, lt=1.0)
+    """RANSAC confidence (probability that an outlier-free sample is drawn)."""
     epipolar_max_px: float = Field(2.0, gt=0.0)
     """With a prediction: tracks farther than this from the predicted epipolar line (or, for a
     predicted pure rotation, from the predicted point) are rejected."""
@@ -404,6 +406,10 @@ class TrackerStats:
     lost_ransac: int = 0
     lost_ncc: int = 0
     reanchored: int = 0
+    fallback: int = 0
+    """Tracks whose anchor template failed (kept from the frame-to-frame result, re-anchored)."""
+    warped: int = 0
+    """Anchor groups tracked through a homography-warped template."""
     new: int = 0
     time_s: float = 0.0
 
@@ -484,7 +490,8 @@ class KltTracker:
             fin = np.all(np.isfinite(p), axis=1)
             guess[fin] = p[fin]
         uv, ok = self._lk(self._prev, img, prev_uv, guess)  # pass 1: frame to frame
-        uv, fb, fallback, score = self._refine(img, uv, ok)  # pass 2: warped anchor templates
+        uv, fb, fallback, score = self._refine(img, uv, ok, st)  # pass 2: warped anchor templates
+        st.fallback = int(fallback.sum())
         h, w = img.shape
         b = c.border_px
         inside = (uv[:, 0] >= b) & (uv[:, 0] <= w - 1 - b) & (uv[:, 1] >= b) & (uv[:, 1] <= h - 1 - b)
@@ -514,7 +521,7 @@ class KltTracker:
         st.reanchored = int(re.sum())
         st.tracked = int(keep.sum())
 
-    def _refine(self, img: NDArray[np.uint8], uv: NDArray, ok: NDArray):
+    def _refine(self, img: NDArray[np.uint8], uv: NDArray, ok: NDArray, st: TrackerStats):
         """Track each anchor template into ``img``, the anchor frame first warped by the
         homography its tracks follow (so a zoom or rotation does not bias the translation-only
         Kanade-Lucas); forward-backward check and NCC on the warped template. Tracks whose
@@ -539,6 +546,7 @@ class KltTracker:
             ref, src = self._anchors[int(a)], self._anchor_uv[sel]
             hmat = _warp_model(src, uv[sel], c.window_px)
             if hmat is not None:
+                st.warped += 1
                 ref = cv2.warpPerspective(ref, hmat, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
                 src = _apply_h(hmat, src)
             q, ok2 = self._lk(ref, img, src, uv[sel])

@@ -12,8 +12,8 @@ from lunarsim.errors import ConfigError, InputError
 
 
 def tracker_config(dataset: str | Path, sets: Iterable[str] = ()):
-    """The tracker parameters: the dataset scenario's ``nav.tracker`` section when it has one,
-    else the defaults, with ``tracker.FIELD=VALUE`` overrides (VALUE parsed as YAML)."""
+    """The tracker parameters: the dataset scenario's ``nav.tracker`` section, with
+    ``tracker.FIELD=VALUE`` (or ``nav.tracker.FIELD=VALUE``) overrides, VALUE parsed as YAML."""
     from pydantic import ValidationError
 
     from lunarsim.config import parse_yaml
@@ -31,7 +31,7 @@ def tracker_config(dataset: str | Path, sets: Iterable[str] = ()):
     tree = dict(base)
     for item in sets:
         path, eq, raw = item.partition("=")
-        path = path.strip()
+        path = path.strip().removeprefix("nav.")
         if not eq or not path.startswith("tracker.") or "." in path[len("tracker."):] or path == "tracker.":
             raise InputError(f"--set {item!r}: expected tracker.FIELD=VALUE, e.g. tracker.max_features=500; "
                              f"fields: {', '.join(TrackerConfig.model_fields)}")

@@ -432,3 +432,12 @@ def test_config_rejects_bad_values():
         TrackerConfig(min_ncc=0.95, template_update_ncc=0.9)
     with pytest.raises(ValueError):
         TrackerConfig(ransac="lmeds")
+
+
+def test_tracker_section_of_the_scenario(plane_dataset):
+    from lunarsim.config import load_scenario
+    from lunarsim.nav.tracking_cli import tracker_config
+
+    assert load_scenario(None, ["nav.tracker.max_features=50"]).nav.tracker.max_features == 50
+    cfg = tracker_config(plane_dataset, ["nav.tracker.window_px=31", "tracker.grid=4"])
+    assert (cfg.window_px, cfg.grid, cfg.max_features) == (31, 4, TrackerConfig().max_features)
