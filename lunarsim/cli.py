@@ -22,6 +22,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "lunarsim.render.cli",
     "lunarsim.render.sensor_cli",
     "lunarsim.nav.cli",
+    "lunarsim.nav.montecarlo_cli",
     "lunarsim.nav.tracking_cli",
     "lunarsim.datasets.cli",
     "lunarsim.terrain.cli",

@@ -53,7 +53,6 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 from pydantic import Field
-from scipy.optimize import minimize
 from scipy.spatial.transform import Rotation
 
 from lunarsim.errors import InputError
@@ -680,6 +679,8 @@ def fit_detection(rows: Sequence[dict], base: DetectionModel | None = None) -> D
     """Binomial logistic fit of the detection rate (tp of tp + fn per frame) against Sun
     elevation and blur; the frame rows carry no per-crater size, so the diameter slope keeps
     ``base``'s value and the intercept is taken at its reference diameter."""
+    from scipy.optimize import minimize
+
     base = base or DetectionModel()
     data = [(int(_f(r["tp"])), int(_f(r["tp"]) + _f(r["fn"])), _sun(r), _blur(r)) for r in rows
             if math.isfinite(_f(r.get("tp"))) and math.isfinite(_f(r.get("fn"))) and _f(r["tp"]) + _f(r["fn"]) > 0]

@@ -16,6 +16,7 @@ from pydantic import Field, model_validator
 
 from lunarsim.schema import Section
 
+from .montecarlo import MonteCarloConfig
 from .tracking import TrackerConfig
 
 #: number of confidence features of the template detector (``nav.detector.CONFIDENCE_FEATURES``)
@@ -314,6 +315,7 @@ class NavConfig(Section):
     matching: MatchConfig = Field(default_factory=MatchConfig)
     scoring: ScoringConfig = Field(default_factory=ScoringConfig)
     tracker: TrackerConfig = Field(default_factory=TrackerConfig)
+    montecarlo: MonteCarloConfig = Field(default_factory=MonteCarloConfig)
 
     @model_validator(mode="before")
     @classmethod

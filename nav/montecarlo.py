@@ -52,7 +52,6 @@ import numpy as np
 from numpy.typing import NDArray
 from pydantic import Field
 from scipy.spatial.transform import Rotation
-from scipy.stats import chi2
 
 from lunarsim.errors import ConfigError, InputError, OutputError
 from lunarsim.schema import Section
@@ -134,7 +133,8 @@ class Context:
     truth_q_i: NDArray[np.float64]
     truth_p_i: NDArray[np.float64]
     truth_v_i: NDArray[np.float64]
-    site_from_i: NDArray[np.float64]        # (M, 3, 3)
+    site_from_i: NDArray[np.float64]        # (M, 3, 3) rotation site axes <- inertial axes
+    site_origin: NDArray[np.float64]        # (3,) site origin in site axes (subtract after rotating)
     phases: NDArray[np.str_] | None
     j2: bool
     filter_fn: Callable | None = None       # default lunarsim.nav.ekf.run_filter
@@ -192,7 +192,8 @@ def build_context(scenario, config: MonteCarloConfig, *, trajectory=None, scene:
     return Context(
         seed=int(scenario.seed), scene=scene, behaviour=beh, dispersion=config.dispersion, filter_config=fcfg,
         kinds=SUITES[config.suite], record_t=rec, truth_q_i=st.inertial_from_body.as_quat(),
-        truth_p_i=st.position_i, truth_v_i=st.velocity_i, site_from_i=site_from_i, phases=phases,
+        truth_p_i=st.position_i, truth_v_i=st.velocity_i, site_from_i=site_from_i,
+        site_origin=site_from_pf.apply(traj.site.origin_pf), phases=phases,
         j2=any(getattr(s, "j2", False) for s in traj.segments), filter_fn=filter_fn,
         meta={"t_start": t0, "t_end": t1, "strategy": config.strategy, "suite": config.suite},
     )
@@ -300,9 +301,11 @@ def score_run(ctx: Context, res, meas, *, run: int, gen_s: float = 0.0, filter_s
     sig_pos = np.sqrt(np.einsum("nij,njk,nik->ni", r, cov[:, 3:6, 3:6], r))
     sig_vel = np.sqrt(np.einsum("nij,njk,nik->ni", r, cov[:, 6:9, 6:9], r))
     sig_att = np.sqrt(np.einsum("nii->ni", cov[:, 0:3, 0:3]))
-    est_p_site = np.einsum("nij,nj->ni", r, res.position_i)
+    est_p_site = np.einsum("nij,nj->ni", r, res.position_i) - ctx.site_origin
     site_from_i_rot = Rotation.from_matrix(r)
     q_site = (site_from_i_rot * q_est).as_quat()
+    from scipy.stats import chi2
+
     ups = res.updates or []
     kinds = sorted({str(u.get("kind")) for u in ups})
     nis_rows = []
@@ -368,6 +371,8 @@ def run_many(ctx: Context, runs: Sequence[int], *, workers: int = 1,
 def nees_bounds(n_runs: int, dof: int, probability: float = 0.95) -> tuple[float, float]:
     """Two-sided bounds of the mean NEES (or NIS) of ``n_runs`` runs of a ``dof``-dimensional
     block: ``chi2.ppf((1 -+ p) / 2, n_runs dof) / n_runs``."""
+    from scipy.stats import chi2
+
     if n_runs < 1 or dof < 1:
         raise InputError(f"n_runs = {n_runs!r}, dof = {dof!r}: expected integers >= 1")
     a = (1.0 - probability) / 2.0
@@ -601,7 +606,7 @@ def run_study(scenario, config: MonteCarloConfig, out: str | Path, *, workers: i
         _write(out / "tum" / f"run_{int(r['run']):04d}.txt", tum_text(r["t"][sel], r["est_p_site"][sel],
                                                                        r["est_q_site_from_body"][sel]))
     sel = np.unique(np.r_[np.arange(0, len(ctx.record_t), step), len(ctx.record_t) - 1])
-    p_true = np.einsum("nij,nj->ni", ctx.site_from_i, ctx.truth_p_i)
+    p_true = np.einsum("nij,nj->ni", ctx.site_from_i, ctx.truth_p_i) - ctx.site_origin
     q_true = (Rotation.from_matrix(ctx.site_from_i) * Rotation.from_quat(ctx.truth_q_i)).as_quat()
     _write(out / "tum" / "truth.txt", tum_text(ctx.record_t[sel], p_true[sel], q_true[sel]))
     _write(out / "summary.json", (json.dumps(summary, indent=1, sort_keys=True) + "\n").encode())
