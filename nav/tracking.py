@@ -6,8 +6,10 @@ Three parts, each usable alone:
 FrameTracks``), so a user's tracker is driven and scored exactly as the baseline is.
 :class:`KltTracker` is the baseline of the thesis:
 
-1. the frame is normalised to 8 bits by robust percentiles (:func:`to_uint8`; OpenCV's
-   tracker needs 8-bit images, the sensor writes 12/16-bit);
+1. the frame's local mean is removed (:func:`highpass`: Kanade-Lucas assumes constant
+   brightness, auto-exposure and view-dependent reflectance break it) and the result is
+   normalised to 8 bits by robust percentiles (:func:`to_uint8`; OpenCV's tracker needs
+   8-bit images, the sensor writes 12/16-bit);
 2. features are minimum-eigenvalue (Shi-Tomasi) corners found on a *scaled* (downsampled)
    image: ``cv2.cornerMinEigenVal``, local maxima over a square window, a relative and an
    absolute threshold, then spread over the image by a grid of buckets (each bucket keeps at
@@ -97,6 +99,13 @@ class TrackerConfig(Section):
     Lengths are full-resolution image pixels (``_px``) unless the name says otherwise.
     """
 
+    highpass_sigma_px: float = Field(4.0, ge=0.0)
+    """Before the 8-bit normalisation the local mean (a Gaussian of this sigma) is subtracted,
+    so that brightness changes between frames (auto-exposure, view-dependent reflectance,
+    broad shading) do not pull the Kanade-Lucas solution, which assumes constant brightness
+    (0: off). On the demo (30 frames) this cuts the median error from 0.63 to 0.11 px and
+    the tracks ever off by > 1 px from 48 % to 2 %. Pass 1 (frame to frame) runs on the
+    plain image, whose pyramid keeps the capture range for large motions."""
     clip_percentiles: tuple[float, float] = (0.5, 99.5)
     """8-bit normalisation: these percentiles of the frame map to 0 and 255."""
     max_features: int = Field(300, ge=1)
@@ -110,9 +119,9 @@ class TrackerConfig(Section):
     nms_px: float = Field(6.0, ge=1.0)
     """Local-maximum window half-size for feature extraction."""
     quality_level: float = Field(0.1, gt=0.0, lt=1.0)
-    """Corners weaker than this fraction of the frame's strongest are ignored. On the demo
-    (12 frames) 0.1 keeps ~130 tracks per frame, 89 % alive after 5 frames, median error
-    0.37 px; 0.02: ~270 tracks, 67 %, 0.43 px (weak corners track worse)."""
+    """Corners weaker than this fraction of the frame's strongest (in the high-passed image)
+    are ignored. On the demo 0.02-0.1 give the same figures (~270 tracks per frame, median
+    error 0.11 px); without the high-pass, weak corners tracked worse."""
     min_eigenvalue: float = Field(1e-4, ge=0.0)
     """Absolute floor of the corner's minimum eigenvalue (OpenCV's normalised units)."""
     min_distance_px: float = Field(10.0, ge=0.0)
@@ -197,6 +206,18 @@ def to_uint8(image: ArrayLike, percentiles: tuple[float, float] = (0.5, 99.5)) -
     scale = 255.0 / max(hi - lo, 1e-12)
     out = (np.nan_to_num(img.astype(np.float32), nan=float(lo)) - np.float32(lo)) * np.float32(scale)
     return np.clip(out + 0.5, 0, 255).astype(np.uint8)
+
+
+def highpass(image: ArrayLike, sigma_px: float) -> NDArray:
+    """``image`` minus its Gaussian local mean of standard deviation ``sigma_px`` [px]
+    (float32; the image itself when ``sigma_px`` is 0)."""
+    if sigma_px <= 0:
+        return np.asarray(image)
+    cv2 = _cv2()
+    f = np.asarray(image, dtype=np.float32)
+    if f.ndim != 2:
+        raise InputError(f"image shape {f.shape}: expected a gray (H, W) image")
+    return f - cv2.GaussianBlur(f, (0, 0), sigma_px, borderType=cv2.BORDER_REFLECT)
 
 
 def detect_features(image8: NDArray[np.uint8], n: int, config: TrackerConfig, *,
@@ -435,7 +456,8 @@ class KltTracker:
     def reset(self) -> None:
         """Forget every track (the next step starts afresh; ids keep counting)."""
         self._step = -1
-        self._prev: NDArray[np.uint8] | None = None
+        self._prev: NDArray[np.uint8] | None = None  # high-passed 8-bit frame
+        self._prev_raw: NDArray[np.uint8] | None = None  # plain 8-bit frame (pass 1)
         self._ids = np.zeros(0, np.int64)
         self._uv = np.zeros((0, 2), np.float64)
         self._anchor = np.zeros(0, np.int64)
@@ -457,13 +479,14 @@ class KltTracker:
         """Track into a new frame (see :class:`Tracker`)."""
         t0 = time.perf_counter()
         c = self.config
-        img = to_uint8(image, c.clip_percentiles)
+        raw = to_uint8(image, c.clip_percentiles)
+        img = to_uint8(highpass(image, c.highpass_sigma_px), c.clip_percentiles) if c.highpass_sigma_px > 0 else raw
         self._step += 1
         self.last = st = TrackerStats()
         if self._prev is not None and self._prev.shape != img.shape:
             raise InputError(f"image shape {img.shape}: the tracker's previous frames were {self._prev.shape}")
         if len(self._ids):
-            self._track(img, prediction, st)
+            self._track(img, raw, prediction, st)
         self._anchors[self._step] = img
         want = c.max_features - len(self._ids)
         if len(self._ids) < c.replenish_fraction * c.max_features or not len(self._ids):
@@ -477,11 +500,12 @@ class KltTracker:
             st.new = m
         live = set(self._anchor.tolist()) | {self._step}
         self._anchors = {k: v for k, v in self._anchors.items() if k in live}
-        self._prev = img
+        self._prev, self._prev_raw = img, raw
         st.time_s = time.perf_counter() - t0
         return FrameTracks(self._ids.copy(), self._uv.copy())
 
-    def _track(self, img: NDArray[np.uint8], prediction: MotionPrediction | None, st: TrackerStats) -> None:
+    def _track(self, img: NDArray[np.uint8], raw: NDArray[np.uint8], prediction: MotionPrediction | None,
+               st: TrackerStats) -> None:
         c = self.config
         prev_uv = self._uv
         guess = prev_uv.copy()
@@ -489,7 +513,8 @@ class KltTracker:
             p = prediction.predict(prev_uv)
             fin = np.all(np.isfinite(p), axis=1)
             guess[fin] = p[fin]
-        uv, ok = self._lk(self._prev, img, prev_uv, guess)  # pass 1: frame to frame
+        # pass 1: frame to frame on the plain images (the pyramid's capture range)
+        uv, ok = self._lk(self._prev_raw, raw, prev_uv, guess)
         uv, fb, fallback, score = self._refine(img, uv, ok, st)  # pass 2: warped anchor templates
         st.fallback = int(fallback.sum())
         h, w = img.shape
@@ -525,8 +550,8 @@ class KltTracker:
         """Track each anchor template into ``img``, the anchor frame first warped by the
         homography its tracks follow (so a zoom or rotation does not bias the translation-only
         Kanade-Lucas); forward-backward check and NCC on the warped template. Tracks whose
-        template fails fall back to the frame-to-frame result (checked against the previous
-        frame) and are re-anchored.
+        template fails fall back to frame-to-frame tracking from the previous frame (checked
+        against it) and are re-anchored. Runs on the high-passed frames.
 
         Returns
         -------
@@ -559,8 +584,10 @@ class KltTracker:
         sel = np.nonzero(ok & fallback)[0]
         if sel.size:
             prev_uv = self._uv[sel]
-            back, ok3 = self._lk(img, self._prev, uv[sel], prev_uv)
-            fb[sel] = np.where(ok3, np.hypot(*(back - prev_uv).T), np.inf)
+            q, ok2 = self._lk(self._prev, img, prev_uv, uv[sel])
+            back, ok3 = self._lk(img, self._prev, q, prev_uv)
+            uv[sel] = q
+            fb[sel] = np.where(ok2 & ok3, np.hypot(*(back - prev_uv).T), np.inf)
             score[sel] = ncc(_patches(self._prev, prev_uv, c.template_px), _patches(img, uv[sel], c.template_px))
         return uv, fb, fallback, score
 
