@@ -16,6 +16,7 @@ from pydantic import Field, model_validator
 
 from lunarsim.schema import Section
 
+from .filter_config import FilterConfig
 from .montecarlo import MonteCarloConfig
 from .tracking import TrackerConfig
 
@@ -315,6 +316,8 @@ class NavConfig(Section):
     matching: MatchConfig = Field(default_factory=MatchConfig)
     scoring: ScoringConfig = Field(default_factory=ScoringConfig)
     tracker: TrackerConfig = Field(default_factory=TrackerConfig)
+    filter: FilterConfig = Field(default_factory=FilterConfig)
+    """Navigation filter (:mod:`lunarsim.nav.ekf`)."""
     montecarlo: MonteCarloConfig = Field(default_factory=MonteCarloConfig)
 
     @model_validator(mode="before")

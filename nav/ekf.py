@@ -1,0 +1,822 @@
+"""Error-state extended Kalman filter of the vision-aided lander (Simard Bilodeau thesis ch. 8).
+
+State and propagation: :mod:`lunarsim.nav.imu_propagation` (nominal ``q_inertial_from_body``,
+``p_i``, ``v_i``, ``b_g``, ``b_a``; error state ``[dtheta, dp, dv, dbg, dba]``, right
+attitude perturbation ``q_true = q_est * exp(dtheta)``). Measurement models:
+:mod:`lunarsim.nav.updates`. Records: :mod:`lunarsim.nav.measurements`.
+
+Updates
+    Joseph form, chi-square gating at ``gate_probability``; star tracker (3 dof), altimeter
+    (1), crater tight (2 per crater, each crater gated alone then one batch; the catalog sigma
+    enters through the Jacobian w.r.t. the landmark), crater loose (3, position fix),
+    relative optical (``relative_mode``):
+
+    * ``pseudo_absolute``: at a track's first sighting its terrain point is ray-cast from the
+      estimated pose and kept with the covariance ``J P J' + pixel + terrain`` at that time,
+      multiplied by ``pseudo_absolute_inflation`` (the point's correlation with the state is
+      *ignored* and compensated by this inflation -- not a Schmidt filter); later sightings
+      are line-of-sight updates against it, like catalog craters.
+    * ``augmentation``: up to ``max_features`` points (planet-fixed, static) join the state,
+      initialised by ray casting with their full cross-covariance; line-of-sight updates;
+      a point leaves the state when its track is absent from an image.
+    * ``epipolar``: stochastic cloning of the pose ``[dtheta, dp]`` at the previous image
+      (re-cloned once the baseline exceeds ``epipolar_min_baseline_m``); one scalar residual
+      ``x2' [t x] R21 x1`` (unit t) per track seen in both images.
+
+    :attr:`FilterResult.cov` keeps the core 15 x 15 block.
+Delays
+    A measurement with ``t_available > t`` is applied at ``t``: the filter restores the last
+    history snapshot (taken at every output step while any measurement is late) at or before
+    ``t``, applies it, re-applies the measurements already used after the snapshot and
+    re-propagates with the stored IMU to the present. Cost: one re-propagation of the delay
+    (delay / ``propagation_dt_s`` covariance steps) plus the replayed updates, per late
+    measurement. The recorded outputs are the real-time estimates (not rewritten).
+Phases
+    ``sensors_by_phase`` with ``phase_at(t)``: a disabled measurement is logged
+    (``status = "disabled"``) and not used.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from lunarsim.errors import bad_value
+from lunarsim.frames import MOON, Body
+
+from .filter_config import FilterConfig
+from .imu_propagation import (
+    discrete_transition,
+    integrate_group,
+    matrix_from_quat,
+    noise_densities,
+    quat_from_rotvec,
+    quat_mul,
+)
+from .measurements import (
+    AltimeterMeasurement,
+    CraterLosMeasurement,
+    FeatureMeasurement,
+    ImuBlock,
+    PositionFixMeasurement,
+    StarTrackerMeasurement,
+    available_at,
+)
+from .updates import (
+    altimeter_model,
+    epipolar_model,
+    feature_point_model,
+    inertial_from_pf,
+    los_model,
+    position_fix_model,
+    star_tracker_model,
+)
+
+__all__ = ["FilterConfig", "InitialState", "FilterResult", "run_filter", "kalman_update"]
+
+log = logging.getLogger(__name__)
+
+#: time tolerance [s] when comparing measurement and filter times
+_T_EPS = 1e-9
+
+
+@dataclass
+class InitialState:
+    """Initial estimate at time ``t`` [s]; ``cov`` (15, 15) in the order [dtheta, dp, dv, dbg, dba]."""
+
+    t: float
+    q_inertial_from_body: NDArray[np.float64]
+    position_i: NDArray[np.float64]
+    velocity_i: NDArray[np.float64]
+    gyro_bias: NDArray[np.float64]
+    accel_bias: NDArray[np.float64]
+    cov: NDArray[np.float64]
+
+
+@dataclass
+class FilterResult:
+    """Estimates at the output times (every propagation step, or ``record_times``).
+
+    ``updates``: one dict per measurement record: ``t``, ``t_available``, ``kind``
+    (``star_tracker``, ``altimeter``, ``crater``, ``relative``), ``model`` (``tight``,
+    ``loose``, the relative mode...), ``dof``, ``nis`` (NaN when not computed), ``accepted``,
+    ``gate`` (chi-square threshold for ``dof``), ``status`` (``accepted``, ``gated``,
+    ``disabled``, ``no_prediction``, ``too_old``, ``initialised``, ``invalid`` (a NaN altimeter
+    range: no return)) and, for multi-point
+    records, ``n_obs`` / ``n_used``.
+    """
+
+    t: NDArray[np.float64]
+    q_inertial_from_body: NDArray[np.float64]
+    position_i: NDArray[np.float64]
+    velocity_i: NDArray[np.float64]
+    gyro_bias: NDArray[np.float64]
+    accel_bias: NDArray[np.float64]
+    cov: NDArray[np.float64]
+    updates: list[dict] = field(default_factory=list)
+
+
+# ----------------------------------------------------------------------------- generic update
+
+
+class _Gates:
+    """chi2.ppf(p, dof), cached (scipy's ppf costs ~50 us a call)."""
+
+    def __init__(self, probability: float):
+        from scipy.stats import chi2
+
+        self._chi2, self.p, self._cache = chi2, probability, {}
+
+    def __call__(self, dof: int) -> float:
+        g = self._cache.get(dof)
+        if g is None:
+            g = self._cache[dof] = float(self._chi2.ppf(self.p, dof))
+        return g
+
+
+def kalman_update(
+    p: NDArray, r: NDArray, h: NDArray, rm: NDArray, gate: float = math.inf,
+) -> tuple[NDArray | None, NDArray, float]:
+    """One linear(ised) Kalman update in Joseph form with innovation gating.
+
+    Parameters
+    ----------
+    p : (n, n) prior covariance.
+    r : (m,) innovation z - h(x).
+    h : (m, n) measurement Jacobian.
+    rm : (m, m) measurement noise covariance.
+    gate : NIS threshold; above it the update is rejected.
+
+    Returns
+    -------
+    dx : (n,) correction, or None when gated.
+    p_post : (n, n) posterior covariance (the prior when gated).
+    nis : float, ``r' S^-1 r``.
+    """
+    ph = p @ h.T
+    s = h @ ph + rm
+    try:
+        s_inv = np.linalg.inv(s)
+    except np.linalg.LinAlgError:
+        return None, p, math.nan
+    nis = float(r @ s_inv @ r)
+    if not 0.0 <= nis <= gate:
+        return None, p, nis
+    k = ph @ s_inv
+    # Joseph form (I - KH) P (I - KH)' + K R K', expanded: P - A - A' + K S K' with A = K H P
+    a = k @ ph.T
+    p_post = p - a - a.T + k @ s @ k.T
+    return k @ r, 0.5 * (p_post + p_post.T), nis
+
+
+# ----------------------------------------------------------------------------- state
+
+
+@dataclass
+class _State:
+    t: float
+    q: NDArray
+    p: NDArray
+    v: NDArray
+    bg: NDArray
+    ba: NDArray
+    cov: NDArray
+    feat_ids: list = field(default_factory=list)  # augmentation: slot order
+    feat_x_pf: NDArray = field(default_factory=lambda: np.zeros((0, 3)))
+    clone: dict | None = None  # epipolar: t, q, p, ids, uv (state columns 15:21)
+    pseudo: dict = field(default_factory=dict)  # pseudo-absolute: id -> (x_pf, cov_pf)
+
+    def copy(self) -> _State:
+        return _State(
+            self.t, self.q.copy(), self.p.copy(), self.v.copy(), self.bg.copy(), self.ba.copy(),
+            self.cov.copy(), list(self.feat_ids), self.feat_x_pf.copy(),
+            None if self.clone is None else dict(self.clone), dict(self.pseudo),
+        )
+
+    def inject(self, dx: NDArray) -> None:
+        self.q = quat_mul(self.q, quat_from_rotvec(dx[0:3]))
+        self.q /= np.linalg.norm(self.q)
+        self.p = self.p + dx[3:6]
+        self.v = self.v + dx[6:9]
+        self.bg = self.bg + dx[9:12]
+        self.ba = self.ba + dx[12:15]
+        if self.clone is not None and len(dx) >= 21:
+            c = self.clone
+            c["q"] = quat_mul(c["q"], quat_from_rotvec(dx[15:18]))
+            c["q"] /= np.linalg.norm(c["q"])
+            c["p"] = c["p"] + dx[18:21]
+        if self.feat_ids:
+            self.feat_x_pf = self.feat_x_pf + dx[15:].reshape(-1, 3)
+
+
+# ----------------------------------------------------------------------------- IMU stream
+
+
+class _ImuStream:
+    """IMU increments with sample intervals ``(t_start[k], t_end[k]]``; partial samples are
+    taken pro rata (constant rate within a sample)."""
+
+    def __init__(self, imu: ImuBlock):
+        t = np.asarray(imu.t, float)
+        self.t_end = t
+        self.t_start = np.r_[t[0] - (t[1] - t[0]), t[:-1]]
+        dt = self.t_end - self.t_start
+        g, a = np.asarray(imu.gyro, float), np.asarray(imu.accel, float)
+        if imu.output == "rates":
+            g, a = g * dt[:, None], a * dt[:, None]
+        self.dtheta, self.dv, self.dt = g, a, dt
+
+    def slice(self, ta: float, tb: float, bg: NDArray, ba: NDArray):
+        """Bias-corrected increments covering (ta, tb]: dtheta, dv (K, 3), durations (K,)."""
+        i0 = int(np.searchsorted(self.t_end, ta, side="right"))
+        i1 = int(np.searchsorted(self.t_start, tb, side="left"))
+        lo = np.maximum(self.t_start[i0:i1], ta)
+        hi = np.minimum(self.t_end[i0:i1], tb)
+        d = hi - lo
+        w = (d / self.dt[i0:i1])[:, None]
+        keep = d > 0
+        if not keep.all():
+            d, w = d[keep], w[keep]
+            i = np.arange(i0, i1)[keep]
+            dth, dvv = self.dtheta[i], self.dv[i]
+        else:
+            dth, dvv = self.dtheta[i0:i1], self.dv[i0:i1]
+        return dth * w - bg * d[:, None], dvv * w - ba * d[:, None], d
+
+
+# ----------------------------------------------------------------------------- the filter
+
+
+class _Filter:
+    def __init__(self, init, imu, config, imu_config, camera, raycast, phase_at, j2, body, record_times):
+        self.cfg, self.camera, self.phase_at, self.j2, self.body = config, camera, phase_at, j2, body
+        if raycast is None:
+            from lunarsim.datasets.navsensors import sphere_raycaster
+
+            raycast = sphere_raycaster(body.radius_m)
+        self.raycast = raycast
+        self.imu = _ImuStream(imu)
+        self.t_end = float(self.imu.t_end[-1])
+        self.gates = _Gates(config.gate_probability)
+        self.densities = noise_densities(imu_config)
+        gm = config.bias_model == "gauss_markov"
+        self.tau_g = imu_config.gyro_bias_correlation_s if gm else None
+        self.tau_a = imu_config.accel_bias_correlation_s if gm else None
+        k = config.scale_factor_inflation
+        self.sf_g = k * 1e-6 * math.hypot(imu_config.gyro_scale_factor_ppm, imu_config.gyro_misalignment_urad)
+        self.sf_a = k * 1e-6 * math.hypot(imu_config.accel_scale_factor_ppm, imu_config.accel_misalignment_urad)
+        self.state = _State(
+            float(init.t), np.asarray(init.q_inertial_from_body, float) / np.linalg.norm(init.q_inertial_from_body),
+            np.asarray(init.position_i, float).copy(), np.asarray(init.velocity_i, float).copy(),
+            np.asarray(init.gyro_bias, float).copy(), np.asarray(init.accel_bias, float).copy(),
+            np.asarray(init.cov, float).copy(),
+        )
+        dt = config.propagation_dt_s
+        n = int(math.floor((self.t_end - init.t) / dt + 1e-9))
+        grid = init.t + dt * np.arange(n + 1)
+        if self.t_end - grid[-1] > _T_EPS:
+            grid = np.r_[grid, self.t_end]
+        if record_times is None:
+            rec = grid
+        else:
+            rec = np.asarray(record_times, float)
+            if rec.ndim != 1 or not np.all(np.isfinite(rec)) or np.any(np.diff(rec) <= 0):
+                raise bad_value("record_times", record_times, "a 1-D increasing array of finite times [s]")
+            if len(rec) and (rec[0] < init.t - _T_EPS or rec[-1] > self.t_end + _T_EPS):
+                raise bad_value("record_times", (rec[0], rec[-1]), f"times within [{init.t}, {self.t_end}] s")
+        self.bounds = np.union1d(grid, rec)
+        self.rec_index = np.full(len(self.bounds), -1)
+        self.rec_index[np.searchsorted(self.bounds, rec)] = np.arange(len(rec))
+        m = len(rec)
+        self.out = dict(
+            t=rec.copy(), q=np.full((m, 4), np.nan), p=np.full((m, 3), np.nan), v=np.full((m, 3), np.nan),
+            bg=np.full((m, 3), np.nan), ba=np.full((m, 3), np.nan), cov=np.full((m, 15, 15), np.nan),
+        )
+        self.updates: list[dict] = []
+        self.replaying = False
+        self.history: list[_State] | None = None
+        self.applied: list[tuple[float, int, object]] = []
+        self._record_if_bound(self.state.t)
+
+    # -- propagation -----------------------------------------------------------------------
+
+    def _record_if_bound(self, t: float) -> None:
+        i = int(np.searchsorted(self.bounds, t - _T_EPS))
+        if i >= len(self.bounds) or abs(self.bounds[i] - t) > _T_EPS:
+            return
+        if self.history is not None:
+            self.history.append(self.state.copy())
+        j = self.rec_index[i]
+        if j >= 0 and not self.replaying:
+            s, o = self.state, self.out
+            o["q"][j], o["p"][j], o["v"][j], o["bg"][j], o["ba"][j] = s.q, s.p, s.v, s.bg, s.ba
+            o["cov"][j] = s.cov[:15, :15]
+
+    def advance(self, t_target: float) -> None:
+        """Propagate to ``t_target`` in covariance steps ending at the output grid."""
+        t_target = min(t_target, self.t_end)
+        while self.state.t < t_target - _T_EPS:
+            i = int(np.searchsorted(self.bounds, self.state.t + _T_EPS, side="right"))
+            tb = self.bounds[i] if i < len(self.bounds) else self.t_end
+            tt = min(tb, t_target)
+            self._step(tt)
+            self._record_if_bound(tt)
+
+    def _step(self, tb: float) -> None:
+        s = self.state
+        dth, dv, d = self.imu.slice(s.t, tb, s.bg, s.ba)
+        big_t = tb - s.t
+        if len(d) == 0:
+            s.t = tb
+            return
+        q0 = s.q
+        s.q, p1, s.v = integrate_group(s.q, s.p, s.v, dth, dv, d, body=self.body, j2=self.j2)
+        qm = q0 + s.q if q0 @ s.q >= 0 else q0 - s.q
+        r_mid = matrix_from_quat(qm / np.linalg.norm(qm))
+        phi, qd = discrete_transition(
+            r_mid, dth.sum(0) / big_t, dv.sum(0) / big_t, 0.5 * (s.p + p1), big_t, self.densities,
+            tau_g=self.tau_g, tau_a=self.tau_a, sf_g=self.sf_g, sf_a=self.sf_a, body=self.body,
+        )
+        s.p = p1
+        c = s.cov
+        if len(c) == 15:
+            c = phi @ c @ phi.T + qd
+        else:
+            c = c.copy()
+            c[:15, :15] = phi @ c[:15, :15] @ phi.T + qd
+            c[:15, 15:] = phi @ c[:15, 15:]
+            c[15:, :15] = c[:15, 15:].T
+        s.cov = 0.5 * (c + c.T)
+        if self.tau_g is not None:
+            s.bg = s.bg * math.exp(-big_t / self.tau_g)
+            s.ba = s.ba * math.exp(-big_t / self.tau_a)
+        s.t = tb
+
+    # -- measurements ----------------------------------------------------------------------
+
+    def _log(self, m, kind, model, status, dof=0, nis=math.nan, **extra):
+        if self.replaying:
+            return
+        entry = dict(
+            t=float(m.t), t_available=float(available_at(m)), kind=kind, model=model, dof=int(dof),
+            nis=float(nis), accepted=status in ("accepted", "initialised"),
+            gate=self.gates(dof) if dof else math.nan, status=status,
+        )
+        entry.update(extra)
+        self.updates.append(entry)
+
+    def _update(self, r, h, rm) -> tuple[bool, float]:
+        gate = self.gates(len(r))
+        dx, cov, nis = kalman_update(self.state.cov, r, h, rm, gate)
+        if dx is None:
+            return False, nis
+        self.state.cov = cov
+        self.state.inject(dx)
+        return True, nis
+
+    def _full_h(self, h_core: NDArray) -> NDArray:
+        n = len(self.state.cov)
+        if n == 15:
+            return h_core
+        h = np.zeros((len(h_core), n))
+        h[:, :15] = h_core
+        return h
+
+    def process(self, m, seq: int) -> None:
+        """Apply a measurement taken at the current state time (or now, if delayed)."""
+        kind, model = _kind_of(m, self.cfg)
+        if model == "off" or not self._enabled(kind, m.t):
+            self._log(m, kind, model, "disabled")
+            return
+        if self.history is not None:
+            self.applied.append((float(m.t), seq, m))
+        getattr(self, f"_apply_{kind}")(m, model)
+
+    def _enabled(self, kind: str, t: float) -> bool:
+        table = self.cfg.sensors_by_phase
+        if not table or self.phase_at is None:
+            return True
+        kinds = table.get(self.phase_at(t))
+        return kinds is None or kind in kinds
+
+    def _apply_star_tracker(self, m, model):
+        r, h, rm = star_tracker_model(self.state.q, m.q_inertial_from_body, m.cov_body)
+        ok, nis = self._update(r, self._full_h(h), rm)
+        self._log(m, "star_tracker", model, "accepted" if ok else "gated", 3, nis)
+
+    def _apply_altimeter(self, m, model):
+        s = self.state
+        if math.isnan(m.range_m):
+            self._log(m, "altimeter", model, "invalid")
+            return
+        lin = altimeter_model(
+            s.q, s.p, s.t, m.range_m, m.sigma_m, m.boresight_body, self.raycast,
+            normal=self.cfg.altimeter_normal, offset_rad=self.cfg.altimeter_normal_offset_rad,
+        )
+        if lin is None:
+            self._log(m, "altimeter", model, "no_prediction")
+            return
+        r, h, rm = lin
+        ok, nis = self._update(r, self._full_h(h), rm)
+        self._log(m, "altimeter", model, "accepted" if ok else "gated", 1, nis)
+
+    def _apply_crater(self, m, model):
+        if model == "loose":
+            r, h, rm = position_fix_model(self.state.p, self.state.t, m.position_pf, m.cov_pf)
+            ok, nis = self._update(r, self._full_h(h), rm)
+            self._log(m, "crater", model, "accepted" if ok else "gated", 3, nis)
+            return
+        s = self.state
+        mi = inertial_from_pf(s.t)
+        lm_i = np.asarray(m.landmark_pf, float) @ mi.T
+        uv_hat, jth, jp, jl, z = los_model(s.q, s.p, lm_i, self.camera)
+        sig_px = np.asarray(m.sigma_px, float)
+        sig_l = np.asarray(m.landmark_sigma_m, float)
+        rn = sig_px[:, None, None] ** 2 * np.eye(2) + sig_l[:, None, None] ** 2 * (jl @ jl.transpose(0, 2, 1))
+        self._los_batch(m, "crater", model, np.asarray(m.uv, float) - uv_hat, jth, jp, rn, z, None, None)
+
+    def _los_batch(self, m, kind, model, res, jth, jp, rn, z, jf, fcols):
+        """Per-point gating then one batch update of 2-D pixel residuals (N, 2).
+
+        ``jf`` (N, 2, 3) / ``fcols`` (N,) optional Jacobian w.r.t. a feature point of the state
+        and its first column."""
+        s = self.state
+        n_obs = len(res)
+        a = np.concatenate([jth, jp], axis=2)  # (N, 2, 6)
+        idx = np.broadcast_to(np.arange(6), (n_obs, 6))
+        if jf is not None:
+            a = np.concatenate([a, jf], axis=2)
+            idx = np.c_[idx, fcols[:, None] + np.arange(3)]
+        psub = s.cov[idx[:, :, None], idx[:, None, :]]
+        sm = a @ psub @ a.transpose(0, 2, 1) + rn
+        det = sm[:, 0, 0] * sm[:, 1, 1] - sm[:, 0, 1] * sm[:, 1, 0]
+        nis1 = (sm[:, 1, 1] * res[:, 0] ** 2 - 2 * sm[:, 0, 1] * res[:, 0] * res[:, 1] + sm[:, 0, 0] * res[:, 1] ** 2) / det
+        use = (z > 0) & (det > 0) & (nis1 <= self.gates(2))
+        k = int(use.sum())
+        if k == 0:
+            self._log(m, kind, model, "gated", 2 * n_obs, math.nan, n_obs=n_obs, n_used=0)
+            return
+        h = np.zeros((2 * k, len(s.cov)))
+        rows = np.arange(2 * k).reshape(k, 2)
+        for j, (rr, ii) in enumerate(zip(rows, idx[use], strict=True)):
+            h[np.ix_(rr, ii)] = a[use][j]
+        rm = np.zeros((2 * k, 2 * k))
+        for j, rr in enumerate(rows):
+            rm[np.ix_(rr, rr)] = rn[use][j]
+        ok, nis = self._update(res[use].ravel(), h, rm)
+        self._log(m, kind, model, "accepted" if ok else "gated", 2 * k, nis, n_obs=n_obs, n_used=k if ok else 0)
+
+    # -- relative optical ------------------------------------------------------------------
+
+    def _apply_relative(self, m, model):
+        getattr(self, f"_rel_{model}")(m)
+
+    def _feature_init(self, uv):
+        s, c = self.state, self.cfg
+        return feature_point_model(
+            s.q, s.p, s.t, uv, self.camera, self.raycast, normal=c.altimeter_normal,
+            offset_rad=c.altimeter_normal_offset_rad,
+        )
+
+    def _rel_pseudo_absolute(self, m):
+        s = self.state
+        ids = np.asarray(m.track_id)
+        uv = np.asarray(m.uv, float).reshape(-1, 2)
+        known = np.array([int(i) in s.pseudo for i in ids], dtype=bool)
+        if known.any():
+            mi = inertial_from_pf(s.t)
+            x_pf = np.array([s.pseudo[int(i)][0] for i in ids[known]])
+            cov_pf = np.array([s.pseudo[int(i)][1] for i in ids[known]])
+            uv_hat, jth, jp, jl, z = los_model(s.q, s.p, x_pf @ mi.T, self.camera)
+            jl_pf = jl @ mi
+            rn = m.sigma_px**2 * np.eye(2)[None] + jl_pf @ cov_pf @ jl_pf.transpose(0, 2, 1)
+            self._los_batch(m, "relative", "pseudo_absolute", uv[known] - uv_hat, jth, jp, rn, z, None, None)
+        keep = {int(i) for i in ids}
+        s.pseudo = {k: v for k, v in s.pseudo.items() if k in keep}
+        new = ~known
+        if new.any():
+            x_pf, jth, jp, juv, jh = self._feature_init(uv[new])
+            jx = np.concatenate([jth, jp], axis=2)
+            cov = jx @ s.cov[:6, :6] @ jx.transpose(0, 2, 1)
+            cov += m.sigma_px**2 * juv @ juv.transpose(0, 2, 1)
+            cov += self.cfg.feature_terrain_sigma_m**2 * jh[:, :, None] * jh[:, None, :]
+            cov *= self.cfg.pseudo_absolute_inflation
+            for i, x, cv in zip(ids[new], x_pf, cov, strict=True):
+                if np.all(np.isfinite(x)):
+                    s.pseudo[int(i)] = (x, cv)
+            if not known.any():
+                self._log(m, "relative", "pseudo_absolute", "initialised", n_obs=len(ids), n_used=0)
+
+    def _rel_augmentation(self, m):
+        s = self.state
+        ids = [int(i) for i in np.asarray(m.track_id)]
+        uv = np.asarray(m.uv, float).reshape(-1, 2)
+        slot = {fid: j for j, fid in enumerate(s.feat_ids)}
+        known = np.array([i in slot for i in ids], dtype=bool)
+        if known.any():
+            mi = inertial_from_pf(s.t)
+            sl = np.array([slot[i] for i in np.asarray(ids)[known]])
+            uv_hat, jth, jp, jl, z = los_model(s.q, s.p, s.feat_x_pf[sl] @ mi.T, self.camera)
+            rn = np.broadcast_to(m.sigma_px**2 * np.eye(2), (len(sl), 2, 2))
+            self._los_batch(m, "relative", "augmentation", uv[known] - uv_hat, jth, jp, rn, z, jl @ mi, 15 + 3 * sl)
+        # drop lost tracks, then add new ones while there is room
+        seen = set(ids)
+        keep = [j for j, fid in enumerate(s.feat_ids) if fid in seen]
+        if len(keep) < len(s.feat_ids):
+            cols = np.r_[np.arange(15), (15 + 3 * np.asarray(keep, int)[:, None] + np.arange(3)).ravel()].astype(int)
+            s.cov = s.cov[np.ix_(cols, cols)]
+            s.feat_ids = [s.feat_ids[j] for j in keep]
+            s.feat_x_pf = s.feat_x_pf[keep]
+        room = self.cfg.max_features - len(s.feat_ids)
+        new = [j for j, i in enumerate(ids) if i not in slot][:max(room, 0)]
+        if new:
+            self._augment([ids[j] for j in new], uv[new], m.sigma_px)
+            if not known.any():
+                self._log(m, "relative", "augmentation", "initialised", n_obs=len(ids), n_used=0)
+
+    def _augment(self, ids, uv, sigma_px):
+        s = self.state
+        x_pf, jth, jp, juv, jh = self._feature_init(uv)
+        ok = np.all(np.isfinite(x_pf), axis=1)
+        if not ok.any():
+            return
+        k, n = int(ok.sum()), len(s.cov)
+        jx = np.zeros((3 * k, n))
+        jx[:, 0:3] = jth[ok].reshape(3 * k, 3)
+        jx[:, 3:6] = jp[ok].reshape(3 * k, 3)
+        noise = np.zeros((3 * k, 3 * k))
+        nb = sigma_px**2 * juv[ok] @ juv[ok].transpose(0, 2, 1)
+        nb += self.cfg.feature_terrain_sigma_m**2 * jh[ok][:, :, None] * jh[ok][:, None, :]
+        for j in range(k):
+            noise[3 * j:3 * j + 3, 3 * j:3 * j + 3] = nb[j]
+        cross = jx @ s.cov
+        big = np.zeros((n + 3 * k, n + 3 * k))
+        big[:n, :n] = s.cov
+        big[n:, :n] = cross
+        big[:n, n:] = cross.T
+        big[n:, n:] = cross @ jx.T + noise
+        s.cov = 0.5 * (big + big.T)
+        s.feat_ids = s.feat_ids + [i for i, good in zip(ids, ok, strict=True) if good]
+        s.feat_x_pf = np.vstack([s.feat_x_pf, x_pf[ok]])
+
+    def _rel_epipolar(self, m):
+        s, c = self.state, self.cfg
+        ids = np.asarray(m.track_id)
+        uv = np.asarray(m.uv, float).reshape(-1, 2)
+        if s.clone is None:
+            self._clone(ids, uv)
+            self._log(m, "relative", "epipolar", "initialised", n_obs=len(ids), n_used=0)
+            return
+        cl = s.clone
+        if np.linalg.norm(cl["p"] - s.p) < max(c.epipolar_min_baseline_m, 1e-6):
+            self._log(m, "relative", "epipolar", "no_prediction", n_obs=len(ids), n_used=0)
+            return
+        common, i2, i1 = np.intersect1d(ids, cl["ids"], return_indices=True)
+        if len(common):
+            y, j, var = epipolar_model(cl["q"], cl["p"], s.q, s.p, cl["uv"][i1], uv[i2], self.camera, m.sigma_px)
+            n = len(s.cov)
+            h = np.zeros((len(y), n))
+            h[:, 0:6] = j[:, 0:6]
+            h[:, 15:21] = j[:, 6:12]
+            res = -y
+            nis1 = res**2 / (np.sum((h @ s.cov) * h, axis=1) + var)
+            use = nis1 <= self.gates(1)
+            k = int(use.sum())
+            if k:
+                ok, nis = self._update(res[use], h[use], np.diag(var[use]))
+                self._log(m, "relative", "epipolar", "accepted" if ok else "gated", k, nis,
+                          n_obs=len(common), n_used=k if ok else 0)
+            else:
+                self._log(m, "relative", "epipolar", "gated", len(common), n_obs=len(common), n_used=0)
+        else:
+            self._log(m, "relative", "epipolar", "no_prediction", n_obs=0, n_used=0)
+        self._clone(ids, uv)
+
+    def _clone(self, ids, uv):
+        s = self.state
+        core = s.cov[:15, :15]
+        big = np.zeros((21, 21))
+        big[:15, :15] = core
+        big[15:, :15] = core[:6]
+        big[:15, 15:] = core[:, :6]
+        big[15:, 15:] = core[:6, :6]
+        s.cov = big
+        s.clone = dict(t=s.t, q=s.q.copy(), p=s.p.copy(), ids=np.asarray(ids).copy(), uv=np.asarray(uv, float).copy())
+
+    # -- delays ----------------------------------------------------------------------------
+
+    def process_delayed(self, m, seq: int) -> None:
+        now = self.state.t
+        kind, model = _kind_of(m, self.cfg)
+        if now - m.t > self.cfg.max_delay_s + _T_EPS or not self.history:
+            self._log(m, kind, model, "too_old")
+            return
+        snaps = self.history
+        j = max((i for i, h in enumerate(snaps) if h.t <= m.t + _T_EPS), default=None)
+        if j is None:
+            self._log(m, kind, model, "too_old")
+            return
+        snap = snaps[j]
+        del snaps[j + 1:]
+        replay = sorted(
+            [e for e in self.applied if e[0] >= snap.t - _T_EPS] + [(float(m.t), seq, m)],
+            key=lambda e: (e[0], e[1] if e[2] is not m else math.inf),
+        )
+        self.applied = [e for e in self.applied if e[0] < snap.t - _T_EPS]
+        self.state = snap.copy()
+        self.replaying = True
+        for t_e, seq_e, e in replay:
+            self.advance(t_e)
+            self.replaying = e is not m
+            self.process(e, seq_e)
+            self.replaying = True
+        self.advance(now)
+        self.replaying = False
+
+    def prune(self) -> None:
+        if self.history is None:
+            return
+        horizon = self.state.t - self.cfg.max_delay_s - self.cfg.propagation_dt_s
+        while len(self.history) > 1 and self.history[1].t < horizon:
+            self.history.pop(0)
+        self.applied = [e for e in self.applied if e[0] >= self.history[0].t - _T_EPS]
+
+    def result(self) -> FilterResult:
+        o = self.out
+        return FilterResult(o["t"], o["q"], o["p"], o["v"], o["bg"], o["ba"], o["cov"], self.updates)
+
+
+def _kind_of(m, cfg: FilterConfig) -> tuple[str, str]:
+    if isinstance(m, StarTrackerMeasurement):
+        return "star_tracker", "attitude"
+    if isinstance(m, AltimeterMeasurement):
+        return "altimeter", "range"
+    if isinstance(m, CraterLosMeasurement):
+        return "crater", "tight" if cfg.crater_mode == "tight" else "off"
+    if isinstance(m, PositionFixMeasurement):
+        return "crater", "loose" if cfg.crater_mode == "loose" else "off"
+    if isinstance(m, FeatureMeasurement):
+        return "relative", cfg.relative_mode
+    raise bad_value("measurements[i]", type(m).__name__, "a record of lunarsim.nav.measurements")
+
+
+# ----------------------------------------------------------------------------- validation
+
+
+def _finite(name: str, a, shape: tuple | None = None) -> NDArray[np.float64]:
+    try:
+        arr = np.asarray(a, dtype=float)
+    except (TypeError, ValueError):
+        raise bad_value(name, a, "a numeric array") from None
+    if shape is not None and (arr.ndim != len(shape) or any(s not in (-1, d) for s, d in zip(shape, arr.shape, strict=True))):
+        raise bad_value(f"{name}.shape", arr.shape, f"shape {shape} (-1: any)")
+    bad = ~np.isfinite(arr)
+    if bad.any():
+        where = np.argwhere(bad)[0]
+        idx = f"[{', '.join(map(str, where))}]" if arr.ndim else ""
+        raise bad_value(f"{name}{idx}", float(arr[tuple(where)]), "a finite number")
+    return arr
+
+
+def _check_imu(imu: ImuBlock) -> None:
+    if imu.output not in ("increments", "rates"):
+        raise bad_value("imu.output", imu.output, "'increments' or 'rates'")
+    t = _finite("imu.t", imu.t, (-1,))
+    if len(t) < 2:
+        raise bad_value("len(imu.t)", len(t), "at least 2 IMU samples")
+    _finite("imu.gyro", imu.gyro, (len(t), 3))
+    _finite("imu.accel", imu.accel, (len(t), 3))
+    back = np.flatnonzero(np.diff(t) <= 0)
+    if len(back):
+        k = int(back[0]) + 1
+        raise bad_value(f"imu.t[{k}]", float(t[k]), f"strictly increasing times (> imu.t[{k - 1}] = {t[k - 1]!r} s)")
+
+
+def _check_init(init: InitialState, imu: ImuBlock) -> None:
+    t0 = _finite("init.t", init.t, ())
+    q = _finite("init.q_inertial_from_body", init.q_inertial_from_body, (4,))
+    if not 0.5 < np.linalg.norm(q) < 2.0:
+        raise bad_value("init.q_inertial_from_body", q, "a unit quaternion (x, y, z, w)")
+    for name in ("position_i", "velocity_i", "gyro_bias", "accel_bias"):
+        _finite(f"init.{name}", getattr(init, name), (3,))
+    cov = _finite("init.cov", init.cov, (15, 15))
+    if np.abs(cov - cov.T).max() > 1e-9 * max(1.0, np.abs(cov).max()) or np.linalg.eigvalsh(cov).min() < -1e-12 * np.abs(cov).max():
+        raise bad_value("init.cov", "(15, 15) matrix", "a symmetric positive semi-definite covariance")
+    t = np.asarray(imu.t, float)
+    ts = t[0] - (t[1] - t[0])
+    if not ts - _T_EPS <= t0 < t[-1]:
+        raise bad_value("init.t", float(t0), f"a time within the IMU span [{ts!r}, {t[-1]!r}) s")
+
+
+def _check_measurements(measurements, t0: float, t1: float, camera) -> None:
+    last: dict[str, float] = {}
+    for i, m in enumerate(measurements):
+        name = f"measurements[{i}] ({type(m).__name__})"
+        _kind_of(m, FilterConfig())
+        t = float(_finite(f"{name}.t", m.t, ()))
+        if not t0 - _T_EPS <= t <= t1 + _T_EPS:
+            raise bad_value(f"{name}.t", t, f"a time within the filter span [init.t = {t0!r}, last IMU sample {t1!r}] s")
+        ta = available_at(m)
+        if not (math.isfinite(ta) and ta >= t - _T_EPS):
+            raise bad_value(f"{name}.t_available", ta, f"a finite time >= t = {t!r} s")
+        key = type(m).__name__
+        if t < last.get(key, -math.inf) - _T_EPS:
+            raise bad_value(f"{name}.t", t, f"times not going backwards within the {key} stream (previous {last[key]!r} s)")
+        last[key] = t
+        if isinstance(m, StarTrackerMeasurement):
+            _finite(f"{name}.q_inertial_from_body", m.q_inertial_from_body, (4,))
+            _finite(f"{name}.cov_body", m.cov_body, (3, 3))
+        elif isinstance(m, AltimeterMeasurement):
+            if not (math.isnan(m.range_m) or math.isfinite(m.range_m)):  # NaN: no return, skipped
+                raise bad_value(f"{name}.range_m", m.range_m, "a finite range [m] (or NaN: no return)")
+            if not m.sigma_m > 0:
+                raise bad_value(f"{name}.sigma_m", m.sigma_m, "a positive 1-sigma [m]")
+            _finite(f"{name}.boresight_body", m.boresight_body, (3,))
+        elif isinstance(m, PositionFixMeasurement):
+            _finite(f"{name}.position_pf", m.position_pf, (3,))
+            _finite(f"{name}.cov_pf", m.cov_pf, (3, 3))
+        elif isinstance(m, CraterLosMeasurement | FeatureMeasurement):
+            if camera is None:
+                raise bad_value("camera", None, f"a CameraModel: {name} is an optical measurement")
+            uv = _finite(f"{name}.uv", m.uv, (-1, 2))
+            if isinstance(m, CraterLosMeasurement):
+                _finite(f"{name}.landmark_pf", m.landmark_pf, (len(uv), 3))
+                _finite(f"{name}.sigma_px", m.sigma_px, (len(uv),))
+                _finite(f"{name}.landmark_sigma_m", m.landmark_sigma_m, (len(uv),))
+            else:
+                _finite(f"{name}.sigma_px", m.sigma_px, ())
+                if len(np.asarray(m.track_id).reshape(-1)) != len(uv):
+                    raise bad_value(f"{name}.track_id", np.shape(m.track_id), f"one id per uv row ({len(uv)})")
+
+
+# ----------------------------------------------------------------------------- entry point
+
+
+def run_filter(
+    init: InitialState, imu: ImuBlock, measurements: Sequence, *, config: FilterConfig, imu_config,
+    camera=None, raycast=None, phase_at: Callable[[float], str] | None = None, j2: bool = False,
+    body: Body = MOON, record_times: NDArray | None = None,
+) -> FilterResult:
+    """Run the error-state EKF over an IMU block and measurement records.
+
+    Parameters
+    ----------
+    init : InitialState
+        Estimate and covariance at ``init.t`` (within the IMU span).
+    imu : ImuBlock
+        Samples (increments or rates, body axes); the filter ends at the last sample.
+    measurements : sequence of measurement records
+        Any order across sensors (processed in the order of ``t_available``), but each
+        record type's times must not go backwards.
+    config : FilterConfig
+    imu_config : lunarsim.datasets.config.ImuConfig
+        Source of the process noise.
+    camera : CameraModel, optional
+        Needed for crater line-of-sight and feature records.
+    raycast : callable, optional
+        ``raycast(origins_pf, dirs_pf) -> range`` over the filter's terrain model (altimeter
+        prediction, feature points); default the reference sphere of ``body``.
+    phase_at : callable, optional
+        ``t -> phase name`` for ``config.sensors_by_phase``.
+    j2 : bool
+        Gravity with J2 (use the trajectory's model).
+    body : Body
+    record_times : (M,) float, optional
+        Output times (default: every ``propagation_dt_s`` from ``init.t``, and the last IMU time).
+
+    Returns
+    -------
+    FilterResult
+
+    Raises
+    ------
+    InputError
+        Non-finite or non-increasing IMU samples, measurements outside ``[init.t, last IMU
+        time]`` or going backwards, an optical record without ``camera``, malformed arrays.
+    """
+    if not isinstance(config, FilterConfig):
+        raise bad_value("config", type(config).__name__, "a FilterConfig")
+    _check_imu(imu)
+    _check_init(init, imu)
+    t_last = float(np.asarray(imu.t)[-1])
+    _check_measurements(measurements, float(init.t), t_last, camera)
+    f = _Filter(init, imu, config, imu_config, camera, raycast, phase_at, j2, body, record_times)
+    order = sorted(range(len(measurements)), key=lambda i: (available_at(measurements[i]), i))
+    if any(available_at(m) > m.t + _T_EPS for m in measurements):
+        f.history = [f.state.copy()]
+    for i in order:
+        m = measurements[i]
+        f.advance(available_at(m))
+        if m.t < f.state.t - _T_EPS:
+            f.process_delayed(m, i)
+        else:
+            f.advance(m.t)
+            f.process(m, i)
+        f.prune()
+    f.advance(t_last)
+    return f.result()

@@ -1,0 +1,76 @@
+"""Schema of ``nav.filter``: the error-state EKF of :mod:`lunarsim.nav.ekf`.
+
+Kept in its own light module (pydantic only) so that ``nav.config`` -- and with it
+``lunarsim.config`` -- imports without numpy/scipy work. Import it as
+``from lunarsim.nav.ekf import FilterConfig``.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import Field, field_validator
+
+from lunarsim.schema import Section
+
+#: Sensor kinds that ``sensors_by_phase`` may enable.
+SENSOR_KINDS = ("star_tracker", "altimeter", "crater", "relative")
+
+
+class FilterConfig(Section):
+    """Error-state EKF (Simard Bilodeau thesis ch. 8): updates, gating, propagation, delays.
+
+    Process noise comes from the IMU model (``datasets`` :class:`ImuConfig`: ARW, VRW, bias
+    instability and correlation time), not from this section.
+    """
+
+    crater_mode: Literal["tight", "loose", "off"] = "tight"
+    """Crater absolute update: ``tight`` one line of sight per matched crater
+    (:class:`CraterLosMeasurement`), ``loose`` the matcher's position fix
+    (:class:`PositionFixMeasurement`); a record of the other kind is skipped (logged)."""
+    relative_mode: Literal["pseudo_absolute", "augmentation", "epipolar", "off"] = "epipolar"
+    """Relative optical update from tracked features (:class:`FeatureMeasurement`)."""
+    gate_probability: float = Field(0.999, gt=0.0, lt=1.0)
+    """Chi-square innovation gate: an innovation whose NIS exceeds chi2.ppf(p, dof) is rejected
+    (crater and feature updates gate each crater / track alone first)."""
+    propagation_dt_s: float = Field(0.1, gt=0.0, le=10.0)
+    """Covariance propagation step [s]; the IMU samples in between are integrated one by one
+    (nominal state) and grouped for the covariance. Also the output step."""
+    bias_model: Literal["random_walk", "gauss_markov"] = "random_walk"
+    """``random_walk``: biases are constant with a random-walk density 2 sigma^2 / tau from the
+    bias instability (suits a turn-on bias plus a slow Gauss-Markov part, conservative for
+    t > tau); ``gauss_markov``: first-order Gauss-Markov, the estimate decays to zero."""
+    scale_factor_inflation: float = Field(1.0, ge=0.0)
+    """The unmodelled scale-factor and misalignment errors (ImuConfig ppm / urad) times the
+    measured specific force / rate are added, times this factor, to the bias random-walk
+    density over a 60 s correlation (0: off)."""
+    max_delay_s: float = Field(2.0, ge=0.0)
+    """History kept for late measurements (``t_available > t``): one older is skipped."""
+    sensors_by_phase: dict[str, list[str]] = Field(default_factory=dict)
+    """Phase name (``phase_at(t)``) -> enabled kinds among ``star_tracker``, ``altimeter``,
+    ``crater``, ``relative``; a phase not listed enables all."""
+    altimeter_normal: Literal["rays", "sphere"] = "rays"
+    """Terrain plane of the altimeter Jacobian: from two extra rays cast near the boresight
+    (``rays``) or the reference sphere's normal (``sphere``)."""
+    altimeter_normal_offset_rad: float = Field(0.01, gt=0.0, le=0.2)
+    """Angle of the two extra rays from the boresight [rad]."""
+    max_features: int = Field(20, ge=1, le=100)
+    """Most feature positions in the state (``relative_mode = augmentation``)."""
+    feature_terrain_sigma_m: float = Field(1.0, ge=0.0)
+    """1-sigma of the filter's terrain model along the local normal [m], added to a feature
+    point initialised by ray casting (pseudo-absolute and augmentation)."""
+    pseudo_absolute_inflation: float = Field(2.0, ge=1.0)
+    """Pseudo-absolute mode: the covariance of a feature point (from the state covariance at
+    its first sighting) is multiplied by this to account, conservatively, for its ignored
+    correlation with the state."""
+    epipolar_min_baseline_m: float = Field(1.0, ge=0.0)
+    """Epipolar mode: no update while the camera moved less than this between the images."""
+
+    @field_validator("sensors_by_phase")
+    @classmethod
+    def _known_kinds(cls, v: dict[str, list[str]]) -> dict[str, list[str]]:
+        for phase, kinds in v.items():
+            bad = [k for k in kinds if k not in SENSOR_KINDS]
+            if bad:
+                raise ValueError(f"sensors_by_phase[{phase!r}] = {bad!r}: expected kinds among {SENSOR_KINDS}")
+        return v

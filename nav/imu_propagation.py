@@ -1,0 +1,261 @@
+"""Strapdown mechanisation and error-state propagation of the navigation filter.
+
+Nominal state: ``q_inertial_from_body`` (4,) xyzw, position ``p_i`` and velocity ``v_i``
+(Moon-centred inertial, :mod:`lunarsim.datasets.orbits`), gyro bias ``b_g`` [rad/s] and
+accelerometer bias ``b_a`` [m/s^2] (body axes). Error state (15,):
+``[dtheta, dp, dv, dbg, dba]`` with the right (body-frame) attitude perturbation
+``q_true = q_est * exp(dtheta)`` and ``dx = x_true - x_est`` for the others.
+
+Mechanisation (per IMU sample, same conventions as :mod:`lunarsim.datasets.navsensors`): the
+increment k covers ``(t_k - dt_k, t_k]``; attitude ``q_k = q_{k-1} * exp(dtheta_k - b_g dt_k)``
+(exact per increment), velocity ``v_k = v_{k-1} + R(q_{k-1}) (dv_k - b_a dt_k)`` plus
+gravity, position trapezoidal. Gravity is the trajectories' model
+(:func:`lunarsim.datasets.orbits.gravity`, point mass + optional J2), evaluated at the start
+and the predicted end of a group and taken linear in time in between (integrated exactly).
+Everything is vectorised over the group except the attitude product (plain floats).
+
+Covariance: one discrete step per group, ``Phi = I + F T + (F T)^2 / 2 + (F T)^3 / 6`` with F at the
+group's mean rate, specific force and attitude, ``Qd = Qc T + (F Qc + Qc F') T^2/2 +
+F Qc F' T^3/3``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numpy.typing import NDArray
+
+from lunarsim.frames import MOON, Body
+
+__all__ = [
+    "skew",
+    "quat_mul",
+    "quat_from_rotvec",
+    "rotvec_from_quat",
+    "matrix_from_quat",
+    "integrate_group",
+    "discrete_transition",
+    "gravity_gradient",
+]
+
+#: correlation time of the scale-factor inflation of the bias densities [s]
+_SF_CORRELATION_S = 60.0
+_I3, _MINUS_I3, _I15 = np.eye(3), -np.eye(3), np.eye(15)
+
+
+def skew(v: NDArray) -> NDArray[np.float64]:
+    """Cross-product matrix [v x] (3, 3) of a (3,) vector."""
+    x, y, z = v
+    return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+
+
+def quat_mul(a: NDArray, b: NDArray) -> NDArray[np.float64]:
+    """Hamilton product a * b of xyzw quaternions ((4,) or (N, 4), broadcast)."""
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    if a.ndim == 1 and b.ndim == 1:
+        ax, ay, az, aw = a.tolist()
+        bx, by, bz, bw = b.tolist()
+        return np.array([
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+            aw * bw - ax * bx - ay * by - az * bz,
+        ])
+    ax, ay, az, aw = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
+    bx, by, bz, bw = b[..., 0], b[..., 1], b[..., 2], b[..., 3]
+    return np.stack([
+        aw * bx + ax * bw + ay * bz - az * by,
+        aw * by - ax * bz + ay * bw + az * bx,
+        aw * bz + ax * by - ay * bx + az * bw,
+        aw * bw - ax * bx - ay * by - az * bz,
+    ], axis=-1)
+
+
+def quat_from_rotvec(v: NDArray) -> NDArray[np.float64]:
+    """xyzw quaternions of rotation vectors ((3,) or (N, 3)) [rad]."""
+    v = np.asarray(v, float)
+    if v.ndim == 1:
+        x, y, z = v.tolist()
+        ang = math.sqrt(x * x + y * y + z * z)
+        k = 0.5 - ang * ang / 48.0 if ang < 1e-6 else math.sin(0.5 * ang) / ang
+        return np.array([k * x, k * y, k * z, math.cos(0.5 * ang)])
+    ang = np.sqrt(np.einsum("ij,ij->i", v, v))[:, None]
+    small = ang < 1e-6
+    # sin(a/2)/a, series for small angles
+    k = np.where(small, 0.5 - ang * ang / 48.0, np.sin(0.5 * ang) / np.where(small, 1.0, ang))
+    return np.concatenate([v * k, np.cos(0.5 * ang)], axis=1)
+
+
+def rotvec_from_quat(q: NDArray) -> NDArray[np.float64]:
+    """Rotation vector (3,) [rad] of an xyzw quaternion (4,), angle in [0, pi]."""
+    q = np.asarray(q, float)
+    if q[3] < 0.0:
+        q = -q
+    s = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2])
+    if s < 1e-9:
+        return 2.0 * q[:3] / q[3]
+    return q[:3] * (2.0 * math.atan2(s, q[3]) / s)
+
+
+def matrix_from_quat(q: NDArray) -> NDArray[np.float64]:
+    """Rotation matrices ((3, 3) or (N, 3, 3)) of unit xyzw quaternions ((4,) or (N, 4))."""
+    q = np.asarray(q, float)
+    if q.ndim == 1:
+        x, y, z, w = q.tolist()
+        return np.array([
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ])
+    x, y, z, w = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    m = np.empty(q.shape[:-1] + (3, 3))
+    m[..., 0, 0] = 1 - 2 * (y * y + z * z)
+    m[..., 0, 1] = 2 * (x * y - w * z)
+    m[..., 0, 2] = 2 * (x * z + w * y)
+    m[..., 1, 0] = 2 * (x * y + w * z)
+    m[..., 1, 1] = 1 - 2 * (x * x + z * z)
+    m[..., 1, 2] = 2 * (y * z - w * x)
+    m[..., 2, 0] = 2 * (x * z - w * y)
+    m[..., 2, 1] = 2 * (y * z + w * x)
+    m[..., 2, 2] = 1 - 2 * (x * x + y * y)
+    return m
+
+
+def _gravity1(p: NDArray, body: Body, j2: bool) -> NDArray[np.float64]:
+    """:func:`lunarsim.datasets.orbits.gravity` at one point, in plain floats (same formula)."""
+    x, y, z = p.tolist()
+    r2 = x * x + y * y + z * z
+    rn = math.sqrt(r2)
+    k0 = -body.gm_m3_s2 / (r2 * rn)
+    gx, gy, gz = k0 * x, k0 * y, k0 * z
+    if j2:
+        z2 = z * z / r2
+        k = 1.5 * body.j2 * body.gm_m3_s2 * body.radius_m**2 / (r2 * r2 * rn)
+        c = k * (5.0 * z2 - 1.0)
+        gx, gy, gz = gx + c * x, gy + c * y, gz + c * z - 2.0 * k * z
+    return np.array([gx, gy, gz])
+
+
+def gravity_gradient(p_i: NDArray, body: Body = MOON) -> NDArray[np.float64]:
+    """d(gravity)/d(position) (3, 3) [1/s^2] of the point mass (J2 neglected: ~1e-3 of it)."""
+    r = float(np.linalg.norm(p_i))
+    u = p_i / r
+    return body.gm_m3_s2 / r**3 * (3.0 * np.outer(u, u) - np.eye(3))
+
+
+def integrate_group(
+    q: NDArray, p: NDArray, v: NDArray, dtheta: NDArray, dv: NDArray, dt: NDArray, *,
+    body: Body = MOON, j2: bool = False,
+) -> tuple[NDArray, NDArray, NDArray]:
+    """Integrate bias-corrected IMU increments (the nominal state, see module docstring).
+
+    Gravity is taken linear in time between its values at the start and at the (predicted)
+    end of the group and integrated exactly; the prediction uses the start value (its error,
+    ~1e-3 m over a 0.1 s group, changes the end gravity by < 1e-8 m/s^2).
+
+    Parameters
+    ----------
+    q : (4,) float64
+        ``q_inertial_from_body`` at the start, xyzw.
+    p, v : (3,) float64
+        Inertial position [m] and velocity [m/s] at the start.
+    dtheta, dv : (K, 3) float64
+        Bias-corrected delta-angles [rad] and delta-velocities [m/s], body axes (of the
+        sample's start).
+    dt : (K,) float64
+        Sample durations [s].
+
+    Returns
+    -------
+    q, p, v : the state at the end of the last sample.
+    """
+    k = len(dt)
+    dq = quat_from_rotvec(dtheta).tolist()
+    x0, y0, z0, w0 = q.tolist()
+    prev = np.empty((k, 4))
+    for i in range(k):
+        prev[i] = (x0, y0, z0, w0)
+        x1, y1, z1, w1 = dq[i]
+        x0, y0, z0, w0 = (
+            w0 * x1 + x0 * w1 + y0 * z1 - z0 * y1,
+            w0 * y1 - x0 * z1 + y0 * w1 + z0 * x1,
+            w0 * z1 + x0 * y1 - y0 * x1 + z0 * w1,
+            w0 * w1 - x0 * x1 - y0 * y1 - z0 * z1,
+        )
+    n = math.sqrt(x0 * x0 + y0 * y0 + z0 * z0 + w0 * w0)
+    q_end = np.array([x0, y0, z0, w0]) / n
+    m = matrix_from_quat(prev)
+    dv_i = (m @ dv[:, :, None])[:, :, 0]
+    tau = np.cumsum(dt)
+    big_t = tau[-1]
+    vk0 = v + np.cumsum(dv_i, axis=0)  # without gravity
+    g0 = _gravity1(p, body, j2)
+    wsum = 0.5 * (dt + np.r_[dt[1:], 0.0])  # trapezoid weights on v_1..v_K (v_0 apart)
+    tau2 = tau * tau
+    base = p + 0.5 * dt[0] * v + wsum @ vk0
+    p_end = base + g0 * (wsum @ tau)
+    g1 = _gravity1(p_end, body, j2)
+    # v_k = vk0 + g0 tau + (g1 - g0) tau^2 / (2 T)
+    dg = (g1 - g0) / (2.0 * big_t)
+    p_end = base + g0 * (wsum @ tau) + dg * (wsum @ tau2)
+    v_end = vk0[-1] + g0 * big_t + dg * (big_t * big_t)
+    return q_end, p_end, v_end
+
+
+def noise_densities(imu_config) -> NDArray[np.float64]:
+    """Continuous white-noise densities (15,) in error-state order:
+    [gyro ARW^2 (rad^2/s), 0 (position), accel VRW^2 (m^2/s^3), gyro-bias and accel-bias
+    random-walk densities 2 sigma^2 / tau (rad^2/s^3, m^2/s^5)], 3 per block."""
+    c = imu_config
+    qg, qa = c.gyro_arw**2, c.accel_vrw**2
+    qbg = 2.0 * c.gyro_bias_instability**2 / c.gyro_bias_correlation_s
+    qba = 2.0 * c.accel_bias_instability**2 / c.accel_bias_correlation_s
+    return np.repeat([qg, 0.0, qa, qbg, qba], 3)
+
+
+def discrete_transition(
+    r_ib: NDArray, omega_b: NDArray, f_b: NDArray, p_i: NDArray, big_t: float,
+    densities: NDArray, *, tau_g: float | None, tau_a: float | None,
+    sf_g: float = 0.0, sf_a: float = 0.0, body: Body = MOON,
+) -> tuple[NDArray, NDArray]:
+    """Discrete (Phi, Qd) (15, 15) of the core error state over a group of duration T.
+
+    F is continuous-time: the mechanisation rotates each delta-v with the attitude at the
+    start of its sample, so its bias-to-velocity coupling is smaller than F's by ~dt / T
+    (5 % for 20 samples a group; tested against finite differences).
+
+    Parameters
+    ----------
+    r_ib : (3, 3) inertial_from_body at mid-group.
+    omega_b, f_b : (3,) mean body rate [rad/s] and specific force [m/s^2].
+    p_i : (3,) position [m] (gravity gradient).
+    big_t : float, group duration [s].
+    densities : (15,) from :func:`noise_densities`.
+    tau_g, tau_a : Gauss-Markov correlation times [s], or None for random walks.
+    sf_g, sf_a : relative scale-factor + misalignment 1-sigma (inflation of the bias
+        densities by ``(sf |omega|)^2`` and ``(sf |f|)^2`` over a 60 s correlation).
+    """
+    f = np.zeros((15, 15))
+    f[0:3, 0:3] = -skew(omega_b)
+    f[0:3, 9:12] = _MINUS_I3
+    f[3:6, 6:9] = _I3
+    f[6:9, 0:3] = -r_ib @ skew(f_b)
+    f[6:9, 3:6] = gravity_gradient(p_i, body)
+    f[6:9, 12:15] = -r_ib
+    if tau_g is not None:
+        f[9:12, 9:12] = _MINUS_I3 / tau_g
+    if tau_a is not None:
+        f[12:15, 12:15] = _MINUS_I3 / tau_a
+    ft = f * big_t
+    ft2 = ft @ ft
+    phi = _I15 + ft + 0.5 * ft2 + (ft2 @ ft) * (1.0 / 6.0)
+    qc = densities
+    if sf_g or sf_a:
+        qc = qc.copy()
+        qc[9:12] += 2.0 * (sf_g * float(np.linalg.norm(omega_b))) ** 2 / _SF_CORRELATION_S
+        qc[12:15] += 2.0 * (sf_a * float(np.linalg.norm(f_b))) ** 2 / _SF_CORRELATION_S
+    # velocity noise enters through R: R diag(q) R' = q I for an isotropic density
+    fq = f * qc[None, :]  # F Qc with Qc diagonal
+    qd = np.diag(qc * big_t) + (fq + fq.T) * (0.5 * big_t**2) + (fq @ f.T) * (big_t**3 / 3.0)
+    return phi, 0.5 * (qd + qd.T)
