@@ -22,9 +22,12 @@ FrameTracks``), so a user's tracker is driven and scored exactly as the baseline
    last anchored in, not of the previous frame, so the position does not random-walk from
    frame to frame; the frame-to-frame result is refined against the anchor frame and a
    forward-backward check is made against it. The template is re-anchored on the current
-   frame when its normalised cross-correlation with the current patch drops below
-   ``template_update_ncc`` (appearance drift: scale change during descent, rotation, light)
-   or its anchor is ``max_anchor_age`` frames old; below ``min_ncc`` the track is lost;
+   frame when its normalised cross-correlation (NCC) with the current patch falls
+   ``template_update_drop`` below the NCC of the previous frame's patch with it (appearance
+   drift beyond what image noise does to both: scale change during descent, rotation,
+   light), when it no longer tracks (forward-backward failure: the track falls back to
+   frame-to-frame tracking) or when its anchor is ``max_anchor_age`` frames old; a track
+   whose patch matches neither template (both NCC below ``min_ncc``) is lost;
 5. outlier rejection: forward-backward error, distance to the predicted epipolar line
    (search-space reduction: a track farther than ``epipolar_max_px`` from the line its
    previous position maps to under the predicted motion is rejected) and RANSAC on the
@@ -144,10 +147,14 @@ class TrackerConfig(Section):
     this distance of the anchor position."""
     template_px: int = Field(11, ge=3)
     """Side of the template whose normalised cross-correlation decides template updates."""
-    template_update_ncc: float = Field(0.9, ge=-1.0, le=1.0)
-    """The template is re-anchored on the current frame when its NCC falls below this."""
-    min_ncc: float = Field(0.6, ge=-1.0, le=1.0)
-    """Tracks whose template NCC falls below this are lost."""
+    template_update_drop: float = Field(0.1, ge=0.0, le=2.0)
+    """The template is re-anchored on the current frame when its NCC with the current patch
+    is this much below the NCC of the previous frame's patch with it. A relative test: image
+    noise lowers both alike (an absolute NCC threshold re-anchors every noisy frame, which
+    turns the anchor into frame-to-frame tracking and its random walk)."""
+    min_ncc: float = Field(0.5, ge=-1.0, le=1.0)
+    """Tracks whose patch matches neither the anchor template nor the previous frame's
+    patch with an NCC of at least this are lost."""
     max_anchor_age: int = Field(10, ge=1)
     """A template is re-anchored at least every this many frames."""
     ransac: str = Field("auto", pattern="^(auto|fundamental|homography|none)$")
@@ -171,9 +178,6 @@ class TrackerConfig(Section):
         for name in ("window_px", "template_px", "block_size"):
             if getattr(self, name) % 2 == 0:
                 raise ValueError(f"{name} = {getattr(self, name)}: expected an odd number of pixels")
-        if self.min_ncc > self.template_update_ncc:
-            raise ValueError(f"min_ncc = {self.min_ncc} must not exceed template_update_ncc = "
-                             f"{self.template_update_ncc}")
         return self
 
 
@@ -534,12 +538,15 @@ class KltTracker:
         bad = self._ransac(prev_uv, uv, np.nonzero(keep)[0])
         st.lost_ransac = int(bad.size)
         keep[bad] = False
-        lost = keep & (score < c.min_ncc)
+        score_prev = np.full(len(uv), -1.0)
+        idx = np.nonzero(keep)[0]
+        score_prev[idx] = ncc(_patches(self._prev, prev_uv[idx], c.template_px), _patches(img, uv[idx], c.template_px))
+        lost = keep & (np.maximum(score, score_prev) < c.min_ncc)
         st.lost_ncc = int(lost.sum())
         keep &= ~lost
         self._ids, self._uv = self._ids[keep], uv[keep]
         self._anchor, self._anchor_uv = self._anchor[keep], self._anchor_uv[keep]
-        re = (fallback[keep] | (score[keep] < c.template_update_ncc)
+        re = (fallback[keep] | (score[keep] < score_prev[keep] - c.template_update_drop)
               | (self._step - self._anchor >= c.max_anchor_age))
         self._anchor[re] = self._step
         self._anchor_uv[re] = self._uv[re]

@@ -119,6 +119,28 @@ def test_ids_are_stable_and_features_replenished():
     assert np.median(np.abs(b[:, 0] - a[:, 0] - 30.0)) < 0.1
 
 
+def test_anchored_templates_do_not_random_walk_in_noise():
+    """Independent noise in every frame: frame-to-frame tracking (max_anchor_age = 1)
+    random-walks (error ~ sqrt(frames)); anchored templates keep the first frame's reference
+    (the relative re-anchoring test is not triggered by the noise)."""
+    base = texture(seed=9)
+    rng = np.random.default_rng(1)
+    step = np.array([1.3, 0.7])
+    frames = [shifted(base, *(k * step)) + rng.normal(0.0, 200.0, base.shape) for k in range(11)]
+    err, reanchored = {}, {}
+    for age in (10, 1):
+        tr = KltTracker(TrackerConfig(max_anchor_age=age))
+        out, n = [], 0
+        for k, f in enumerate(frames):
+            out.append(tr.step(f, float(k)))
+            n += tr.last.reanchored if k < 10 else 0
+        a, b = common(out[0], out[10])
+        assert len(a) > 50
+        err[age], reanchored[age] = np.median(np.hypot(*(b - a - 10 * step).T)), n
+    assert err[10] < 0.75 * err[1]
+    assert reanchored[10] < 0.05 * reanchored[1]
+
+
 def test_a_scene_change_loses_the_tracks_without_failing():
     tr = KltTracker()
     f0 = tr.step(texture(seed=6), 0.0)
@@ -429,8 +451,8 @@ def test_track_cli_bad_input_exits_2(plane_dataset, tmp_path, capsys):
 
 
 def test_config_rejects_bad_values():
-    with pytest.raises(ValueError, match="min_ncc"):
-        TrackerConfig(min_ncc=0.95, template_update_ncc=0.9)
+    with pytest.raises(ValueError, match="template_px"):
+        TrackerConfig(template_px=10)
     with pytest.raises(ValueError):
         TrackerConfig(ransac="lmeds")
 
