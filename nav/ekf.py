@@ -12,10 +12,14 @@ Updates
     relative optical (``relative_mode``):
 
     * ``pseudo_absolute``: at a track's first sighting its terrain point is ray-cast from the
-      estimated pose and kept with the covariance ``J P J' + pixel + terrain`` at that time,
-      multiplied by ``pseudo_absolute_inflation`` (the point's correlation with the state is
-      *ignored* and compensated by this inflation -- not a Schmidt filter); later sightings
-      are line-of-sight updates against it, like catalog craters.
+      estimated pose and then held fixed; later sightings are line-of-sight updates against
+      it, like catalog craters. Its correlation with the state: ``pseudo_absolute_correlation
+      = "schmidt"`` (default) keeps the point as a Schmidt *consider* state (in the covariance
+      with its exact cross-covariances, never corrected, never shrunk: consistent; costs as
+      much covariance as augmentation), ``"inflate"`` keeps only its own covariance
+      ``J P J' + pixel + terrain`` times ``pseudo_absolute_inflation`` and ignores the
+      correlation (cheap, but over-confident: points initialised from an already-updated
+      state feed back the same position information).
     * ``augmentation``: up to ``max_features`` points (planet-fixed, static) join the state,
       initialised by ray casting with their full cross-covariance; line-of-sight updates;
       a point leaves the state when its track is absent from an image.
@@ -140,9 +144,14 @@ class _Gates:
 
 
 def kalman_update(
-    p: NDArray, r: NDArray, h: NDArray, rm: NDArray, gate: float = math.inf,
+    p: NDArray, r: NDArray, h: NDArray, rm: NDArray, gate: float = math.inf, *, consider_from: int | None = None,
 ) -> tuple[NDArray | None, NDArray, float]:
     """One linear(ised) Kalman update in Joseph form with innovation gating.
+
+    With ``consider_from = k`` the states k: are *consider* states (Schmidt-Kalman): their
+    gain rows are zero, so they are not corrected and their covariance does not shrink, while
+    their cross-covariances with the other states are kept exact (Joseph form holds for any
+    gain).
 
     Parameters
     ----------
@@ -168,6 +177,8 @@ def kalman_update(
     if not 0.0 <= nis <= gate:
         return None, p, nis
     k = ph @ s_inv
+    if consider_from is not None:
+        k[consider_from:] = 0.0
     # Joseph form (I - KH) P (I - KH)' + K R K', expanded: P - A - A' + K S K' with A = K H P
     a = k @ ph.T
     p_post = p - a - a.T + k @ s @ k.T
@@ -189,13 +200,14 @@ class _State:
     feat_ids: list = field(default_factory=list)  # augmentation: slot order
     feat_x_pf: NDArray = field(default_factory=lambda: np.zeros((0, 3)))
     clone: dict | None = None  # epipolar: t, q, p, ids, uv (state columns 15:21)
-    pseudo: dict = field(default_factory=dict)  # pseudo-absolute: id -> (x_pf, cov_pf)
+    pseudo: dict = field(default_factory=dict)  # pseudo-absolute (inflate): id -> (x_pf, cov_pf)
+    feat_consider: bool = False  # feature points are Schmidt consider states (pseudo-absolute)
 
     def copy(self) -> _State:
         return _State(
             self.t, self.q.copy(), self.p.copy(), self.v.copy(), self.bg.copy(), self.ba.copy(),
             self.cov.copy(), list(self.feat_ids), self.feat_x_pf.copy(),
-            None if self.clone is None else dict(self.clone), dict(self.pseudo),
+            None if self.clone is None else dict(self.clone), dict(self.pseudo), self.feat_consider,
         )
 
     def inject(self, dx: NDArray) -> None:
@@ -372,7 +384,8 @@ class _Filter:
 
     def _update(self, r, h, rm) -> tuple[bool, float]:
         gate = self.gates(len(r))
-        dx, cov, nis = kalman_update(self.state.cov, r, h, rm, gate)
+        consider = 15 if self.state.feat_ids and self.state.feat_consider else None
+        dx, cov, nis = kalman_update(self.state.cov, r, h, rm, gate, consider_from=consider)
         if dx is None:
             return False, nis
         self.state.cov = cov
@@ -484,6 +497,10 @@ class _Filter:
         )
 
     def _rel_pseudo_absolute(self, m):
+        if self.cfg.pseudo_absolute_correlation == "schmidt":
+            self.state.feat_consider = True
+            self._rel_augmentation(m, model="pseudo_absolute")
+            return
         s = self.state
         ids = np.asarray(m.track_id)
         uv = np.asarray(m.uv, float).reshape(-1, 2)
@@ -512,7 +529,7 @@ class _Filter:
             if not known.any():
                 self._log(m, "relative", "pseudo_absolute", "initialised", n_obs=len(ids), n_used=0)
 
-    def _rel_augmentation(self, m):
+    def _rel_augmentation(self, m, model: str = "augmentation"):
         s = self.state
         ids = [int(i) for i in np.asarray(m.track_id)]
         uv = np.asarray(m.uv, float).reshape(-1, 2)
@@ -523,7 +540,7 @@ class _Filter:
             sl = np.array([slot[i] for i in np.asarray(ids)[known]])
             uv_hat, jth, jp, jl, z = los_model(s.q, s.p, s.feat_x_pf[sl] @ mi.T, self.camera)
             rn = np.broadcast_to(m.sigma_px**2 * np.eye(2), (len(sl), 2, 2))
-            self._los_batch(m, "relative", "augmentation", uv[known] - uv_hat, jth, jp, rn, z, jl @ mi, 15 + 3 * sl)
+            self._los_batch(m, "relative", model, uv[known] - uv_hat, jth, jp, rn, z, jl @ mi, 15 + 3 * sl)
         # drop lost tracks, then add new ones while there is room
         seen = set(ids)
         keep = [j for j, fid in enumerate(s.feat_ids) if fid in seen]
@@ -537,7 +554,7 @@ class _Filter:
         if new:
             self._augment([ids[j] for j in new], uv[new], m.sigma_px)
             if not known.any():
-                self._log(m, "relative", "augmentation", "initialised", n_obs=len(ids), n_used=0)
+                self._log(m, "relative", model, "initialised", n_obs=len(ids), n_used=0)
 
     def _augment(self, ids, uv, sigma_px):
         s = self.state

@@ -55,14 +55,18 @@ class FilterConfig(Section):
     altimeter_normal_offset_rad: float = Field(0.01, gt=0.0, le=0.2)
     """Angle of the two extra rays from the boresight [rad]."""
     max_features: int = Field(20, ge=1, le=100)
-    """Most feature positions in the state (``relative_mode = augmentation``)."""
+    """Most feature positions in the state (``augmentation``, ``pseudo_absolute`` Schmidt)."""
     feature_terrain_sigma_m: float = Field(1.0, ge=0.0)
     """1-sigma of the filter's terrain model along the local normal [m], added to a feature
     point initialised by ray casting (pseudo-absolute and augmentation)."""
+    pseudo_absolute_correlation: Literal["schmidt", "inflate"] = "schmidt"
+    """Pseudo-absolute mode, the feature points' correlation with the state: ``schmidt`` keeps
+    the points as consider states (exact cross-covariances, never corrected; at most
+    ``max_features``), ``inflate`` ignores it and inflates the points' own covariance
+    (cheaper, over-confident)."""
     pseudo_absolute_inflation: float = Field(2.0, ge=1.0)
-    """Pseudo-absolute mode: the covariance of a feature point (from the state covariance at
-    its first sighting) is multiplied by this to account, conservatively, for its ignored
-    correlation with the state."""
+    """``inflate``: the covariance of a feature point (from the state covariance at its first
+    sighting) is multiplied by this."""
     epipolar_min_baseline_m: float = Field(1.0, ge=0.0)
     """Epipolar mode: no update while the camera moved less than this between the images."""
 
