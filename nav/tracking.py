@@ -816,9 +816,10 @@ class FrameGeometry:
     camera : lunarsim.render.camera.Camera
     pose : lunarsim.render.camera.Pose
         True mid-exposure camera pose, in a site frame common to all frames scored together.
-    distance : (H, W) float array
+    distance : (H, W) float array, or a callable returning it
         ``range`` (distance along the pixel-centre ray [m]) or ``depth`` (camera z [m]) at
-        each pixel centre; NaN where the ray misses the terrain.
+        each pixel centre; NaN where the ray misses the terrain. A callable (a dataset
+        layer) is read on use and not kept: :meth:`loaded` materialises it once.
     kind : str
         ``"range"`` or ``"depth"``.
     """
@@ -827,21 +828,37 @@ class FrameGeometry:
     t_s: float
     camera: Any
     pose: Any
-    distance: NDArray
+    distance: NDArray | Callable[[], NDArray]
     kind: str = "range"
 
     def __post_init__(self) -> None:
         if self.kind not in ("range", "depth"):
             raise InputError(f"FrameGeometry.kind = {self.kind!r}: expected 'range' or 'depth'")
-        d = np.asarray(self.distance)
+        if not callable(self.distance):
+            object.__setattr__(self, "distance", self._checked(self.distance))
+
+    def _checked(self, d) -> NDArray:
+        d = np.asarray(d)
         if d.shape != (self.camera.height, self.camera.width):
             raise InputError(f"frame {self.frame}: {self.kind} layer shape {d.shape}: expected the camera's "
                              f"{(self.camera.height, self.camera.width)}")
+        return d
+
+    def loaded(self) -> FrameGeometry:
+        """This geometry with its layer read (itself when it holds the array)."""
+        if not callable(self.distance):
+            return self
+        return FrameGeometry(self.frame, self.t_s, self.camera, self.pose, self._checked(self.distance()), self.kind)
+
+    @property
+    def layer(self) -> NDArray:
+        """The (H, W) layer (read now when ``distance`` is a callable)."""
+        return self.loaded().distance
 
     def sample(self, uv: NDArray, edge_rel: float) -> NDArray[np.float64]:
         """Bilinear layer value at (N, 2) pixels; NaN off the image, next to a miss or where
         the four samples differ by more than ``edge_rel`` of their mean (depth edge)."""
-        d = np.asarray(self.distance, dtype=np.float64)
+        d = np.asarray(self.layer, dtype=np.float64)
         h, w = d.shape
         u, v = uv[:, 0], uv[:, 1]
         ok = np.isfinite(u) & np.isfinite(v) & (u >= 0) & (v >= 0) & (u <= w - 1) & (v <= h - 1)
@@ -924,8 +941,8 @@ def score_tracks(tracks: Tracks, geometry: Sequence[FrameGeometry], *, edge_rel:
     TrackScores
     """
     pos_of = {int(g.frame): i for i, g in enumerate(geometry)}
-    if len(pos_of) != len(geometry):
-        raise InputError("score_tracks: a frame index appears twice in the geometry")
+    if np.any(np.diff([int(g.frame) for g in geometry]) <= 0):
+        raise InputError("score_tracks: geometry frames must be in increasing frame index order, each once")
     keep = np.isin(tracks.frame, list(pos_of))
     tr = Tracks(*(getattr(tracks, k)[keep] for k in TRACK_COLUMNS))
     order = np.lexsort((tr.frame, tr.track_id))
@@ -936,21 +953,19 @@ def score_tracks(tracks: Tracks, geometry: Sequence[FrameGeometry], *, edge_rel:
     same = np.zeros(n, bool)
     same[1:] = tr.track_id[1:] == tr.track_id[:-1]
     prev = np.where(same, np.arange(n) - 1, -1)
-    first = np.arange(n)
-    for i in range(1, n):
-        if same[i]:
-            first[i] = first[i - 1]
+    starts = np.nonzero(~same)[0]
+    first = starts[np.cumsum(~same) - 1] if n else np.zeros(0, np.int64)
     points = np.full((n, 3), np.nan)
-    for p, g in enumerate(geometry):
-        rows = np.nonzero(position == p)[0]
-        if rows.size:
-            points[rows] = g.back_project(uv[rows], edge_rel)
     err = np.full(n, np.nan)
     step = np.full(n, np.nan)
+    # one pass in time order: a row's first and previous observations are in earlier frames
     for p, g in enumerate(geometry):
-        rows = np.nonzero((position == p) & same)[0]
+        rows = np.nonzero(position == p)[0]
         if not rows.size:
             continue
+        g = g.loaded()  # read a dataset layer once, drop it after this frame
+        points[rows] = g.back_project(uv[rows], edge_rel)
+        rows = rows[same[rows]]
         for src, out in ((first[rows], err), (prev[rows], step)):
             pred = g.project_visible(points[src], edge_rel=edge_rel, occlusion_rel=occlusion_rel)
             out[rows] = np.hypot(*(uv[rows] - pred).T)
@@ -1044,14 +1059,19 @@ def frame_geometry(frame, camera, site0) -> FrameGeometry:
                          "generate the dataset with output.layers including 'range'")
     site, pose = frame_truth(frame.record)
     pose0 = Pose.from_pf(site0, pose.pf_from_cam(site), pose.position_pf(site))
-    return FrameGeometry(int(frame.index), float(frame.record.get("t_s", math.nan)), camera, pose0,
-                         np.asarray(layers[kind]), kind)
+    ds, position = frame.dataset, frame.position
+
+    def read() -> NDArray:  # a fresh Frame each time: nothing stays cached
+        return np.asarray(ds[position].layers[kind])
+
+    return FrameGeometry(int(frame.index), float(frame.record.get("t_s", math.nan)), camera, pose0, read, kind)
 
 
 def truth_prediction(g_prev: FrameGeometry, g_cur: FrameGeometry) -> MotionPrediction:
     """A prediction from the true poses and a terrain plane through the median point of the
     previous frame's layer (a stand-in for the on-board navigation state and DEM)."""
-    h, w = g_prev.distance.shape
+    g_prev = g_prev.loaded()
+    h, w = g_prev.layer.shape
     v, u = np.mgrid[0:h:16, 0:w:16]
     pts = g_prev.back_project(np.column_stack([u.ravel(), v.ravel()]).astype(float), edge_rel=np.inf)
     pts = pts[np.all(np.isfinite(pts), axis=1)]
@@ -1097,9 +1117,8 @@ def track_dataset(path: str | Path, *, config: TrackerConfig | None = None, trac
         raise InputError(f"--max-frames = {max_frames!r}: expected at least 2 frames")
     n = len(ds) if max_frames is None else min(len(ds), max_frames)
     camera = Camera.from_config(ds.scenario.camera)
-    frames = [ds[i] for i in range(n)]
-    site0, _ = frame_truth(frames[0].record)
-    geom = [frame_geometry(f, camera, site0) for f in frames]
+    site0, _ = frame_truth(ds[0].record)
+    geom = [frame_geometry(ds[i], camera, site0) for i in range(n)]
     if isinstance(tracks, str | Path):
         label, tracks = str(tracks), Tracks.read_csv(tracks)
     elif tracks is not None:
@@ -1110,7 +1129,7 @@ def track_dataset(path: str | Path, *, config: TrackerConfig | None = None, trac
         label = "baseline" if tracker is None else type(tracker).__name__
         by_index = {g.frame: g for g in geom}
         pred = (lambda a, b: truth_prediction(by_index[a], by_index[b])) if predict else None
-        images = ((f.index, g.t_s, f.image) for f, g in zip(frames, geom, strict=True))
+        images = ((g.frame, g.t_s, ds[i].image) for i, g in enumerate(geom))
         tracks, times = run_tracker(trk, images, predictions=pred)
     scores = score_tracks(tracks, geom, time_per_frame_s=times)
     return {"dataset": str(path), "tracker": label, "predict": bool(predict), "tracks": tracks,
