@@ -317,10 +317,11 @@ class MotionPrediction:
 
     Attributes
     ----------
-    camera : lunarsim.render.camera.Camera
+    camera : lunarsim.render.camera.Camera or None
         The camera model (the project's projection module).
-    pose_prev, pose_cur : lunarsim.render.camera.Pose
+    pose_prev, pose_cur : lunarsim.render.camera.Pose or None
         Predicted camera poses of the previous and the current frame, in one site frame.
+        Without them (a homography-only prediction) no epipolar gate is applied.
     plane_point_site, plane_normal_site : (3,) float, optional
         A terrain plane (a point and its normal, site frame [m]): the predicted location of a
         feature is where its previous ray meets the plane, seen from ``pose_cur``. Without
@@ -330,12 +331,17 @@ class MotionPrediction:
         Previous pixel -> current pixel (homogeneous), used when no plane is given.
     """
 
-    camera: Any
-    pose_prev: Any
-    pose_cur: Any
+    camera: Any = None
+    pose_prev: Any = None
+    pose_cur: Any = None
     plane_point_site: NDArray[np.float64] | None = None
     plane_normal_site: NDArray[np.float64] = field(default_factory=lambda: np.array([0.0, 0.0, 1.0]))
     homography: NDArray[np.float64] | None = None
+
+    @property
+    def has_poses(self) -> bool:
+        """Camera and both poses are given (the epipolar gate can be applied)."""
+        return self.camera is not None and self.pose_prev is not None and self.pose_cur is not None
 
     def relative(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """``R, t`` with ``X_cur = R X_prev + t`` (camera frames of the two poses)."""
@@ -347,7 +353,7 @@ class MotionPrediction:
     def predict(self, uv_prev: ArrayLike) -> NDArray[np.float64]:
         """(N, 2) predicted positions in the current frame (NaN where none)."""
         uv = np.asarray(uv_prev, dtype=np.float64).reshape(-1, 2)
-        if self.plane_point_site is not None:
+        if self.plane_point_site is not None and self.has_poses:
             d = self.pose_prev.site_from_cam.apply(self.camera.unproject(uv))
             n = np.asarray(self.plane_normal_site, dtype=np.float64)
             with np.errstate(divide="ignore", invalid="ignore"):
@@ -529,7 +535,7 @@ class KltTracker:
         good = fb <= c.fb_max_px
         st.lost_fb = int((keep & ~good).sum())
         keep &= good
-        if prediction is not None and keep.any():
+        if prediction is not None and prediction.has_poses and keep.any():
             d = np.full(len(uv), np.inf)
             d[keep] = prediction.epipolar_distance(prev_uv[keep], uv[keep])
             good = d <= c.epipolar_max_px

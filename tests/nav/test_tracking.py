@@ -340,6 +340,19 @@ def test_epipolar_gate_rejects_a_track_off_the_line():
     assert lost[False][1] >= 3  # without it they survive (the test can fail)
 
 
+def test_prediction_is_the_initial_guess_beyond_the_pyramid_capture_range():
+    base = texture((320, 480), seed=10)
+    img1 = shifted(base, 110.0, 0.0)
+    pred = MotionPrediction(homography=np.array([[1.0, 0.0, 110.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]))
+    found = {}
+    for use in (True, False):
+        tr = KltTracker()
+        a, b = common(tr.step(base, 0.0), tr.step(img1, 1.0, prediction=pred if use else None))
+        found[use] = int(np.sum(np.hypot(*(b - a - [110.0, 0.0]).T) < 0.1))
+    assert found[True] > 30
+    assert found[False] < 0.2 * found[True]
+
+
 # ----------------------------------------------------------------------------- drivers, CLI
 
 
