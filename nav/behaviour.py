@@ -47,7 +47,7 @@ import json
 import logging
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -201,6 +201,11 @@ class BehaviourConfig(Section):
     """Exposure giving the motion blur [px] the models see."""
     imu_step_s: float = Field(0.1, gt=0.0)
     """IMU increments are pre-summed at this step (module docstring)."""
+    star_tracker_rate_hz: float | None = Field(None, gt=0.0)
+    """Use the scenario's star-tracker epochs decimated to about this rate (None: all). The
+    filter steps at every measurement time, so high rates cost filter time."""
+    altimeter_rate_hz: float | None = Field(None, gt=0.0)
+    """Likewise for the altimeter (None: the scenario's rate)."""
 
 
 # ----------------------------------------------------------------------------- scene
@@ -213,12 +218,14 @@ class ImageTruth:
     t: float
     position_pf: NDArray[np.float64]        # (3,) camera centre [m]
     q_pf_from_cam: NDArray[np.float64]      # (4,) xyzw
+    pf_from_cam: NDArray[np.float64]        # (3, 3) the same rotation as a matrix
     crater_id: NDArray[np.int64]            # (N,)
     landmark_pf: NDArray[np.float64]        # (N, 3) [m]
     uv: NDArray[np.float64]                 # (N, 2) true projections [px]
     diameter_px: NDArray[np.float64]        # (N,)
     diameter_m: NDArray[np.float64]         # (N,)
     blur_px: float
+    uid: NDArray[np.int64] | None = None    # (N,) index of each crater in Scene.crater_ids
 
 
 @dataclass(frozen=True)
@@ -247,6 +254,8 @@ class Scene:
     images: tuple[ImageTruth, ...]
     imu_config: object
     radius_m: float
+    crater_ids: NDArray[np.int64] = field(default_factory=lambda: np.zeros(0, np.int64))
+    """Sorted union of the images' crater ids (``ImageTruth.uid`` indexes it)."""
 
 
 def camera_model(scenario, body_from_cam: Rotation) -> CameraModel:
@@ -257,19 +266,22 @@ def camera_model(scenario, body_from_cam: Rotation) -> CameraModel:
     return CameraModel(c.fx, c.fy, cx, cy, c.width_px, c.height_px, body_from_cam)
 
 
-def _project(points_pf, position_pf, pf_from_cam: Rotation, cam: CameraModel):
-    """(N, 2) pixels and (N,) depth of planet-fixed points."""
-    x = pf_from_cam.inv().apply(np.asarray(points_pf) - position_pf)
+def _project(points_pf, position_pf, pf_from_cam, cam: CameraModel):
+    """(N, 2) pixels and (N,) depth of planet-fixed points (``pf_from_cam`` a Rotation or a
+    3 x 3 matrix)."""
+    m = pf_from_cam.as_matrix() if isinstance(pf_from_cam, Rotation) else pf_from_cam
+    x = (np.asarray(points_pf) - position_pf) @ m
     z = x[:, 2]
     with np.errstate(divide="ignore", invalid="ignore"):
         uv = np.stack([cam.fx * x[:, 0] / z + cam.cx, cam.fy * x[:, 1] / z + cam.cy], axis=1)
     return uv, z
 
 
-def _rays_pf(uv, pf_from_cam: Rotation, cam: CameraModel):
+def _rays_pf(uv, pf_from_cam, cam: CameraModel):
     uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
     d = np.stack([(uv[:, 0] - cam.cx) / cam.fx, (uv[:, 1] - cam.cy) / cam.fy, np.ones(len(uv))], axis=1)
-    d = pf_from_cam.apply(d)
+    m = pf_from_cam.as_matrix() if isinstance(pf_from_cam, Rotation) else pf_from_cam
+    d = d @ m.T
     return d / np.linalg.norm(d, axis=1, keepdims=True)
 
 
@@ -341,6 +353,11 @@ def _blur_px(traj, t: float, cam: CameraModel, exposure_s: float, cast) -> float
     return float(np.hypot(uv[0, 0] - cam.cx, uv[0, 1] - cam.cy))
 
 
+def _decimate(index: NDArray, rate_hz: float, want_hz: float | None) -> NDArray[np.bool_]:
+    k = 1 if want_hz is None else max(1, int(round(rate_hz / want_hz)))
+    return np.asarray(index) % k == 0
+
+
 def build_scene(scenario, trajectory, *, t_start: float, t_end: float, config: BehaviourConfig | None = None,
                 world=None) -> Scene:
     """The run-independent truth of a behavioural study over [t_start, t_end] [s].
@@ -373,11 +390,13 @@ def build_scene(scenario, trajectory, *, t_start: float, t_end: float, config: B
     dtheta, dv = _imu_truth(trajectory, imu_t, step)
     t_end = float(imu_t[-1])  # the filter ends at the last IMU step: nothing later
     st = StarTracker(sens.star_tracker, seed=scenario.seed).measure(trajectory, t_start, t_end + 1e-9)
-    valid = st.valid & (st.t > t_start) & (st.t <= t_end)
+    valid = st.valid & (st.t > t_start) & (st.t <= t_end) & _decimate(st.index, sens.star_tracker.rate_hz,
+                                                                       config.star_tracker_rate_hz)
     st_q = trajectory.inertial_from_body(st.t[valid]).as_quat() if valid.any() else np.zeros((0, 4))
     sc = sens.star_tracker
     alt = Altimeter(sens.altimeter, seed=scenario.seed).measure(trajectory, t_start, t_end + 1e-9, raycast=cast)
-    a_ok = alt.valid & (alt.t > t_start) & (alt.t <= t_end)
+    a_ok = alt.valid & (alt.t > t_start) & (alt.t <= t_end) & _decimate(alt.index, sens.altimeter.rate_hz,
+                                                                         config.altimeter_rate_hz)
     images = []
     pick = np.random.default_rng(np.random.SeedSequence(scenario.seed, spawn_key=(0xBE4A,)))
     img_dt = 1.0 / scenario.trajectory.images.frame_rate_hz
@@ -388,8 +407,10 @@ def build_scene(scenario, trajectory, *, t_start: float, t_end: float, config: B
             sel = np.sort(pick.choice(len(cols[0]), config.scene_craters_per_image, replace=False))
             cols = tuple(c[sel] for c in cols)
         ids, lm, uv, dpx, dm = cols
-        images.append(ImageTruth(float(t), p[0], r[0].as_quat(), ids, lm, uv, dpx, dm,
+        images.append(ImageTruth(float(t), p[0], r[0].as_quat(), r[0].as_matrix(), ids, lm, uv, dpx, dm,
                                  _blur_px(trajectory, float(t), cam, config.exposure_s, cast)))
+    all_ids = np.unique(np.concatenate([i.crater_id for i in images])) if images else np.zeros(0, np.int64)
+    images = [replace(i, uid=np.searchsorted(all_ids, i.crater_id)) for i in images]
     log.info("behavioural scene: %d IMU steps, %d images, %.0f craters per image", n_steps, len(images),
              np.mean([len(i.crater_id) for i in images]) if images else 0.0)
     return Scene(
@@ -400,7 +421,7 @@ def build_scene(scenario, trajectory, *, t_start: float, t_end: float, config: B
         st_body_from_tracker=StarTracker(sc, seed=0).body_from_st.as_matrix(),
         alt_t=alt.t[a_ok], alt_range_m=alt.true_range_m[a_ok], alt_sigma_fraction=sens.altimeter.sigma_percent / 100,
         alt_boresight_body=np.asarray(sens.altimeter.boresight_body, float) / np.linalg.norm(sens.altimeter.boresight_body),
-        images=tuple(images), imu_config=sens.imu, radius_m=world.radius_m,
+        images=tuple(images), imu_config=sens.imu, radius_m=world.radius_m, crater_ids=all_ids,
     )
 
 
@@ -497,10 +518,12 @@ def _hash_normals(key: int, ids: NDArray[np.int64], dim: int) -> NDArray[np.floa
 
 
 def crater_measurement(img: ImageTruth, config: BehaviourConfig, sun_elevation_deg: float,
-                       rng: np.random.Generator, *, map_key: int) -> CraterLosMeasurement | None:
+                       rng: np.random.Generator, *, map_key: int,
+                       tie_normals: NDArray | None = None) -> CraterLosMeasurement | None:
     """One image's matched craters: detected with the modelled probability, centre noise,
     map-tie error fixed per (map_key, crater), a fraction replaced by false matches
-    (``crater_id = -1``, landmark of another crater in the image)."""
+    (``crater_id = -1``, landmark of another crater in the image). ``tie_normals``: the
+    run's ``_hash_normals(map_key, scene.crater_ids, 3)`` computed once (same values)."""
     n = len(img.crater_id)
     if n == 0:
         return None
@@ -514,7 +537,8 @@ def crater_measurement(img: ImageTruth, config: BehaviourConfig, sun_elevation_d
     uv = img.uv[det] + rng.standard_normal((len(det), 2)) * sig_px[:, None]
     tie = config.map_tie.sigma(img.diameter_m[det])
     ids = img.crater_id[det].copy()
-    lm = img.landmark_pf[det] + _hash_normals(map_key, ids, 3) * tie[:, None]
+    z = tie_normals[img.uid[det]] if tie_normals is not None else _hash_normals(map_key, ids, 3)
+    lm = img.landmark_pf[det] + z * tie[:, None]
     wrong = rng.random(len(det)) < config.false_match.probability(img.blur_px)
     if n > 1:
         for k in np.nonzero(wrong)[0]:
@@ -524,6 +548,15 @@ def crater_measurement(img: ImageTruth, config: BehaviourConfig, sun_elevation_d
             ids[k] = -1
     return CraterLosMeasurement(img.t, uv, sig_px, lm, tie, ids.astype(np.int64),
                                 t_available=img.t + config.image_latency_s)
+
+
+def _rotvec_matrix(w: NDArray) -> NDArray[np.float64]:
+    """Rodrigues: the rotation matrix of rotation vector w (3,) [rad]."""
+    th = float(np.linalg.norm(w))
+    k = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+    if th < 1e-12:
+        return np.eye(3) + k
+    return np.eye(3) + math.sin(th) / th * k + (1.0 - math.cos(th)) / th**2 * (k @ k)
 
 
 def position_fix(los: CraterLosMeasurement, img: ImageTruth, cam: CameraModel, config: BehaviourConfig,
@@ -540,8 +573,7 @@ def position_fix(los: CraterLosMeasurement, img: ImageTruth, cam: CameraModel, c
     if los is None or len(los.uv) < config.min_craters_for_fix:
         return None
     sa = config.fix_attitude_sigma_arcsec * _ARCSEC
-    r = Rotation.from_quat(img.q_pf_from_cam) * Rotation.from_rotvec(rng.standard_normal(3) * sa)
-    b = _rays_pf(los.uv, r, cam)
+    b = _rays_pf(los.uv, img.pf_from_cam @ _rotvec_matrix(rng.standard_normal(3) * sa), cam)
     f = max(cam.fx, cam.fy)
     rng_m = np.linalg.norm(los.landmark_pf - img.position_pf, axis=1)
     var = (rng_m * los.sigma_px / f) ** 2 + los.landmark_sigma_m**2 + (rng_m * sa) ** 2
@@ -576,7 +608,7 @@ def _features(scene: Scene, config: BehaviourConfig, rng: np.random.Generator) -
     out = []
     m = tm.margin_px
     for img in scene.images:
-        r = Rotation.from_quat(img.q_pf_from_cam)
+        r = img.pf_from_cam
         uv, z = _project(pts, img.position_pf, r, cam) if len(pts) else (np.zeros((0, 2)), np.zeros(0))
         alive = ((z > 0) & (uv[:, 0] >= m) & (uv[:, 0] <= cam.width_px - 1 - m) & (uv[:, 1] >= m)
                  & (uv[:, 1] <= cam.height_px - 1 - m) & (rng.random(len(ids)) >= tm.loss_probability))
@@ -617,8 +649,10 @@ def generate(scene: Scene, config: BehaviourConfig, rng: np.random.Generator | i
     r_imu, r_st, r_alt, r_cr, r_fix, r_ft = rng.spawn(6)
     imu, bg, ba = imu_block(scene, r_imu)
     los, fixes = [], []
+    tie = _hash_normals(map_key, scene.crater_ids, 3)
     for img in scene.images:
-        m = crater_measurement(img, config, scene.sun_elevation_deg, r_cr, map_key=map_key)
+        m = crater_measurement(img, config, scene.sun_elevation_deg, r_cr, map_key=map_key,
+                               tie_normals=tie if img.uid is not None else None)
         if m is None:
             continue
         los.append(m)

@@ -114,6 +114,9 @@ class MonteCarloConfig(Section):
     suite: Literal[tuple(SUITES)] = "full"  # type: ignore[valid-type]
     dispersion: DispersionConfig = Field(default_factory=DispersionConfig)
     behaviour: BehaviourConfig = Field(default_factory=BehaviourConfig)
+    filter_overrides: dict[str, Any] = Field(default_factory=dict)
+    """FilterConfig fields set for this study on top of ``nav.filter`` (e.g.
+    ``propagation_dt_s: 1.0``); the strategy sets crater_mode / relative_mode."""
 
 
 # ----------------------------------------------------------------------------- study context
@@ -154,13 +157,22 @@ def _event_time(traj, value, name: str) -> float:
     return t
 
 
-def filter_config_of(scenario, strategy: str):
-    """The scenario's FilterConfig (``nav.filter`` or the default) with the strategy's modes."""
+def filter_config_of(scenario, strategy: str, overrides: dict | None = None):
+    """The scenario's FilterConfig (``nav.filter`` or the default) with ``overrides`` and the
+    strategy's modes (validated: a bad override is a ConfigError naming the field)."""
+    from pydantic import ValidationError
+
     from .filter_config import FilterConfig
 
     base = getattr(scenario.nav, "filter", None) or FilterConfig()
     crater, relative = STRATEGIES[strategy]
-    return base.model_copy(update={"crater_mode": crater, "relative_mode": relative})
+    doc = {**base.model_dump(), **(overrides or {}), "crater_mode": crater, "relative_mode": relative}
+    try:
+        return FilterConfig.model_validate(doc)
+    except ValidationError as e:
+        err = e.errors()[0]
+        loc = ".".join(str(x) for x in err["loc"])
+        raise ConfigError(f"nav.montecarlo.filter_overrides.{loc} = {err.get('input')!r}: {err['msg']}") from None
 
 
 def build_context(scenario, config: MonteCarloConfig, *, trajectory=None, scene: Scene | None = None,
@@ -173,7 +185,7 @@ def build_context(scenario, config: MonteCarloConfig, *, trajectory=None, scene:
     t0, t1 = _event_time(traj, config.start, "start"), _event_time(traj, config.end, "end")
     if not t1 > t0 + 10 * config.behaviour.imu_step_s:
         raise ConfigError(f"nav.montecarlo: end {t1!r} s must be later than start {t0!r} s")
-    fcfg = filter_config_of(scenario, config.strategy)
+    fcfg = filter_config_of(scenario, config.strategy, config.filter_overrides)
     beh = config.behaviour
     if abs(beh.imu_step_s - fcfg.propagation_dt_s) > 1e-12:
         beh = beh.model_copy(update={"imu_step_s": fcfg.propagation_dt_s})

@@ -154,6 +154,12 @@ def test_generate_run(scene):
     # features: ids stable, each track's points reproject near the true projection
     ids = [set(f.track_id.tolist()) for f in a.features]
     assert len(ids) > 5 and len(ids[0] & ids[1]) > 0.5 * len(ids[0])
+    # the run-wide map-tie normals are the per-image hash values
+    img = next(i for i in sc.images if len(i.crater_id))
+    m1 = B.crater_measurement(img, cfg, 30.0, np.random.default_rng(3), map_key=9)
+    m2 = B.crater_measurement(img, cfg, 30.0, np.random.default_rng(3), map_key=9,
+                              tie_normals=B._hash_normals(9, sc.crater_ids, 3))
+    assert np.array_equal(m1.landmark_pf, m2.landmark_pf)
     kinds = a.all(["star_tracker", "altimeter", "crater_los"])
     t_av = [m.t if m.t_available is None else m.t_available for m in kinds]
     assert t_av == sorted(t_av)

@@ -1,0 +1,65 @@
+"""Behavioural Monte Carlo of the reference landing (issue 13 item 5 targets).
+
+    nice python benchmarks/bench_montecarlo.py [--runs 100] [--workers 2] [--config YAML]
+        [--out DIR] [--compare strategies|suites] [--set PATH=VALUE ...]
+
+Prints: scene build time, per-run generation and filter times, wall time of the runs, the
+touchdown position / velocity errors (3 x RMS over runs of the 3-D error, and per axis),
+and the fraction of time the mean NEES of each block lies inside its two-sided 95 % bounds,
+against the targets (< 100 m, < 0.1 m/s, >= 90 %, <= 60 s for 100 runs on 2 cores).
+Default config: configs/montecarlo/reference_landing_fast.yaml (1 s filter step, 1 Hz star
+tracker / altimeter, 0.5 Hz images). Report `uptime` with the numbers: the machine's load
+changes the timings.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import tempfile
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--runs", type=int, default=100)
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--config", default=str(REPO / "configs" / "montecarlo" / "reference_landing_fast.yaml"))
+    ap.add_argument("--out", default=None)
+    ap.add_argument("--compare", default=None)
+    ap.add_argument("--set", dest="sets", action="append", default=[])
+    a = ap.parse_args()
+    from lunarsim.config import load_scenario
+    from lunarsim.nav import montecarlo as MC
+
+    sc = load_scenario(a.config, a.sets)
+    cfg = sc.nav.montecarlo.model_copy(update={"runs": a.runs})
+    out = Path(a.out or tempfile.mkdtemp(prefix="bench_mc_"))
+    t0 = time.perf_counter()
+    if a.compare:
+        MC.run_comparison(sc, cfg, out, a.compare, workers=a.workers)
+        print((out / "comparison.csv").read_text())
+        return
+    s = MC.run_study(sc, cfg, out, workers=a.workers)
+    wall = time.perf_counter() - t0
+    p, v = s["final_pos_site"], s["final_vel_site"]
+    load = os.getloadavg()
+    print(json.dumps({
+        "config": a.config, "runs": a.runs, "workers": a.workers, "out": str(out),
+        "scene_and_context_s": s["time_s"]["context"], "runs_wall_s": s["time_s"]["runs_wall"], "total_wall_s": wall,
+        "generate_s_per_run": s["time_s"]["generate_mean"], "filter_s_per_run": s["time_s"]["filter_mean"],
+        "touchdown_position_3sigma_3d_m": p["three_sigma_3d_m"], "touchdown_position_3sigma_axis_m": p["three_sigma_axis_m"],
+        "touchdown_velocity_3sigma_3d_m_s": v["three_sigma_3d_m_s"], "touchdown_velocity_3sigma_axis_m_s": v["three_sigma_axis_m_s"],
+        "nees_inside_fraction": {b: s[f"nees_{b}"]["inside_fraction"] for b in ("position", "velocity", "attitude", "biases")},
+        "nees_mean": {b: s[f"nees_{b}"]["mean"] for b in ("position", "velocity", "attitude", "biases")},
+        "targets": {"position_m": 100.0, "velocity_m_s": 0.1, "nees_inside": 0.9, "wall_s_100_runs_2_cores": 60.0},
+        "loadavg": load,
+    }, indent=1))
+
+
+if __name__ == "__main__":
+    main()
