@@ -244,21 +244,25 @@ class _ImuStream:
         self.dtheta, self.dv, self.dt = g, a, dt
 
     def slice(self, ta: float, tb: float, bg: NDArray, ba: NDArray):
-        """Bias-corrected increments covering (ta, tb]: dtheta, dv (K, 3), durations (K,)."""
-        i0 = int(np.searchsorted(self.t_end, ta, side="right"))
-        i1 = int(np.searchsorted(self.t_start, tb, side="left"))
+        """Bias-corrected increments covering (ta, tb]: dtheta, dv (K, 3), durations (K,).
+
+        Sample boundaries within 1 ns of ta / tb count as equal (slivers are dropped)."""
+        i0 = int(np.searchsorted(self.t_end, ta + _T_EPS, side="right"))
+        i1 = int(np.searchsorted(self.t_start, tb - _T_EPS, side="left"))
+        if i1 <= i0:
+            return _EMPTY3, _EMPTY3, _EMPTY1
+        dth, dvv = self.dtheta[i0:i1], self.dv[i0:i1]
+        if self.t_start[i0] >= ta - _T_EPS and self.t_end[i1 - 1] <= tb + _T_EPS:  # whole samples
+            d = self.dt[i0:i1]
+            return dth - bg * d[:, None], dvv - ba * d[:, None], d
         lo = np.maximum(self.t_start[i0:i1], ta)
         hi = np.minimum(self.t_end[i0:i1], tb)
         d = hi - lo
         w = (d / self.dt[i0:i1])[:, None]
-        keep = d > 0
-        if not keep.all():
-            d, w = d[keep], w[keep]
-            i = np.arange(i0, i1)[keep]
-            dth, dvv = self.dtheta[i], self.dv[i]
-        else:
-            dth, dvv = self.dtheta[i0:i1], self.dv[i0:i1]
         return dth * w - bg * d[:, None], dvv * w - ba * d[:, None], d
+
+
+_EMPTY3, _EMPTY1 = np.zeros((0, 3)), np.zeros(0)
 
 
 # ----------------------------------------------------------------------------- the filter
@@ -349,9 +353,10 @@ class _Filter:
         q0 = s.q
         s.q, p1, s.v = integrate_group(s.q, s.p, s.v, dth, dv, d, body=self.body, j2=self.j2)
         qm = q0 + s.q if q0 @ s.q >= 0 else q0 - s.q
-        r_mid = matrix_from_quat(qm / np.linalg.norm(qm))
+        r_mid = matrix_from_quat(qm * (1.0 / math.sqrt(qm @ qm)))
+        inv_t = 1.0 / big_t
         phi, qd = discrete_transition(
-            r_mid, dth.sum(0) / big_t, dv.sum(0) / big_t, 0.5 * (s.p + p1), big_t, self.densities,
+            r_mid, dth.sum(0) * inv_t, dv.sum(0) * inv_t, 0.5 * (s.p + p1), big_t, self.densities,
             tau_g=self.tau_g, tau_a=self.tau_a, sf_g=self.sf_g, sf_a=self.sf_a, body=self.body,
         )
         s.p = p1

@@ -42,6 +42,9 @@ __all__ = [
 #: correlation time of the scale-factor inflation of the bias densities [s]
 _SF_CORRELATION_S = 60.0
 _I3, _MINUS_I3, _I15 = np.eye(3), -np.eye(3), np.eye(15)
+_F_TEMPLATE = np.zeros((15, 15))
+_F_TEMPLATE[0:3, 9:12] = _MINUS_I3
+_F_TEMPLATE[3:6, 6:9] = _I3
 
 
 def skew(v: NDArray) -> NDArray[np.float64]:
@@ -139,9 +142,9 @@ def _gravity1(p: NDArray, body: Body, j2: bool) -> NDArray[np.float64]:
 
 def gravity_gradient(p_i: NDArray, body: Body = MOON) -> NDArray[np.float64]:
     """d(gravity)/d(position) (3, 3) [1/s^2] of the point mass (J2 neglected: ~1e-3 of it)."""
-    r = float(np.linalg.norm(p_i))
-    u = p_i / r
-    return body.gm_m3_s2 / r**3 * (3.0 * np.outer(u, u) - np.eye(3))
+    r2 = float(p_i @ p_i)
+    k = body.gm_m3_s2 / (r2 * math.sqrt(r2))
+    return (3.0 * k / r2) * np.outer(p_i, p_i) - k * _I3
 
 
 def integrate_group(
@@ -170,13 +173,11 @@ def integrate_group(
     -------
     q, p, v : the state at the end of the last sample.
     """
-    k = len(dt)
     dq = quat_from_rotvec(dtheta).tolist()
     x0, y0, z0, w0 = q.tolist()
-    prev = np.empty((k, 4))
-    for i in range(k):
-        prev[i] = (x0, y0, z0, w0)
-        x1, y1, z1, w1 = dq[i]
+    prev = []
+    for x1, y1, z1, w1 in dq:
+        prev.append((x0, y0, z0, w0))
         x0, y0, z0, w0 = (
             w0 * x1 + x0 * w1 + y0 * z1 - z0 * y1,
             w0 * y1 - x0 * z1 + y0 * w1 + z0 * x1,
@@ -185,7 +186,7 @@ def integrate_group(
         )
     n = math.sqrt(x0 * x0 + y0 * y0 + z0 * z0 + w0 * w0)
     q_end = np.array([x0, y0, z0, w0]) / n
-    m = matrix_from_quat(prev)
+    m = matrix_from_quat(np.array(prev))
     dv_i = (m @ dv[:, :, None])[:, :, 0]
     tau = np.cumsum(dt)
     big_t = tau[-1]
@@ -236,10 +237,8 @@ def discrete_transition(
     sf_g, sf_a : relative scale-factor + misalignment 1-sigma (inflation of the bias
         densities by ``(sf |omega|)^2`` and ``(sf |f|)^2`` over a 60 s correlation).
     """
-    f = np.zeros((15, 15))
+    f = _F_TEMPLATE.copy()
     f[0:3, 0:3] = -skew(omega_b)
-    f[0:3, 9:12] = _MINUS_I3
-    f[3:6, 6:9] = _I3
     f[6:9, 0:3] = -r_ib @ skew(f_b)
     f[6:9, 3:6] = gravity_gradient(p_i, body)
     f[6:9, 12:15] = -r_ib

@@ -1,0 +1,110 @@
+"""Navigation filter timings (nav.ekf): one covariance propagation step, one update of each
+kind, and a full powered descent (PDI to touchdown, ~855 s) with synthetic measurements
+drawn from the truth (star tracker 5 Hz, altimeter 10 Hz, 12 tight craters and 15 tracked
+features at 1 Hz). Medians after a warm-up; prints ``uptime`` for the load.
+
+Usage: python benchmarks/bench_filter.py [--relative MODE] [--repeat N] [--duration S]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests" / "nav"))
+
+import numpy as np  # noqa: E402
+from nav_filter_synthetic import (  # noqa: E402
+    MODELLED,
+    camera,
+    descent,
+    dispersed_init,
+    errors,
+    imu_block,
+    initial_cov,
+    measurements,
+)
+
+from lunarsim.datasets.config import ImuConfig  # noqa: E402
+from lunarsim.nav.ekf import FilterConfig, _Filter, run_filter  # noqa: E402
+
+
+def _median_ms(fn, n: int) -> float:
+    out = []
+    for _ in range(n):
+        t0 = time.perf_counter()
+        fn()
+        out.append(time.perf_counter() - t0)
+    return 1e3 * statistics.median(out)
+
+
+def _unit_timings(traj, cam, icfg, j2, cfg, blk, ms, init):
+    f = _Filter(init, blk, cfg, icfg, cam, None, None, j2, traj.body, None)
+    base = f.state.copy()
+    t = [init.t]
+
+    def step():
+        t[0] += cfg.propagation_dt_s
+        f._step(t[0])
+
+    print(f"propagation step ({cfg.propagation_dt_s} s, {round(cfg.propagation_dt_s * icfg.rate_hz)} IMU samples): "
+          f"{_median_ms(step, 300):.3f} ms")
+    f.state = base.copy()
+    f.advance(5.0)
+    at5 = f.state.copy()
+    by_kind = {}
+    for m in ms:
+        key = type(m).__name__
+        if key not in by_kind and 5.0 < m.t:
+            by_kind[key] = m
+    for key, m in sorted(by_kind.items()):
+        def one(m=m):
+            f.state = at5.copy()
+            f.state.t = m.t
+            f.process(m, 0)
+        ms_med = _median_ms(one, 200) - _median_ms(lambda: setattr(f, "state", at5.copy()), 200)
+        print(f"update {key} ({cfg.relative_mode if key == 'FeatureMeasurement' else ''}): {ms_med:.3f} ms")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--relative", default="epipolar", choices=["epipolar", "augmentation", "pseudo_absolute", "off"])
+    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--duration", type=float, default=None, help="seconds from PDI (default: to touchdown)")
+    args = ap.parse_args()
+    traj = descent()
+    cam = camera(traj)
+    icfg = ImuConfig(rate_hz=200, **MODELLED)
+    j2 = any(s.j2 for s in traj.segments)
+    t1 = traj.t_end if args.duration is None else args.duration
+    cfg = FilterConfig(relative_mode=args.relative, altimeter_normal="sphere")
+    t0 = time.perf_counter()
+    blk = imu_block(traj, icfg, 0.0, t1, seed=1)
+    rng = np.random.default_rng(0)
+    init, _ = dispersed_init(traj, 0.0, initial_cov(icfg), rng)
+    ms = measurements(traj, cam, 0.0, float(blk.t[-1]), rng, features=15 if args.relative != "off" else 0)
+    print(f"inputs: {len(blk.t)} IMU samples, {len(ms)} measurement records over {blk.t[-1]:.0f} s "
+          f"({time.perf_counter() - t0:.1f} s to generate)")
+    _unit_timings(traj, cam, icfg, j2, cfg, blk, ms, init)
+    run_filter(init, blk, ms[:50], config=cfg, imu_config=icfg, camera=cam, j2=j2)  # warm-up
+    times = []
+    for _ in range(args.repeat):
+        t0 = time.perf_counter()
+        res = run_filter(init, blk, ms, config=cfg, imu_config=icfg, camera=cam, j2=j2)
+        times.append(time.perf_counter() - t0)
+    e = errors(traj, res)
+    n_steps = len(res.t)
+    print(f"full run ({blk.t[-1]:.0f} s, {n_steps} outputs, {len(res.updates)} records, relative={args.relative}): "
+          f"median {statistics.median(times):.3f} s ({1e3 * statistics.median(times) / n_steps:.3f} ms per step "
+          "incl. updates)")
+    print(f"final errors: position {np.linalg.norm(e[-1, 3:6]):.2f} m, velocity {np.linalg.norm(e[-1, 6:9]):.3f} m/s, "
+          f"attitude {np.degrees(np.linalg.norm(e[-1, 0:3])) * 3600:.1f} arcsec")
+    print("uptime:", os.popen("uptime").read().strip())
+
+
+if __name__ == "__main__":
+    main()
