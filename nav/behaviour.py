@@ -161,6 +161,10 @@ class MapTieModel(Section):
 
     sigma_m: float = Field(2.0, ge=0.0)
     diameter_fraction: float = Field(0.01, ge=0.0)
+    fixed_per_crater: bool = True
+    """True: a crater's catalog error is the same in every image of a run (a map error: the
+    filter, which treats each update's landmark error as independent, sees correlated
+    errors); False: drawn anew in each image (white, what the filter models)."""
 
     def sigma(self, diameter_m) -> NDArray[np.float64]:
         return self.sigma_m + self.diameter_fraction * np.asarray(diameter_m, dtype=np.float64)
@@ -537,7 +541,12 @@ def crater_measurement(img: ImageTruth, config: BehaviourConfig, sun_elevation_d
     uv = img.uv[det] + rng.standard_normal((len(det), 2)) * sig_px[:, None]
     tie = config.map_tie.sigma(img.diameter_m[det])
     ids = img.crater_id[det].copy()
-    z = tie_normals[img.uid[det]] if tie_normals is not None else _hash_normals(map_key, ids, 3)
+    if not config.map_tie.fixed_per_crater:
+        z = rng.standard_normal((len(det), 3))
+    elif tie_normals is not None:
+        z = tie_normals[img.uid[det]]
+    else:
+        z = _hash_normals(map_key, ids, 3)
     lm = img.landmark_pf[det] + z * tie[:, None]
     wrong = rng.random(len(det)) < config.false_match.probability(img.blur_px)
     if n > 1:
@@ -690,8 +699,9 @@ def _sun(row: dict) -> float:
 
 def read_scored_rows(paths: Sequence[str | Path]) -> list[dict]:
     """Per-frame rows of scored results: a sweep folder (``results.csv``) or a ``lunarsim
-    score`` folder (``frames.csv``, setting ``strict``; its ``summary.json`` identification
-    counts join as one extra row)."""
+    score`` folder (``frames.csv``, setting ``strict``; plus the per-frame identification /
+    fix rows of ``identification.csv``, else the ``summary.json`` identification counts as
+    one row)."""
     rows: list[dict] = []
     for p in map(Path, paths):
         if (p / "results.csv").is_file() and (p / "sweep.json").is_file():
@@ -700,9 +710,15 @@ def read_scored_rows(paths: Sequence[str | Path]) -> list[dict]:
         elif (p / "frames.csv").is_file() and (p / "summary.json").is_file():
             with (p / "frames.csv").open(encoding="utf-8") as f:
                 rows += [r for r in csv.DictReader(f) if r.get("setting", "strict") == "strict"]
-            ident = json.loads((p / "summary.json").read_text(encoding="utf-8")).get("identification") or {}
-            if ident.get("identified"):
-                rows.append({"identified": ident["identified"], "wrong": ident.get("wrong", 0)})
+            if (p / "identification.csv").is_file():  # per-frame identifications and fixes
+                with (p / "identification.csv").open(encoding="utf-8") as f:
+                    rows += [{k: r.get(k) for k in ("identified", "wrong", "correct", "position_error_m")}
+                             | ({} if r.get("fix_quality", "good") == "good" else {"position_error_m": ""})
+                             for r in csv.DictReader(f)]
+            else:
+                ident = json.loads((p / "summary.json").read_text(encoding="utf-8")).get("identification") or {}
+                if ident.get("identified"):
+                    rows.append({"identified": ident["identified"], "wrong": ident.get("wrong", 0)})
         else:
             raise InputError(f"--fit {str(p)!r}: expected a sweep folder (results.csv, sweep.json) or a "
                              "`lunarsim score` folder (frames.csv, summary.json)")
