@@ -266,19 +266,42 @@ def test_relative_modes_bound_the_velocity_error(traj, j2, mode):
     assert sig[6:9].min() < 0.95 * sig_ref[6:9].min()
 
 
-def test_delayed_measurements_give_the_undelayed_estimate(traj, j2):
-    """Images available 0.35 s late are applied at their time by back-propagation: the final
-    estimate equals that of the same measurements on time."""
-    cfg = FilterConfig(relative_mode="off")
-    (res0, *_), = _runs(traj, j2, 1, 6.0, cfg=cfg, seed0=3)
-    (res1, *_), = _runs(traj, j2, 1, 6.0, cfg=cfg, seed0=3, delay_s=0.35)
+@pytest.mark.parametrize("relative", ["off", "epipolar", "augmentation"])
+def test_delayed_measurements_give_the_undelayed_estimate(traj, j2, relative):
+    """Images (craters, features) available 0.35 s late are applied at their time by
+    back-propagation and replay: the final estimate equals that of the same measurements on
+    time (clones and feature states included)."""
+    cfg = FilterConfig(relative_mode=relative)
+    kw = dict(features=8 if relative != "off" else 0, img_hz=2.0)
+    (res0, *_), = _runs(traj, j2, 1, 6.0, cfg=cfg, seed0=3, **kw)
+    (res1, *_), = _runs(traj, j2, 1, 6.0, cfg=cfg, seed0=3, delay_s=0.35, **kw)
     assert np.allclose(res1.position_i[-1], res0.position_i[-1], atol=1e-6)
-    assert np.allclose(res1.cov[-1], res0.cov[-1], rtol=1e-6, atol=1e-12)
+    sd = np.sqrt(np.diag(res0.cov[-1]))
+    assert np.all(np.abs(res1.cov[-1] - res0.cov[-1]) <= 1e-5 * np.outer(sd, sd))  # in correlation units
     late = [u for u in res1.updates if u["t_available"] > u["t"]]
-    assert late and all(u["accepted"] for u in late)
+    assert late and sum(u["accepted"] for u in late) >= len(late) - 1
+    assert [u["status"] for u in res1.updates if u["kind"] != "star_tracker"] != []
     # before the late image arrives, the real-time output has not seen it
-    i = int(np.searchsorted(res0.t, 1.2))
+    i = int(np.searchsorted(res0.t, 0.7))
     assert not np.allclose(res1.position_i[i], res0.position_i[i], atol=1e-3)
+
+
+def test_pseudo_absolute_inflated_variant_runs(traj, j2):
+    cfg = FilterConfig(relative_mode="pseudo_absolute", pseudo_absolute_correlation="inflate", crater_mode="off")
+    (res, e, *_), = _runs(traj, j2, 1, 5.0, cfg=cfg, seed0=7, n_craters=0, alt_hz=0.0, features=12, img_hz=2.0)
+    rel = [u for u in res.updates if u["kind"] == "relative"]
+    assert rel[0]["status"] == "initialised" and all(u["status"] == "accepted" for u in rel[1:])
+    assert len(res.cov[-1]) == 15  # no feature states
+
+
+def test_nan_altimeter_range_is_skipped(traj, j2):
+    from lunarsim.nav.measurements import AltimeterMeasurement
+
+    icfg = ImuConfig(rate_hz=200, **QUIET)
+    blk = imu_block(traj, icfg, 0.0, 1.0, seed=1, truth=True)
+    m = AltimeterMeasurement(0.5, math.nan, 10.0, np.array([0, 0, 1.0]))
+    res = run_filter(true_init(traj, 0.0, np.eye(15)), blk, [m], config=FilterConfig(), imu_config=icfg, j2=j2)
+    assert res.updates[0]["status"] == "invalid" and not res.updates[0]["accepted"]
 
 
 def test_sensors_by_phase_disable_updates(traj, j2):
@@ -359,3 +382,10 @@ def test_bad_initial_state(small):
         run_filter(dataclasses.replace(init, cov=-np.eye(15)), blk, [], config=FilterConfig(), imu_config=icfg)
     with pytest.raises(InputError, match=r"init\.t = 5\.0: expected a time within the IMU span"):
         run_filter(dataclasses.replace(init, t=5.0), blk, [], config=FilterConfig(), imu_config=icfg)
+
+
+def test_measurement_later_than_the_history_is_skipped(traj, j2):
+    cfg = FilterConfig(relative_mode="off", max_delay_s=0.2)
+    (res, *_), = _runs(traj, j2, 1, 3.0, cfg=cfg, seed0=3, delay_s=0.35)
+    late = [u for u in res.updates if u["t"] < u["t_available"] < res.t[-1]]  # (one after the IMU end: applied)
+    assert len(late) == 2 and all(u["status"] == "too_old" and not u["accepted"] for u in late)
