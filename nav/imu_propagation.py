@@ -173,34 +173,50 @@ def integrate_group(
     -------
     q, p, v : the state at the end of the last sample.
     """
-    dq = quat_from_rotvec(dtheta).tolist()
     x0, y0, z0, w0 = q.tolist()
-    prev = []
-    for x1, y1, z1, w1 in dq:
-        prev.append((x0, y0, z0, w0))
+    vx, vy, vz = v.tolist()
+    dts = dt.tolist()
+    n = len(dts)
+    sx = sy = sz = 0.0  # cumulative inertial delta-v (no gravity)
+    px = py = pz = 0.0  # sum of trapezoid weight x cumulative delta-v
+    wt = wt2 = tau = 0.0  # sums of weight x tau, weight x tau^2
+    for k, ((ax, ay, az), (ux, uy, uz)) in enumerate(zip(dtheta.tolist(), dv.tolist(), strict=True)):
+        # rotate the delta-v by the attitude at the sample start: u + w t + q x t, t = 2 q x u
+        tx, ty, tz = 2.0 * (y0 * uz - z0 * uy), 2.0 * (z0 * ux - x0 * uz), 2.0 * (x0 * uy - y0 * ux)
+        sx += ux + w0 * tx + y0 * tz - z0 * ty
+        sy += uy + w0 * ty + z0 * tx - x0 * tz
+        sz += uz + w0 * tz + x0 * ty - y0 * tx
+        d = dts[k]
+        tau += d
+        w = 0.5 * (d + dts[k + 1]) if k + 1 < n else 0.5 * d
+        px, py, pz = px + w * sx, py + w * sy, pz + w * sz
+        wt += w * tau
+        wt2 += w * tau * tau
+        # attitude: q * exp(dtheta), series in a^2 (|dtheta| < 0.01 rad), else exact
+        a2 = ax * ax + ay * ay + az * az
+        if a2 < 1e-4:
+            sh = 0.5 - a2 / 48.0 + a2 * a2 / 3840.0
+            ch = 1.0 - a2 / 8.0 + a2 * a2 / 384.0
+        else:
+            ang = math.sqrt(a2)
+            sh, ch = math.sin(0.5 * ang) / ang, math.cos(0.5 * ang)
+        x1, y1, z1, w1 = sh * ax, sh * ay, sh * az, ch
         x0, y0, z0, w0 = (
             w0 * x1 + x0 * w1 + y0 * z1 - z0 * y1,
             w0 * y1 - x0 * z1 + y0 * w1 + z0 * x1,
             w0 * z1 + x0 * y1 - y0 * x1 + z0 * w1,
             w0 * w1 - x0 * x1 - y0 * y1 - z0 * z1,
         )
-    n = math.sqrt(x0 * x0 + y0 * y0 + z0 * z0 + w0 * w0)
-    q_end = np.array([x0, y0, z0, w0]) / n
-    m = matrix_from_quat(np.array(prev))
-    dv_i = (m @ dv[:, :, None])[:, :, 0]
-    tau = np.cumsum(dt)
-    big_t = tau[-1]
-    vk0 = v + np.cumsum(dv_i, axis=0)  # without gravity
+    nq = 1.0 / math.sqrt(x0 * x0 + y0 * y0 + z0 * z0 + w0 * w0)
+    q_end = np.array([x0 * nq, y0 * nq, z0 * nq, w0 * nq])
+    wsum = tau - 0.5 * dts[0]  # sum of the trapezoid weights on v_1..v_K
+    base = p + v * (0.5 * dts[0] + wsum) + np.array([px, py, pz])
     g0 = _gravity1(p, body, j2)
-    wsum = 0.5 * (dt + np.r_[dt[1:], 0.0])  # trapezoid weights on v_1..v_K (v_0 apart)
-    tau2 = tau * tau
-    base = p + 0.5 * dt[0] * v + wsum @ vk0
-    p_end = base + g0 * (wsum @ tau)
-    g1 = _gravity1(p_end, body, j2)
-    # v_k = vk0 + g0 tau + (g1 - g0) tau^2 / (2 T)
-    dg = (g1 - g0) / (2.0 * big_t)
-    p_end = base + g0 * (wsum @ tau) + dg * (wsum @ tau2)
-    v_end = vk0[-1] + g0 * big_t + dg * (big_t * big_t)
+    g1 = _gravity1(base + g0 * wt, body, j2)
+    # v_k = v_0 + S_k + g0 tau + (g1 - g0) tau^2 / (2 T)
+    dg = (g1 - g0) / (2.0 * tau)
+    p_end = base + g0 * wt + dg * wt2
+    v_end = v + np.array([sx, sy, sz]) + g0 * tau + dg * (tau * tau)
     return q_end, p_end, v_end
 
 

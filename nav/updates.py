@@ -13,10 +13,12 @@ terrain) are rotated to the inertial frame at the measurement time with
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numpy.typing import NDArray
 
-from lunarsim.datasets.orbits import MOON_ROTATION_RATE, rot_z
+from lunarsim.datasets.orbits import MOON_ROTATION_RATE
 
 from .imu_propagation import matrix_from_quat, quat_mul, rotvec_from_quat
 
@@ -33,8 +35,11 @@ __all__ = [
 
 
 def inertial_from_pf(t: float) -> NDArray[np.float64]:
-    """Rotation matrix (3, 3) taking planet-fixed vectors to inertial ones at time t [s]."""
-    return rot_z(MOON_ROTATION_RATE * t)[0]
+    """Rotation matrix (3, 3) taking planet-fixed vectors to inertial ones at time t [s]
+    (:func:`lunarsim.datasets.orbits.rot_z` of ``MOON_ROTATION_RATE t``, in plain floats)."""
+    a = MOON_ROTATION_RATE * float(t)
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
 def _cross(a: NDArray, b: NDArray) -> NDArray[np.float64]:

@@ -76,6 +76,12 @@ def _plane_raycaster(point_pf, normal_pf):
     return cast
 
 
+def test_inertial_from_pf_is_the_trajectory_frame():
+    from lunarsim.datasets.orbits import pf_from_inertial
+
+    assert np.allclose(inertial_from_pf(T), pf_from_inertial(T).inv().as_matrix()[0], atol=1e-15)
+
+
 def test_quaternion_helpers_match_scipy():
     rng = np.random.default_rng(0)
     v = rng.normal(size=(5, 3))
