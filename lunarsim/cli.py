@@ -24,6 +24,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "lunarsim.nav.cli",
     "lunarsim.nav.montecarlo_cli",
     "lunarsim.nav.tracking_cli",
+    "lunarsim.nav.navigate_cli",
     "lunarsim.datasets.cli",
     "lunarsim.terrain.cli",
     "lunarsim.server.cli",
