@@ -61,13 +61,24 @@ def _unit_timings(traj, cam, icfg, j2, cfg, blk, ms, init):
         key = type(m).__name__
         if key not in by_kind and 5.0 < m.t:
             by_kind[key] = m
+    feats = [m for m in ms if type(m).__name__ == "FeatureMeasurement" and m.t > 5.0]
     for key, m in sorted(by_kind.items()):
-        def one(m=m):
+        start = at5
+        if key == "FeatureMeasurement" and len(feats) > 1:  # the second image: clone / points exist
             f.state = at5.copy()
+            f.advance(feats[0].t)
+            f.process(feats[0], 0)
+            f.advance(feats[1].t)
+            start, m = f.state.copy(), feats[1]
+
+        def one(m=m, start=start):
+            f.state = start.copy()
             f.state.t = m.t
             f.process(m, 0)
-        ms_med = _median_ms(one, 200) - _median_ms(lambda: setattr(f, "state", at5.copy()), 200)
-        print(f"update {key} ({cfg.relative_mode if key == 'FeatureMeasurement' else ''}): {ms_med:.3f} ms")
+
+        ms_med = _median_ms(one, 200) - _median_ms(lambda start=start: setattr(f, "state", start.copy()), 200)
+        extra = f" ({cfg.relative_mode}, {len(m.track_id)} tracks)" if key == "FeatureMeasurement" else ""
+        print(f"update {key}{extra}: {ms_med:.3f} ms")
 
 
 def main() -> None:

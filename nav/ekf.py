@@ -59,8 +59,7 @@ from .imu_propagation import (
     integrate_group,
     matrix_from_quat,
     noise_densities,
-    quat_from_rotvec,
-    quat_mul,
+    quat_retract,
 )
 from .measurements import (
     AltimeterMeasurement,
@@ -211,16 +210,14 @@ class _State:
         )
 
     def inject(self, dx: NDArray) -> None:
-        self.q = quat_mul(self.q, quat_from_rotvec(dx[0:3]))
-        self.q /= np.linalg.norm(self.q)
+        self.q = quat_retract(self.q, dx[0:3])
         self.p = self.p + dx[3:6]
         self.v = self.v + dx[6:9]
         self.bg = self.bg + dx[9:12]
         self.ba = self.ba + dx[12:15]
         if self.clone is not None and len(dx) >= 21:
             c = self.clone
-            c["q"] = quat_mul(c["q"], quat_from_rotvec(dx[15:18]))
-            c["q"] /= np.linalg.norm(c["q"])
+            c["q"] = quat_retract(c["q"], dx[15:18])
             c["p"] = c["p"] + dx[18:21]
         if self.feat_ids:
             self.feat_x_pf = self.feat_x_pf + dx[15:].reshape(-1, 3)
@@ -450,6 +447,9 @@ class _Filter:
             self._log(m, "crater", model, "accepted" if ok else "gated", 3, nis)
             return
         s = self.state
+        if len(np.asarray(m.uv).reshape(-1, 2)) == 0:
+            self._log(m, "crater", model, "no_prediction", n_obs=0, n_used=0)
+            return
         mi = inertial_from_pf(s.t)
         lm_i = np.asarray(m.landmark_pf, float) @ mi.T
         uv_hat, jth, jp, jl, z = los_model(s.q, s.p, lm_i, self.camera)
@@ -492,7 +492,10 @@ class _Filter:
     # -- relative optical ------------------------------------------------------------------
 
     def _apply_relative(self, m, model):
+        n0 = len(self.updates)
         getattr(self, f"_rel_{model}")(m)
+        if len(self.updates) == n0:  # nothing to update or initialise (e.g. no tracks)
+            self._log(m, "relative", model, "no_prediction", n_obs=len(np.asarray(m.track_id).reshape(-1)), n_used=0)
 
     def _feature_init(self, uv):
         s, c = self.state, self.cfg

@@ -90,6 +90,21 @@ def quat_from_rotvec(v: NDArray) -> NDArray[np.float64]:
     return np.concatenate([v * k, np.cos(0.5 * ang)], axis=1)
 
 
+def quat_retract(q: NDArray, dtheta: NDArray) -> NDArray[np.float64]:
+    """Unit ``q * exp(dtheta)`` (4,) of a quaternion (4,) and a body rotation vector (3,),
+    in plain floats (the filter's error injection)."""
+    x1, y1, z1, w1 = quat_from_rotvec(dtheta).tolist()
+    x0, y0, z0, w0 = q.tolist()
+    x, y, z, w = (
+        w0 * x1 + x0 * w1 + y0 * z1 - z0 * y1,
+        w0 * y1 - x0 * z1 + y0 * w1 + z0 * x1,
+        w0 * z1 + x0 * y1 - y0 * x1 + z0 * w1,
+        w0 * w1 - x0 * x1 - y0 * y1 - z0 * z1,
+    )
+    n = 1.0 / math.sqrt(x * x + y * y + z * z + w * w)
+    return np.array([x * n, y * n, z * n, w * n])
+
+
 def rotvec_from_quat(q: NDArray) -> NDArray[np.float64]:
     """Rotation vector (3,) [rad] of an xyzw quaternion (4,), angle in [0, pi]."""
     q = np.asarray(q, float)

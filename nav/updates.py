@@ -127,7 +127,7 @@ def altimeter_model(
     """
     r_ib = matrix_from_quat(q_est)
     b = np.asarray(boresight_body, float)
-    b = b / np.linalg.norm(b)
+    b = b * (1.0 / math.sqrt(b @ b))
     u = r_ib @ b
     m = inertial_from_pf(t)
     rho = float(np.asarray(raycast((m.T @ p_est)[None], (m.T @ u)[None]), float).reshape(-1)[0])
@@ -135,7 +135,7 @@ def altimeter_model(
         return None
     if normal == "sphere":
         hit = p_est + rho * u
-        n = hit / np.linalg.norm(hit)
+        n = hit * (1.0 / math.sqrt(hit @ hit))
     else:
         n = _plane_normals(p_est[None], u[None], np.array([rho]), t, raycast, normal, offset_rad)[0]
     nu = float(n @ u)

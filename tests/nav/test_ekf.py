@@ -389,3 +389,16 @@ def test_measurement_later_than_the_history_is_skipped(traj, j2):
     (res, *_), = _runs(traj, j2, 1, 3.0, cfg=cfg, seed0=3, delay_s=0.35)
     late = [u for u in res.updates if u["t"] < u["t_available"] < res.t[-1]]  # (one after the IMU end: applied)
     assert len(late) == 2 and all(u["status"] == "too_old" and not u["accepted"] for u in late)
+
+
+@pytest.mark.parametrize("mode", ["pseudo_absolute", "augmentation", "epipolar"])
+def test_every_record_is_logged_even_when_empty(small, traj, mode):
+    from lunarsim.nav.measurements import CraterLosMeasurement, FeatureMeasurement
+
+    init, blk, icfg = small
+    e2, e1 = np.zeros((0, 2)), np.zeros(0)
+    ms = [CraterLosMeasurement(0.3, e2, e1, np.zeros((0, 3)), e1, np.zeros(0, np.int64)),
+          FeatureMeasurement(0.4, np.zeros(0, np.int64), e2, 0.5), FeatureMeasurement(0.5, np.zeros(0, np.int64), e2, 0.5)]
+    res = run_filter(init, blk, ms, config=FilterConfig(relative_mode=mode), imu_config=icfg, camera=camera(traj))
+    assert len(res.updates) == 3 and not any(u["status"] == "accepted" and u["dof"] == 0 and u["kind"] == "crater"
+                                             for u in res.updates)
