@@ -30,7 +30,7 @@ from nav_filter_synthetic import (  # noqa: E402
 )
 
 from lunarsim.datasets.config import ImuConfig  # noqa: E402
-from lunarsim.nav.ekf import FilterConfig, _Filter, run_filter  # noqa: E402
+from lunarsim.nav.ekf import FilterConfig, NavigationFilter, run_filter  # noqa: E402
 
 
 def _median_ms(fn, n: int) -> float:
@@ -43,7 +43,7 @@ def _median_ms(fn, n: int) -> float:
 
 
 def _unit_timings(traj, cam, icfg, j2, cfg, blk, ms, init):
-    f = _Filter(init, blk, cfg, icfg, cam, None, None, j2, traj.body, None)
+    f = NavigationFilter(init, blk, cfg, icfg, cam, None, None, j2, traj.body, None)
     base = f.state.copy()
     t = [init.t]
 

@@ -80,7 +80,7 @@ from .updates import (
     star_tracker_model,
 )
 
-__all__ = ["FilterConfig", "InitialState", "FilterResult", "run_filter", "kalman_update"]
+__all__ = ["FilterConfig", "InitialState", "FilterResult", "run_filter", "kalman_update", "NavigationFilter"]
 
 log = logging.getLogger(__name__)
 
@@ -265,8 +265,22 @@ _EMPTY3, _EMPTY1 = np.zeros((0, 3)), np.zeros(0)
 # ----------------------------------------------------------------------------- the filter
 
 
-class _Filter:
-    def __init__(self, init, imu, config, imu_config, camera, raycast, phase_at, j2, body, record_times):
+class NavigationFilter:
+    """The filter as a stepping object (what :func:`run_filter` drives; closed-loop users such
+    as :mod:`lunarsim.nav.navigate` drive it themselves, frame by frame).
+
+    Parameters are those of :func:`run_filter` (positional in this order: init, imu, config,
+    imu_config, camera, raycast, phase_at, j2, body, record_times), already validated.
+
+    Use: ``advance(t)`` propagates to t (outputs at the record times); ``process(m, seq)``
+    applies a measurement taken at the current time; ``process_delayed(m, seq)`` one taken
+    earlier (needs ``enable_history()`` before the first step, or ``history = [state.copy()]``);
+    ``prune()`` drops history older than ``max_delay_s``; ``state`` is the current
+    :class:`_State` (``q``, ``p``, ``v``, ``bg``, ``ba``, ``cov``, ``t``); ``result()``.
+    """
+
+    def __init__(self, init, imu, config, imu_config, camera=None, raycast=None, phase_at=None, j2=False,
+                 body=MOON, record_times=None):
         self.cfg, self.camera, self.phase_at, self.j2, self.body = config, camera, phase_at, j2, body
         if raycast is None:
             from lunarsim.datasets.navsensors import sphere_raycaster
@@ -315,6 +329,11 @@ class _Filter:
         self.history: list[_State] | None = None
         self.applied: list[tuple[float, int, object]] = []
         self._record_if_bound(self.state.t)
+
+    def enable_history(self) -> None:
+        """Keep snapshots for late measurements (:meth:`process_delayed`)."""
+        if self.history is None:
+            self.history = [self.state.copy()]
 
     # -- propagation -----------------------------------------------------------------------
 
@@ -676,6 +695,10 @@ class _Filter:
         return FilterResult(o["t"], o["q"], o["p"], o["v"], o["bg"], o["ba"], o["cov"], self.updates)
 
 
+#: former private name (kept: lunarsim.nav.navigate imports it)
+_Filter = NavigationFilter
+
+
 def _kind_of(m, cfg: FilterConfig) -> tuple[str, str]:
     if isinstance(m, StarTrackerMeasurement):
         return "star_tracker", "attitude"
@@ -830,10 +853,10 @@ def run_filter(
     _check_init(init, imu)
     t_last = float(np.asarray(imu.t)[-1])
     _check_measurements(measurements, float(init.t), t_last, camera)
-    f = _Filter(init, imu, config, imu_config, camera, raycast, phase_at, j2, body, record_times)
+    f = NavigationFilter(init, imu, config, imu_config, camera, raycast, phase_at, j2, body, record_times)
     order = sorted(range(len(measurements)), key=lambda i: (available_at(measurements[i]), i))
     if any(available_at(m) > m.t + _T_EPS for m in measurements):
-        f.history = [f.state.copy()]
+        f.enable_history()
     for i in order:
         m = measurements[i]
         f.advance(available_at(m))
