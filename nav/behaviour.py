@@ -128,11 +128,15 @@ class FalseMatchModel(Section):
     """Fraction of reported matches paired with a wrong landmark (demo: 0.08).
 
     ``logit rate = logit(rate) + blur_slope_per_px blur_px``; the wrong landmark is another
-    catalog crater resolved in the same image (a matcher's plausible confusion).
+    catalog crater resolved in the same image, by default one of its nearest neighbours.
     """
 
     rate: float = Field(0.08, ge=0.0, lt=1.0)
     blur_slope_per_px: float = 0.0
+    neighbours: int = Field(3, ge=0)
+    """The wrong landmark is one of the ``neighbours`` craters nearest (in the image) to the
+    detected one (the confusion a verified match can make); 0: any crater in the image (a
+    gross outlier, which a wide prior cannot gate)."""
 
     def probability(self, blur_px=0.0) -> float:
         if self.rate == 0.0:
@@ -550,9 +554,16 @@ def crater_measurement(img: ImageTruth, config: BehaviourConfig, sun_elevation_d
     lm = img.landmark_pf[det] + z * tie[:, None]
     wrong = rng.random(len(det)) < config.false_match.probability(img.blur_px)
     if n > 1:
+        nb = config.false_match.neighbours
         for k in np.nonzero(wrong)[0]:
-            j = int(rng.integers(n - 1))
-            j += j >= det[k]
+            if nb > 0:
+                d2 = np.sum((img.uv - img.uv[det[k]]) ** 2, axis=1)
+                d2[det[k]] = np.inf
+                near = np.argpartition(d2, min(nb, n - 1) - 1)[:min(nb, n - 1)]
+                j = int(near[rng.integers(len(near))])
+            else:
+                j = int(rng.integers(n - 1))
+                j += j >= det[k]
             lm[k] = img.landmark_pf[j]
             ids[k] = -1
     return CraterLosMeasurement(img.t, uv, sig_px, lm, tie, ids.astype(np.int64),

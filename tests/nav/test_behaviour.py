@@ -119,6 +119,16 @@ def test_false_match_fraction(scene):
                           for img in sc.images for _ in range(5)])
     n, k = len(ids), int(np.sum(ids == -1))
     assert abs(k / n - 0.2) < 4 * math.sqrt(0.2 * 0.8 / n)
+    # neighbour confusion: a wrong landmark is one of the 3 craters nearest the detected one
+    img = max(sc.images, key=lambda i: len(i.crater_id))
+    m = B.crater_measurement(img, cfg.model_copy(update={"false_match": B.FalseMatchModel(rate=0.9)}),
+                             sc.sun_elevation_deg, np.random.default_rng(4), map_key=0)
+    for k in np.nonzero(m.crater_id == -1)[0]:
+        src = int(np.argmin(np.sum((img.uv - m.uv[k]) ** 2, axis=1)))  # the detected crater (noise << spacing)
+        d2 = np.sum((img.uv - img.uv[src]) ** 2, axis=1)
+        d2[src] = np.inf
+        j = int(np.argmin(np.linalg.norm(img.landmark_pf - m.landmark_pf[k], axis=1)))
+        assert j in np.argsort(d2)[:3]
 
 
 def test_position_fix_consistent(scene):
