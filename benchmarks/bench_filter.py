@@ -3,7 +3,7 @@ kind, and a full powered descent (PDI to touchdown, ~855 s) with synthetic measu
 drawn from the truth (star tracker 5 Hz, altimeter 10 Hz, 12 tight craters and 15 tracked
 features at 1 Hz). Medians after a warm-up; prints ``uptime`` for the load.
 
-Usage: python benchmarks/bench_filter.py [--relative MODE] [--repeat N] [--duration S]
+Usage: python benchmarks/bench_filter.py [--relative MODE] [--repeat N] [--duration S] [--dt S] [--alt-hz HZ]
 """
 
 from __future__ import annotations
@@ -86,32 +86,36 @@ def main() -> None:
     ap.add_argument("--relative", default="epipolar", choices=["epipolar", "augmentation", "pseudo_absolute", "off"])
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--duration", type=float, default=None, help="seconds from PDI (default: to touchdown)")
+    ap.add_argument("--dt", type=float, default=0.1, help="propagation_dt_s")
+    ap.add_argument("--alt-hz", type=float, default=10.0, help="altimeter rate")
     args = ap.parse_args()
     traj = descent()
     cam = camera(traj)
     icfg = ImuConfig(rate_hz=200, **MODELLED)
     j2 = any(s.j2 for s in traj.segments)
     t1 = traj.t_end if args.duration is None else args.duration
-    cfg = FilterConfig(relative_mode=args.relative, altimeter_normal="sphere")
+    cfg = FilterConfig(relative_mode=args.relative, altimeter_normal="sphere", propagation_dt_s=args.dt)
     t0 = time.perf_counter()
     blk = imu_block(traj, icfg, 0.0, t1, seed=1)
     rng = np.random.default_rng(0)
     init, _ = dispersed_init(traj, 0.0, initial_cov(icfg), rng)
-    ms = measurements(traj, cam, 0.0, float(blk.t[-1]), rng, features=15 if args.relative != "off" else 0)
+    ms = measurements(traj, cam, 0.0, float(blk.t[-1]), rng, features=15 if args.relative != "off" else 0,
+                      alt_hz=args.alt_hz)
     print(f"inputs: {len(blk.t)} IMU samples, {len(ms)} measurement records over {blk.t[-1]:.0f} s "
           f"({time.perf_counter() - t0:.1f} s to generate)")
     _unit_timings(traj, cam, icfg, j2, cfg, blk, ms, init)
     run_filter(init, blk, ms[:50], config=cfg, imu_config=icfg, camera=cam, j2=j2)  # warm-up
-    times = []
+    times, cpu = [], []
     for _ in range(args.repeat):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         res = run_filter(init, blk, ms, config=cfg, imu_config=icfg, camera=cam, j2=j2)
         times.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
     e = errors(traj, res)
     n_steps = len(res.t)
     print(f"full run ({blk.t[-1]:.0f} s, {n_steps} outputs, {len(res.updates)} records, relative={args.relative}): "
-          f"median {statistics.median(times):.3f} s ({1e3 * statistics.median(times) / n_steps:.3f} ms per step "
-          "incl. updates)")
+          f"median {statistics.median(times):.3f} s wall, {statistics.median(cpu):.3f} s CPU "
+          f"({1e3 * statistics.median(cpu) / n_steps:.3f} ms CPU per step incl. updates)")
     print(f"final errors: position {np.linalg.norm(e[-1, 3:6]):.2f} m, velocity {np.linalg.norm(e[-1, 6:9]):.3f} m/s, "
           f"attitude {np.degrees(np.linalg.norm(e[-1, 0:3])) * 3600:.1f} arcsec")
     print("uptime:", os.popen("uptime").read().strip())

@@ -38,6 +38,12 @@ Delays
 Phases
     ``sensors_by_phase`` with ``phase_at(t)``: a disabled measurement is logged
     (``status = "disabled"``) and not used.
+Speed
+    Per covariance step the IMU samples are integrated in one float loop and the covariance
+    takes one 15 x 15 step; measurements taken between grid times split the step. See
+    ``benchmarks/bench_filter.py`` for the timings (step, each update, a full descent).
+Entry points
+    :func:`run_filter` (batch) and :class:`NavigationFilter` (stepping, closed loop).
 """
 
 from __future__ import annotations
@@ -622,7 +628,16 @@ class NavigationFilter:
             return
         common, i2, i1 = np.intersect1d(ids, cl["ids"], return_indices=True)
         if len(common):
-            y, j, var = epipolar_model(cl["q"], cl["p"], s.q, s.p, cl["uv"][i1], uv[i2], self.camera, m.sigma_px)
+            # The scene is fixed to the rotating Moon: form the constraint in the planet-fixed
+            # frame (in inertial axes the terrain moves |omega x r| ~ 4.6 m/s, a ~1 px bias
+            # per track at 1 s between images); dtheta is a body-frame perturbation, so only the
+            # position columns change (d p_pf = M d p_i).
+            m1, m2 = inertial_from_pf(cl["t"]).T, inertial_from_pf(s.t).T
+            y, j, var = epipolar_model(_quat_of(m1 @ matrix_from_quat(cl["q"])), m1 @ cl["p"],
+                                       _quat_of(m2 @ matrix_from_quat(s.q)), m2 @ s.p,
+                                       cl["uv"][i1], uv[i2], self.camera, m.sigma_px)
+            j[:, 3:6] = j[:, 3:6] @ m2
+            j[:, 9:12] = j[:, 9:12] @ m1
             n = len(s.cov)
             h = np.zeros((len(y), n))
             h[:, 0:6] = j[:, 0:6]
@@ -697,6 +712,13 @@ class NavigationFilter:
 
 #: former private name (kept: lunarsim.nav.navigate imports it)
 _Filter = NavigationFilter
+
+
+def _quat_of(matrix: NDArray) -> NDArray[np.float64]:
+    """xyzw quaternion of a rotation matrix."""
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_matrix(matrix).as_quat()
 
 
 def _kind_of(m, cfg: FilterConfig) -> tuple[str, str]:

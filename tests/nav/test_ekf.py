@@ -221,7 +221,7 @@ def _runs(traj, j2, n_runs, duration, *, cfg, seed0=0, **meas):
 def test_filter_nees_on_a_short_powered_descent(traj, j2):
     """Star tracker (5 Hz) + altimeter (10 Hz) + tight craters (1 Hz, 12 per image, 5 m map
     tie) over 15 s from PDI, 20 runs: mean NEES of position and attitude at the end inside the
-    95 % bounds; almost every update accepted."""
+    95 % bounds, mean NIS of each kind inside its 99 % bounds; almost every update accepted."""
     cfg = FilterConfig(relative_mode="off", altimeter_normal="sphere")
     runs = _runs(traj, j2, 20, 15.0, cfg=cfg)
     nees_p, nees_a = [], []
@@ -236,6 +236,12 @@ def test_filter_nees_on_a_short_powered_descent(traj, j2):
     assert lo < np.mean(nees_a) < hi, np.mean(nees_a)
     kinds = {u["kind"] for u in runs[0][0].updates}
     assert kinds == {"star_tracker", "altimeter", "crater"}
+    # NIS: mean over the runs inside the two-sided 99 % bounds of its summed degrees of freedom
+    for kind in kinds:
+        u = [x for r in runs for x in r[0].updates if x["kind"] == kind and x["accepted"]]
+        nis, dof = np.array([x["nis"] for x in u]), np.array([x["dof"] for x in u])
+        lo_n, hi_n = chi2.ppf([0.005, 0.995], dof.sum()) / len(u)
+        assert lo_n < nis.mean() < hi_n, (kind, nis.mean(), lo_n, hi_n)
 
 
 def test_loose_crater_fix_shrinks_the_position_covariance(traj, j2):
