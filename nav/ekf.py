@@ -288,10 +288,15 @@ class NavigationFilter:
     def __init__(self, init, imu, config, imu_config, camera=None, raycast=None, phase_at=None, j2=False,
                  body=MOON, record_times=None):
         self.cfg, self.camera, self.phase_at, self.j2, self.body = config, camera, phase_at, j2, body
+        self.normal = config.altimeter_normal
         if raycast is None:
             from lunarsim.datasets.navsensors import sphere_raycaster
 
             raycast = sphere_raycaster(body.radius_m)
+            if self.normal == "auto":
+                self.normal = "sphere"
+        elif self.normal == "auto":
+            self.normal = "rays"
         self.raycast = raycast
         self.imu = _ImuStream(imu)
         self.t_end = float(self.imu.t_end[-1])
@@ -456,7 +461,7 @@ class NavigationFilter:
             return
         lin = altimeter_model(
             s.q, s.p, s.t, m.range_m, m.sigma_m, m.boresight_body, self.raycast,
-            normal=self.cfg.altimeter_normal, offset_rad=self.cfg.altimeter_normal_offset_rad,
+            normal=self.normal, offset_rad=self.cfg.altimeter_normal_offset_rad,
         )
         if lin is None:
             self._log(m, "altimeter", model, "no_prediction")
@@ -525,7 +530,7 @@ class NavigationFilter:
     def _feature_init(self, uv):
         s, c = self.state, self.cfg
         return feature_point_model(
-            s.q, s.p, s.t, uv, self.camera, self.raycast, normal=c.altimeter_normal,
+            s.q, s.p, s.t, uv, self.camera, self.raycast, normal=self.normal,
             offset_rad=c.altimeter_normal_offset_rad,
         )
 

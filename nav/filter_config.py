@@ -49,9 +49,11 @@ class FilterConfig(Section):
     sensors_by_phase: dict[str, list[str]] = Field(default_factory=dict)
     """Phase name (``phase_at(t)``) -> enabled kinds among ``star_tracker``, ``altimeter``,
     ``crater``, ``relative``; a phase not listed enables all."""
-    altimeter_normal: Literal["rays", "sphere"] = "rays"
-    """Terrain plane of the altimeter Jacobian: from two extra rays cast near the boresight
-    (``rays``) or the reference sphere's normal (``sphere``)."""
+    altimeter_normal: Literal["auto", "rays", "sphere"] = "auto"
+    """Terrain plane of the altimeter (and feature-point) Jacobians: from two extra rays cast
+    near the ray (``rays``), or the reference sphere's normal (``sphere``: exact when the
+    filter's terrain is the sphere, one cast instead of three); ``auto``: ``sphere`` when
+    ``run_filter`` gets no ``raycast`` (it then uses the sphere), else ``rays``."""
     altimeter_normal_offset_rad: float = Field(0.01, gt=0.0, le=0.2)
     """Angle of the two extra rays from the boresight [rad]."""
     max_features: int = Field(20, ge=1, le=100)
