@@ -358,7 +358,8 @@ def _worker_run(run: int) -> dict[str, NDArray]:
 def run_many(ctx: Context, runs: Sequence[int], *, workers: int = 1,
              on_result: Callable[[int, dict], None] | None = None) -> dict[int, dict]:
     """Run the given run indices in this process (workers == 1) or on a spawn process pool;
-    ``on_result(run, result)`` as each finishes (in completion order)."""
+    ``on_result(run, result)`` as each finishes (in completion order). A script calling this
+    with workers > 1 needs the ``if __name__ == "__main__":`` guard (spawn re-imports it)."""
     out: dict[int, dict] = {}
     if workers <= 1 or len(runs) <= 1:
         for k in runs:
