@@ -92,6 +92,8 @@ log = logging.getLogger(__name__)
 
 #: time tolerance [s] when comparing measurement and filter times
 _T_EPS = 1e-9
+#: data snooping stops at this many points (fewer cannot outvote an outlier)
+_MIN_SNOOP = 3
 
 
 @dataclass
@@ -482,18 +484,38 @@ class NavigationFilter:
             return
         mi = inertial_from_pf(s.t)
         lm_i = np.asarray(m.landmark_pf, float) @ mi.T
-        uv_hat, jth, jp, jl, z = los_model(s.q, s.p, lm_i, self.camera)
-        sig_px = np.asarray(m.sigma_px, float)
-        sig_l = np.asarray(m.landmark_sigma_m, float)
-        rn = sig_px[:, None, None] ** 2 * np.eye(2) + sig_l[:, None, None] ** 2 * (jl @ jl.transpose(0, 2, 1))
-        self._los_batch(m, "crater", model, np.asarray(m.uv, float) - uv_hat, jth, jp, rn, z, None, None)
+        sig_px2 = np.asarray(m.sigma_px, float)[:, None, None] ** 2 * np.eye(2)
+        sig_l2 = np.asarray(m.landmark_sigma_m, float)[:, None, None] ** 2
+        cam = self.camera
 
-    def _los_batch(self, m, kind, model, res, jth, jp, rn, z, jf, fcols):
-        """Per-point gating then one batch update of 2-D pixel residuals (N, 2).
+        def predict(q, p, _feat):
+            uv_hat, jth, jp, jl, z = los_model(q, p, lm_i, cam)
+            rn = sig_px2 + sig_l2 * (jl @ jl.transpose(0, 2, 1))
+            return np.asarray(m.uv, float) - uv_hat, jth, jp, rn, z, None, None
 
-        ``jf`` (N, 2, 3) / ``fcols`` (N,) optional Jacobian w.r.t. a feature point of the state
-        and its first column."""
+        self._los_batch(m, "crater", model, predict)
+
+    @staticmethod
+    def _stack(a, idx, rn, n):
+        """Block rows (2K, n) of per-point Jacobians a (K, 2, c) at columns idx (K, c), and the
+        block-diagonal noise (2K, 2K) of rn (K, 2, 2)."""
+        k = len(a)
+        h = np.zeros((2 * k, n))
+        rows = np.arange(2 * k).reshape(k, 2)
+        h[rows[:, :, None], idx[:, None, :]] = a
+        rm = np.zeros((2 * k, 2 * k))
+        rm[rows[:, :, None], rows[:, None, :]] = rn
+        return h, rm
+
+    def _los_batch(self, m, kind, model, predict):
+        """Per-point gating, then one iterated (Gauss-Newton) batch update of 2-D pixel residuals.
+
+        ``predict(q, p, feat_x_pf) -> (res (N, 2), j_theta, j_p (N, 2, 3), noise (N, 2, 2),
+        depth z (N,), j_feature (N, 2, 3) or None, feature first columns (N,) or None)``,
+        evaluated at the prior and again at each iterate (``los_iterations``: the linearised
+        innovation about the prior ``z - h(x_i) + H_i dx_i``; its NIS gates the batch)."""
         s = self.state
+        res, jth, jp, rn, z, jf, fcols = predict(s.q, s.p, s.feat_x_pf)
         n_obs = len(res)
         a = np.concatenate([jth, jp], axis=2)  # (N, 2, 6)
         idx = np.broadcast_to(np.arange(6), (n_obs, 6))
@@ -509,15 +531,60 @@ class NavigationFilter:
         if k == 0:
             self._log(m, kind, model, "gated", 2 * n_obs, math.nan, n_obs=n_obs, n_used=0)
             return
-        h = np.zeros((2 * k, len(s.cov)))
-        rows = np.arange(2 * k).reshape(k, 2)
-        for j, (rr, ii) in enumerate(zip(rows, idx[use], strict=True)):
-            h[np.ix_(rr, ii)] = a[use][j]
-        rm = np.zeros((2 * k, 2 * k))
-        for j, rr in enumerate(rows):
-            rm[np.ix_(rr, rr)] = rn[use][j]
-        ok, nis = self._update(res[use].ravel(), h, rm)
-        self._log(m, kind, model, "accepted" if ok else "gated", 2 * k, nis, n_obs=n_obs, n_used=k if ok else 0)
+        n = len(s.cov)
+        keep = self._snoop(res[use], a[use], idx[use], rn[use], n)  # drop jointly inconsistent points
+        n_out = k - int(keep.sum())
+        use[np.flatnonzero(use)[~keep]] = False
+        k = int(use.sum())
+        idx_u = idx[use]
+        h, rm = self._stack(a[use], idx_u, rn[use], n)
+        r_lin = res[use].ravel()
+        consider = 15 if s.feat_ids and s.feat_consider else None
+        dx = None
+        for it in range(self.cfg.los_iterations):
+            dx_new, p_post, nis = kalman_update(s.cov, r_lin, h, rm, consider_from=consider)
+            if dx_new is None:
+                break
+            done = dx is not None and np.abs(dx_new - dx).max() <= 1e-9 * (1.0 + np.abs(dx_new).max())
+            dx = dx_new
+            if done or it == self.cfg.los_iterations - 1:
+                break
+            feat = s.feat_x_pf + dx[15:].reshape(-1, 3) if s.feat_ids else s.feat_x_pf
+            res_i, jth_i, jp_i, rn_i, z_i, jf_i, _ = predict(quat_retract(s.q, dx[0:3]), s.p + dx[3:6], feat)
+            if np.any(z_i[use] <= 0):
+                break
+            a_i = np.concatenate([jth_i, jp_i] + ([jf_i] if jf_i is not None else []), axis=2)
+            h, rm = self._stack(a_i[use], idx_u, rn_i[use], n)
+            r_lin = res_i[use].ravel() + h @ dx
+        ok = dx is not None and nis <= self.gates(2 * k)
+        if ok:
+            s.cov = p_post
+            s.inject(dx)
+        self._log(m, kind, model, "accepted" if ok else "gated", 2 * k, nis, n_obs=n_obs, n_used=k if ok else 0,
+                  n_outliers=n_out)
+
+    def _snoop(self, res, a, idx, rn, n) -> NDArray[np.bool_]:
+        """Points kept (K,) after data snooping: while the batch NIS fails its gate (and more
+        than ``_MIN_SNOOP`` points remain), drop the point with the largest normalised
+        post-fit residual ``e_j' C_jj^-1 e_j`` (e = R S^-1 r, C = R S^-1 R). Catches false
+        matches that pass their own gate under a broad prior but contradict the others."""
+        keep = np.ones(len(res), dtype=bool)
+        h, rm = self._stack(a, idx, rn, n)
+        r = res.ravel()
+        p = self.state.cov
+        while keep.sum() > _MIN_SNOOP:
+            rows = np.flatnonzero(np.repeat(keep, 2))
+            hh, rr, rmm = h[rows], r[rows], rm[np.ix_(rows, rows)]
+            s_inv = np.linalg.inv(hh @ p @ hh.T + rmm)
+            w_r = s_inv @ rr
+            if rr @ w_r <= self.gates(len(rr)):
+                break
+            e = (rmm @ w_r).reshape(-1, 2)
+            c = (rmm @ s_inv @ rmm).reshape(len(e), 2, len(e), 2)
+            cj = c[np.arange(len(e)), :, np.arange(len(e)), :]  # (K', 2, 2) diagonal blocks
+            w = np.einsum("ki,kij,kj->k", e, np.linalg.inv(cj), e)
+            keep[np.flatnonzero(keep)[int(np.argmax(w))]] = False
+        return keep
 
     # -- relative optical ------------------------------------------------------------------
 
@@ -545,12 +612,16 @@ class NavigationFilter:
         known = np.array([int(i) in s.pseudo for i in ids], dtype=bool)
         if known.any():
             mi = inertial_from_pf(s.t)
-            x_pf = np.array([s.pseudo[int(i)][0] for i in ids[known]])
+            x_i = np.array([s.pseudo[int(i)][0] for i in ids[known]]) @ mi.T
             cov_pf = np.array([s.pseudo[int(i)][1] for i in ids[known]])
-            uv_hat, jth, jp, jl, z = los_model(s.q, s.p, x_pf @ mi.T, self.camera)
-            jl_pf = jl @ mi
-            rn = m.sigma_px**2 * np.eye(2)[None] + jl_pf @ cov_pf @ jl_pf.transpose(0, 2, 1)
-            self._los_batch(m, "relative", "pseudo_absolute", uv[known] - uv_hat, jth, jp, rn, z, None, None)
+            uv_k, cam, sig2 = uv[known], self.camera, m.sigma_px**2 * np.eye(2)[None]
+
+            def predict(q, p, _feat):
+                uv_hat, jth, jp, jl, z = los_model(q, p, x_i, cam)
+                jl_pf = jl @ mi
+                return uv_k - uv_hat, jth, jp, sig2 + jl_pf @ cov_pf @ jl_pf.transpose(0, 2, 1), z, None, None
+
+            self._los_batch(m, "relative", "pseudo_absolute", predict)
         keep = {int(i) for i in ids}
         s.pseudo = {k: v for k, v in s.pseudo.items() if k in keep}
         new = ~known
@@ -576,9 +647,14 @@ class NavigationFilter:
         if known.any():
             mi = inertial_from_pf(s.t)
             sl = np.array([slot[i] for i in np.asarray(ids)[known]])
-            uv_hat, jth, jp, jl, z = los_model(s.q, s.p, s.feat_x_pf[sl] @ mi.T, self.camera)
+            uv_k, cam = uv[known], self.camera
             rn = np.broadcast_to(m.sigma_px**2 * np.eye(2), (len(sl), 2, 2))
-            self._los_batch(m, "relative", model, uv[known] - uv_hat, jth, jp, rn, z, jl @ mi, 15 + 3 * sl)
+
+            def predict(q, p, feat):
+                uv_hat, jth, jp, jl, z = los_model(q, p, feat[sl] @ mi.T, cam)
+                return uv_k - uv_hat, jth, jp, rn, z, jl @ mi, 15 + 3 * sl
+
+            self._los_batch(m, "relative", model, predict)
         # drop lost tracks, then add new ones while there is room
         seen = set(ids)
         keep = [j for j, fid in enumerate(s.feat_ids) if fid in seen]

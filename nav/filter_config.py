@@ -33,6 +33,10 @@ class FilterConfig(Section):
     gate_probability: float = Field(0.999, gt=0.0, lt=1.0)
     """Chi-square innovation gate: an innovation whose NIS exceeds chi2.ppf(p, dof) is rejected
     (crater and feature updates gate each crater / track alone first)."""
+    los_iterations: int = Field(3, ge=1, le=20)
+    """Crater and feature line-of-sight batches are iterated EKF updates: relinearisation
+    rounds (1: plain EKF). Needed when the prior position error is a sizeable fraction of the
+    range (km errors at a few km): the plain linearisation then fails the batch gate."""
     propagation_dt_s: float = Field(0.1, gt=0.0, le=10.0)
     """Covariance propagation step [s]; the IMU samples in between are integrated one by one
     (nominal state) and grouped for the covariance. Also the output step."""

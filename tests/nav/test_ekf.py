@@ -408,3 +408,31 @@ def test_every_record_is_logged_even_when_empty(small, traj, mode):
     res = run_filter(init, blk, ms, config=FilterConfig(relative_mode=mode), imu_config=icfg, camera=camera(traj))
     assert len(res.updates) == 3 and not any(u["status"] == "accepted" and u["dof"] == 0 and u["kind"] == "crater"
                                              for u in res.updates)
+
+
+def test_false_matches_under_a_broad_prior_are_snooped_out(traj, j2):
+    """1 km prior: two catalog ties per image moved 400 m pass their own gate, but contradict
+    the other ten; data snooping drops them and the filter converges to metres (without it
+    the whole batch fails its gate, or the false ties bias the fix)."""
+    from lunarsim.nav.measurements import CraterLosMeasurement
+
+    icfg = ImuConfig(rate_hz=200, **MODELLED)
+    cov = initial_cov(icfg, pos=1000.0)
+    cam = camera(traj)
+    rng = np.random.default_rng(11)
+    blk = imu_block(traj, icfg, 0.0, 8.0, seed=5)
+    init, _ = dispersed_init(traj, 0.0, cov, rng)
+    ms = measurements(traj, cam, 0.0, blk.t[-1], rng, alt_hz=0.0)
+    bad = []
+    for m in ms:
+        if isinstance(m, CraterLosMeasurement):
+            lm = m.landmark_pf.copy()
+            lm[:2] += np.array([400.0, -300.0, 0.0])
+            m = dataclasses.replace(m, landmark_pf=lm, crater_id=np.r_[[-1, -1], m.crater_id[2:]])
+        bad.append(m)
+    res = run_filter(init, blk, bad, config=FilterConfig(relative_mode="off"), imu_config=icfg, camera=cam, j2=j2)
+    e = errors(traj, res)
+    cr = [u for u in res.updates if u["kind"] == "crater"]
+    assert cr[0]["n_outliers"] == 2  # first image: caught by snooping; later: by their own gate
+    assert all(u["accepted"] and u["n_used"] <= u["n_obs"] - 2 for u in cr)
+    assert np.linalg.norm(e[-1, 3:6]) < 4 * np.sqrt(np.trace(res.cov[-1][3:6, 3:6])) < 60.0
