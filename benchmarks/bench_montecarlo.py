@@ -52,6 +52,8 @@ def main() -> None:
         "config": a.config, "runs": a.runs, "workers": a.workers, "out": str(out),
         "scene_and_context_s": s["time_s"]["context"], "runs_wall_s": s["time_s"]["runs_wall"], "total_wall_s": wall,
         "generate_s_per_run": s["time_s"]["generate_mean"], "filter_s_per_run": s["time_s"]["filter_mean"],
+        "generate_cpu_s_per_run": s["time_s"].get("generate_cpu_mean"), "filter_cpu_s_per_run": s["time_s"].get("filter_cpu_mean"),
+        "cpu_bound_wall_s_runs_on_workers": a.runs * (s["time_s"].get("generate_cpu_mean", 0) + s["time_s"].get("filter_cpu_mean", 0)) / a.workers,
         "touchdown_position_3sigma_3d_m": p["three_sigma_3d_m"], "touchdown_position_3sigma_axis_m": p["three_sigma_axis_m"],
         "touchdown_velocity_3sigma_3d_m_s": v["three_sigma_3d_m_s"], "touchdown_velocity_3sigma_axis_m_s": v["three_sigma_axis_m_s"],
         "nees_inside_fraction": {b: s[f"nees_{b}"]["inside_fraction"] for b in ("position", "velocity", "attitude", "biases")},

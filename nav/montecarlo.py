@@ -254,12 +254,10 @@ def _measurement_list(meas, kinds: Sequence[str], fcfg) -> list:
 
 def run_one(ctx: Context, run: int) -> dict[str, NDArray]:
     """One Monte Carlo run: measurements, dispersed start, filter, errors at the record times."""
-    from lunarsim.datasets.navsensors import sphere_raycaster
-
     r_disp, r_meas = run_rngs(ctx.seed, run)
-    t_gen = time.perf_counter()
+    t_gen, c_gen = time.perf_counter(), time.process_time()
     meas = generate(ctx.scene, ctx.behaviour, r_meas, map_key=(ctx.seed << 20) ^ run)
-    t_gen = time.perf_counter() - t_gen
+    t_gen, c_gen = time.perf_counter() - t_gen, time.process_time() - c_gen
     imu_cfg = ctx.scene.imu_config
     cov0 = initial_covariance(ctx.dispersion, imu_cfg)
     e0 = r_disp.standard_normal(15) * np.sqrt(np.diag(cov0))
@@ -274,19 +272,21 @@ def run_one(ctx: Context, run: int) -> dict[str, NDArray]:
         t=float(ctx.record_t[0]), q_inertial_from_body=(q_true * Rotation.from_rotvec(-e0[0:3])).as_quat(),
         position_i=ctx.truth_p_i[0] - e0[3:6], velocity_i=ctx.truth_v_i[0] - e0[6:9],
         gyro_bias=bg0 - e0[9:12], accel_bias=ba0 - e0[12:15], cov=cov0)
-    t_f = time.perf_counter()
+    t_f, c_f = time.perf_counter(), time.process_time()
+    # the behavioural terrain is the reference sphere: the filter's default ray caster
     res = run_filter(init, meas.imu, _measurement_list(meas, ctx.kinds, ctx.filter_config), config=ctx.filter_config,
-                     imu_config=imu_cfg, camera=ctx.scene.camera, raycast=sphere_raycaster(ctx.scene.radius_m),
+                     imu_config=imu_cfg, camera=ctx.scene.camera, raycast=None,
                      phase_at=_phase_fn(ctx), j2=ctx.j2, record_times=ctx.record_t)
-    t_f = time.perf_counter() - t_f
-    return score_run(ctx, res, meas, run=run, gen_s=t_gen, filter_s=t_f)
+    t_f, c_f = time.perf_counter() - t_f, time.process_time() - c_f
+    return score_run(ctx, res, meas, run=run, gen_s=t_gen, filter_s=t_f, cpu_s=(c_gen, c_f))
 
 
 def _interp(t, tk, x):
     return np.stack([np.interp(t, tk, x[:, i]) for i in range(x.shape[1])], axis=1)
 
 
-def score_run(ctx: Context, res, meas, *, run: int, gen_s: float = 0.0, filter_s: float = 0.0) -> dict[str, NDArray]:
+def score_run(ctx: Context, res, meas, *, run: int, gen_s: float = 0.0, filter_s: float = 0.0,
+              cpu_s: tuple[float, float] = (0.0, 0.0)) -> dict[str, NDArray]:
     """Errors, sigmas and NEES of one filter result at the context's record times."""
     t = np.asarray(res.t, dtype=np.float64)
     idx = np.searchsorted(ctx.record_t, t - 1e-6)
@@ -337,7 +337,7 @@ def score_run(ctx: Context, res, meas, *, run: int, gen_s: float = 0.0, filter_s
         "est_p_site": est_p_site, "est_q_site_from_body": q_site,
         "nis_kind": np.array([x[0] for x in nis_rows], dtype=str),
         "nis_stats": np.array([x[1:] for x in nis_rows], dtype=np.float64).reshape(-1, 4),
-        "times": np.array([gen_s, filter_s]),
+        "times": np.array([gen_s, filter_s, *cpu_s]),
     }
 
 
@@ -437,6 +437,9 @@ def aggregate(results: Sequence[dict]) -> tuple[dict, dict[str, NDArray]]:
                           "inside_95_fraction": float(np.nanmean([x[3] for x in v]))} for k, v in sorted(nis.items())}
     times = np.stack([r["times"] for r in results])
     summary["time_s"] = {"generate_mean": float(times[:, 0].mean()), "filter_mean": float(times[:, 1].mean())}
+    if times.shape[1] >= 4:  # CPU seconds (the wall times above grow with the machine's load)
+        summary["time_s"].update({"generate_cpu_mean": float(times[:, 2].mean()),
+                                  "filter_cpu_mean": float(times[:, 3].mean())})
     return summary, env
 
 
