@@ -436,3 +436,22 @@ def test_false_matches_under_a_broad_prior_are_snooped_out(traj, j2):
     assert cr[0]["n_outliers"] == 2  # first image: caught by snooping; later: by their own gate
     assert all(u["accepted"] and u["n_used"] <= u["n_obs"] - 2 for u in cr)
     assert np.linalg.norm(e[-1, 3:6]) < 4 * np.sqrt(np.trace(res.cov[-1][3:6, 3:6])) < 60.0
+
+
+def test_iterated_crater_update_is_consistent_from_a_km_prior(traj, j2):
+    """3 km prior, one image of 12 craters at 15 km: the plain EKF lands ~200 m off under a
+    26 m sigma (linearisation); three Gauss-Newton rounds land inside 2 sigma."""
+    icfg = ImuConfig(rate_hz=200, **MODELLED)
+    cov = initial_cov(icfg, pos=3000.0, att=2e-3)
+    cam = camera(traj)
+    rng = np.random.default_rng(0)
+    blk = imu_block(traj, icfg, 0.0, 1.5, seed=5)
+    init, _ = dispersed_init(traj, 0.0, cov, rng)
+    ms = measurements(traj, cam, 0.0, blk.t[-1], rng, alt_hz=0.0, star_hz=0.0)
+    out = {}
+    for it in (1, 3):
+        res = run_filter(init, blk, ms, config=FilterConfig(relative_mode="off", los_iterations=it), imu_config=icfg,
+                         camera=cam, j2=j2, record_times=np.array([0.0, 1.2]))
+        out[it] = (np.linalg.norm(errors(traj, res)[-1, 3:6]), np.sqrt(np.trace(res.cov[-1][3:6, 3:6])))
+    assert out[1][0] > 4 * out[1][1]
+    assert out[3][0] < 2 * out[3][1]
