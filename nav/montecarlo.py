@@ -166,7 +166,7 @@ def filter_config_of(scenario, strategy: str, overrides: dict | None = None):
 
     base = getattr(scenario.nav, "filter", None) or FilterConfig()
     crater, relative = STRATEGIES[strategy]
-    doc = {**base.model_dump(), **(overrides or {}), "crater_mode": crater, "relative_mode": relative}
+    doc = {**base.model_dump(exclude_unset=True), **(overrides or {}), "crater_mode": crater, "relative_mode": relative}
     try:
         return FilterConfig.model_validate(doc)
     except ValidationError as e:
@@ -272,9 +272,13 @@ def run_one(ctx: Context, run: int) -> dict[str, NDArray]:
         t=float(ctx.record_t[0]), q_inertial_from_body=(q_true * Rotation.from_rotvec(-e0[0:3])).as_quat(),
         position_i=ctx.truth_p_i[0] - e0[3:6], velocity_i=ctx.truth_v_i[0] - e0[6:9],
         gyro_bias=bg0 - e0[9:12], accel_bias=ba0 - e0[12:15], cov=cov0)
+    from .filter_config import FilterConfig
+
+    # rebuilt from its fields in this process: a worker's FilterConfig class is its own
+    fcfg = FilterConfig.model_validate(ctx.filter_config.model_dump(exclude_unset=True))
     t_f, c_f = time.perf_counter(), time.process_time()
     # the behavioural terrain is the reference sphere: the filter's default ray caster
-    res = run_filter(init, meas.imu, _measurement_list(meas, ctx.kinds, ctx.filter_config), config=ctx.filter_config,
+    res = run_filter(init, meas.imu, _measurement_list(meas, ctx.kinds, fcfg), config=fcfg,
                      imu_config=imu_cfg, camera=ctx.scene.camera, raycast=None,
                      phase_at=_phase_fn(ctx), j2=ctx.j2, record_times=ctx.record_t)
     t_f, c_f = time.perf_counter() - t_f, time.process_time() - c_f
