@@ -173,7 +173,8 @@ def _crater_points(geom, idx: np.ndarray, depth_fraction: float) -> np.ndarray:
 def navigate_dataset(path: str | Path, *, config=None, crater: bool = True, relative: bool = True,
                      star_tracker: bool = True, altimeter: bool = True, latency_s: float = 0.0,
                      max_frames: int | None = None, raycast=None,
-                     init_velocity_sigma_m_s: float = 0.5, filter_config=None) -> dict[str, Any]:
+                     init_velocity_sigma_m_s: float = 0.5, filter_config=None, max_craters: int = 40,
+                     feature_sigma_px: float = 0.3) -> dict[str, Any]:
     """Run detection, matching, tracking and the filter over a dataset in closed loop.
 
     Parameters
@@ -193,6 +194,12 @@ def navigate_dataset(path: str | Path, *, config=None, crater: bool = True, rela
         Initial velocity error 1-sigma per axis (position and attitude: the matcher's prior).
     filter_config : FilterConfig, optional
         Replaces ``config.filter`` (fusion-strategy comparisons).
+    max_craters : int
+        Tight mode: at most this many matched craters per image enter the update (evenly
+        spread over the matched sizes).
+    feature_sigma_px : float
+        Pixel noise of the tracked features (the baseline tracker's RMS error on the demo is
+        0.25 px, ``lunarsim track``).
 
     Returns
     -------
@@ -299,6 +306,10 @@ def navigate_dataset(path: str | Path, *, config=None, crater: bool = True, rela
                 recs.append(PositionFixMeasurement(t, site.to_pf(res.position_site), r_pf @ c3 @ r_pf.T, t + latency_s))
             elif res.success and fcfg.crater_mode == "tight":
                 di, ki = res.det_index, res.catalog_index
+                if len(di) > max_craters:  # a bounded update: an even spread over the sizes
+                    order = np.argsort(dets.radius_px[di], kind="stable")
+                    keep = np.sort(order[np.linspace(0, len(di) - 1, max_craters).round().astype(int)])
+                    di, ki = di[keep], ki[keep]
                 ell, ctr, _, _, _ = _pinhole_predictions(geom.subset(ki), camera, pose)
                 det_px = camera.undistort(np.column_stack([dets.u_px[di], dets.v_px[di]]), check=False)
                 uv = det_px - (ell - ctr)
@@ -315,9 +326,8 @@ def navigate_dataset(path: str | Path, *, config=None, crater: bool = True, rela
             row.update(tracks=len(tracks), track_ms=1e3 * (time.perf_counter() - t1))
             if len(tracks):
                 uv = camera.undistort(np.asarray(tracks.uv_px, float), check=False)
-                recs.append(FeatureMeasurement(t, np.asarray(tracks.track_id, np.int64), uv, cfg.tracker.sigma_px
-                                               if hasattr(cfg.tracker, "sigma_px") else 1.0, t + latency_s))
-            prev_pose = pose
+                recs.append(FeatureMeasurement(t, np.asarray(tracks.track_id, np.int64), uv, feature_sigma_px,
+                                               t + latency_s))
         t1 = time.perf_counter()
         for m in recs:
             seq += 1
@@ -327,6 +337,7 @@ def navigate_dataset(path: str | Path, *, config=None, crater: bool = True, rela
                 filt.process(m, seq)
         filt.prune()
         row["filter_ms"] = 1e3 * (time.perf_counter() - t1)
+        prev_pose = _est_pose(filt.state, cam_model, site)  # after this image's updates
         p_true = true_pose.position_pf(site)
         row["position_error_m"] = float(np.linalg.norm(pose.position_pf(site) - p_true))
         frame_rows.append(row)
