@@ -212,7 +212,7 @@ def navigate_dataset(path: str | Path, *, config=None, crater: bool = True, rela
     from lunarsim.rng import rng_for
 
     from .detector import BaselineDetector
-    from .ekf import _Filter
+    from .ekf import NavigationFilter
     from .evaluate import _CatalogPf, frame_meta, frame_truth
     from .matching import _pinhole_predictions, match_craters
     from .measurements import CraterLosMeasurement, FeatureMeasurement, PositionFixMeasurement
@@ -252,10 +252,10 @@ def navigate_dataset(path: str | Path, *, config=None, crater: bool = True, rela
     sensors = [m for m in sensors if t0 < m.t <= t_end]
     pe, ae = cfg.matching.pose_error_m, math.radians(cfg.matching.attitude_error_deg)
     init = _initial_state(truth, t0, sc, rng_for(sc.seed, "nav.filter", 0), pe, ae, init_velocity_sigma_m_s)
-    filt = _Filter(init, imu, fcfg, imu_cfg, cam_model, raycast, None, bool(getattr(sc.trajectory.motion, "j2", False)),
+    filt = NavigationFilter(init, imu, fcfg, imu_cfg, cam_model, raycast, None, bool(getattr(sc.trajectory.motion, "j2", False)),
                    _body(), None)
     if latency_s > 0:
-        filt.history = [filt.state.copy()]
+        filt.enable_history()
     detector = BaselineDetector(cfg.detector)
     catalog = _CatalogPf(ds.crater_catalog(), sc.render.label_min_depth_to_diameter) if crater else None
     tracker = KltTracker(cfg.tracker) if relative else None
