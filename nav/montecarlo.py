@@ -654,10 +654,12 @@ def comparison_row(name: str, s: dict) -> list:
 
 
 def run_comparison(scenario, config: MonteCarloConfig, out: str | Path, compare: str, *, workers: int = 1,
-                   fit_report: dict | None = None, filter_fn: Callable | None = None, figures: bool = True) -> list[dict]:
+                   fit_report: dict | None = None, filter_fn: Callable | None = None, figures: bool = True,
+                   study_figures: bool | None = None) -> list[dict]:
     """Every strategy (``compare="strategies"``, the configured suite) or every suite
     (``"suites"``, the configured strategy) as sub-studies ``DIR/<name>``, then
-    ``comparison.csv`` / ``comparison.json`` and the comparison figure."""
+    ``comparison.csv`` / ``comparison.json`` and the comparison figure (``study_figures``:
+    each sub-study's own figures too, default ``figures``)."""
     if compare not in COMPARE:
         raise InputError(f"--compare = {compare!r}: expected one of {COMPARE}")
     out = Path(out)
@@ -673,7 +675,7 @@ def run_comparison(scenario, config: MonteCarloConfig, out: str | Path, compare:
             ctx = build_context(scenario, cfg, trajectory=traj, filter_fn=filter_fn)
             scene = ctx.scene
         s = run_study(scenario, cfg, out / name, workers=workers, fit_report=fit_report, scene=scene, trajectory=traj,
-                      filter_fn=filter_fn, figures=figures)
+                      filter_fn=filter_fn, figures=figures if study_figures is None else study_figures)
         summaries.append(s)
         rows.append(comparison_row(name, s))
     _write(out / "comparison.csv", _csv(COMPARISON_COLUMNS, rows))

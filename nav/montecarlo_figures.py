@@ -107,7 +107,8 @@ def comparison_figure(out: Path, names: Sequence[str], *, title: str = "") -> li
     for ax, (k, lab) in zip(axs[:3], (("final_pos_norm_m", "final position error [m]"),
                                       ("final_vel_norm_m_s", "final velocity error [m/s]"),
                                       ("final_att_norm_deg", "final attitude error [deg]")), strict=True):
-        ax.boxplot([d[k] for d in data], labels=list(names), showfliers=True)
+        ax.boxplot([d[k] for d in data], showfliers=True)
+        ax.set_xticks(range(1, len(names) + 1), list(names))
         ax.set_yscale("log")
         ax.set_ylabel(lab)
         ax.tick_params(axis="x", rotation=40)

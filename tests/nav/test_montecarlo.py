@@ -136,3 +136,13 @@ def test_real_filter_study(study, tmp_path):
     assert np.isfinite(s["final_vel_site"]["max_norm_m_s"])
     assert {"crater", "star_tracker", "altimeter"} <= set(s["nis"])
     assert (tmp_path / "figures" / "errors_position.png").is_file() and (tmp_path / "figures" / "nees.pdf").is_file()
+
+
+def test_comparison_table_and_figure(study, tmp_path):
+    sc, cfg, traj, scene = study
+    MC.run_comparison(sc, cfg.model_copy(update={"runs": 2}), tmp_path, "suites", filter_fn=constant_filter,
+                      study_figures=False)
+    lines = (tmp_path / "comparison.csv").read_text().splitlines()
+    assert lines[0].split(",") == MC.COMPARISON_COLUMNS and [ln.split(",")[0] for ln in lines[1:]] == list(MC.SUITES)
+    assert (tmp_path / "comparison.png").is_file() and (tmp_path / "comparison.pdf").is_file()
+    assert json.loads((tmp_path / "full" / "summary.json").read_text())["kinds"] == list(MC.SUITES["full"])
