@@ -487,13 +487,18 @@ def _plots(result: dict[str, Any], out: Path) -> list[Path]:
             ax.plot(t, e, lw=1, label="error")
             ax.plot(t, sg, "r--", lw=0.8, label="±3σ (filter)")
             ax.plot(t, -sg, "r--", lw=0.8)
+            tail = t >= t[0] + 0.2 * (t[-1] - t[0])  # the initial transient would hide the rest
+            if tail.sum() > 2:
+                lim = 1.5 * max(np.nanmax(sg[tail]), np.nanmax(np.abs(e[tail])), 1e-9)
+                ax.set_ylim(-lim, lim)
             lab = {"m": "m", "m_s": "m/s", "rad": "deg"}[unit]
             ax.set_ylabel(f"{name} {ax_name} [{lab}]")
             ax.grid(alpha=0.3)
             if r == 2:
                 ax.set_xlabel("time since start [s]")
     axes[0, 0].legend(fontsize=8)
-    fig.suptitle("Closed-loop navigation error (site ENU; attitude: body rotation error)")
+    fig.suptitle("Closed-loop navigation error (site ENU; attitude: body rotation error); "
+                 "axes scaled to the last 80 % of the run")
     fig.tight_layout()
     for ext in ("png", "pdf"):
         import io
