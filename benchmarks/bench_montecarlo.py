@@ -10,6 +10,21 @@ against the targets (< 100 m, < 0.1 m/s, >= 90 %, <= 60 s for 100 runs on 2 core
 Default config: configs/montecarlo/reference_landing_fast.yaml (1 s filter step, 1 Hz star
 tracker / altimeter, 0.5 Hz images). Report `uptime` with the numbers: the machine's load
 changes the timings.
+
+Measured 2026-12-22 on the 2-core box shared with other jobs (load average 6-8), filter at
+7a54fe9 (iterated crater updates), tight + epipolar, full suite:
+
+=========================  ===========  ===========  ======  ======  ======  ======  ========
+preset                     pos 3s [m]   vel 3s [m/s] NEES in: pos   vel     att     runs wall
+=========================  ===========  ===========  ======  ======  ======  ======  ========
+fast, 100 runs             0.38         0.014                0.89    0.21    0.94    266 s
+full rate (0.1 s), 20 runs 0.37         0.0072               0.93    0.62    0.97    72 s
+=========================  ===========  ===========  ======  ======  ======  ======  ========
+
+3s = 3 x RMS over runs of the 3-D touchdown error. CPU per run: fast 0.33 s generation +
+1.36 s filter (100 runs on 2 free cores ~85 s + scene); full rate 0.37 + 3.0 s. Velocity and
+bias NEES fall below the lower bound (conservative filter); the fast preset's 1 s step adds an
+over-confident spike at 770-840 s (approach to low gate) that the 0.1 s step does not show.
 """
 
 from __future__ import annotations
