@@ -16,6 +16,10 @@ from pydantic import Field, model_validator
 
 from lunarsim.schema import Section
 
+from .filter_config import FilterConfig
+from .montecarlo import MonteCarloConfig
+from .tracking import TrackerConfig
+
 #: number of confidence features of the template detector (``nav.detector.CONFIDENCE_FEATURES``)
 N_CONFIDENCE_FEATURES = 7
 
@@ -319,6 +323,10 @@ class NavConfig(Section):
     detector: DetectorConfig = Field(default_factory=DetectorConfig)
     matching: MatchConfig = Field(default_factory=MatchConfig)
     scoring: ScoringConfig = Field(default_factory=ScoringConfig)
+    tracker: TrackerConfig = Field(default_factory=TrackerConfig)
+    filter: FilterConfig = Field(default_factory=FilterConfig)
+    """Navigation filter (:mod:`lunarsim.nav.ekf`)."""
+    montecarlo: MonteCarloConfig = Field(default_factory=MonteCarloConfig)
 
     @model_validator(mode="before")
     @classmethod

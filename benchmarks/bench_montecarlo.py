@@ -1,0 +1,82 @@
+"""Behavioural Monte Carlo of the reference landing (issue 13 item 5 targets).
+
+    nice python benchmarks/bench_montecarlo.py [--runs 100] [--workers 2] [--config YAML]
+        [--out DIR] [--compare strategies|suites] [--set PATH=VALUE ...]
+
+Prints: scene build time, per-run generation and filter times, wall time of the runs, the
+touchdown position / velocity errors (3 x RMS over runs of the 3-D error, and per axis),
+and the fraction of time the mean NEES of each block lies inside its two-sided 95 % bounds,
+against the targets (< 100 m, < 0.1 m/s, >= 90 %, <= 60 s for 100 runs on 2 cores).
+Default config: configs/montecarlo/reference_landing_fast.yaml (1 s filter step, 1 Hz star
+tracker / altimeter, 0.5 Hz images). Report `uptime` with the numbers: the machine's load
+changes the timings.
+
+Measured 2026-12-22 on the 2-core box shared with other jobs (load average 6-8), filter at
+7a54fe9 (iterated crater updates), tight + epipolar, full suite:
+
+=========================  ===========  ===========  ======  ======  ======  ======  ========
+preset                     pos 3s [m]   vel 3s [m/s] NEES in: pos   vel     att     runs wall
+=========================  ===========  ===========  ======  ======  ======  ======  ========
+fast, 100 runs             0.38         0.014                0.89    0.21    0.94    266 s
+full rate (0.1 s), 20 runs 0.37         0.0072               0.93    0.62    0.97    72 s
+=========================  ===========  ===========  ======  ======  ======  ======  ========
+
+3s = 3 x RMS over runs of the 3-D touchdown error. CPU per run: fast 0.33 s generation +
+1.36 s filter (100 runs on 2 free cores ~85 s + scene); full rate 0.37 + 3.0 s. Velocity and
+bias NEES fall below the lower bound (conservative filter); the fast preset's 1 s step adds an
+over-confident spike at 770-840 s (approach to low gate) that the 0.1 s step does not show.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import tempfile
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--runs", type=int, default=100)
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--config", default=str(REPO / "configs" / "montecarlo" / "reference_landing_fast.yaml"))
+    ap.add_argument("--out", default=None)
+    ap.add_argument("--compare", default=None)
+    ap.add_argument("--set", dest="sets", action="append", default=[])
+    a = ap.parse_args()
+    from lunarsim.config import load_scenario
+    from lunarsim.nav import montecarlo as MC
+
+    sc = load_scenario(a.config, a.sets)
+    cfg = sc.nav.montecarlo.model_copy(update={"runs": a.runs})
+    out = Path(a.out or tempfile.mkdtemp(prefix="bench_mc_"))
+    t0 = time.perf_counter()
+    if a.compare:
+        MC.run_comparison(sc, cfg, out, a.compare, workers=a.workers)
+        print((out / "comparison.csv").read_text())
+        return
+    s = MC.run_study(sc, cfg, out, workers=a.workers)
+    wall = time.perf_counter() - t0
+    p, v = s["final_pos_site"], s["final_vel_site"]
+    load = os.getloadavg()
+    print(json.dumps({
+        "config": a.config, "runs": a.runs, "workers": a.workers, "out": str(out),
+        "scene_and_context_s": s["time_s"]["context"], "runs_wall_s": s["time_s"]["runs_wall"], "total_wall_s": wall,
+        "generate_s_per_run": s["time_s"]["generate_mean"], "filter_s_per_run": s["time_s"]["filter_mean"],
+        "generate_cpu_s_per_run": s["time_s"].get("generate_cpu_mean"), "filter_cpu_s_per_run": s["time_s"].get("filter_cpu_mean"),
+        "cpu_bound_wall_s_runs_on_workers": a.runs * (s["time_s"].get("generate_cpu_mean", 0) + s["time_s"].get("filter_cpu_mean", 0)) / a.workers,
+        "touchdown_position_3sigma_3d_m": p["three_sigma_3d_m"], "touchdown_position_3sigma_axis_m": p["three_sigma_axis_m"],
+        "touchdown_velocity_3sigma_3d_m_s": v["three_sigma_3d_m_s"], "touchdown_velocity_3sigma_axis_m_s": v["three_sigma_axis_m_s"],
+        "nees_inside_fraction": {b: s[f"nees_{b}"]["inside_fraction"] for b in ("position", "velocity", "attitude", "biases")},
+        "nees_mean": {b: s[f"nees_{b}"]["mean"] for b in ("position", "velocity", "attitude", "biases")},
+        "targets": {"position_m": 100.0, "velocity_m_s": 0.1, "nees_inside": 0.9, "wall_s_100_runs_2_cores": 60.0},
+        "loadavg": load,
+    }, indent=1))
+
+
+if __name__ == "__main__":
+    main()
