@@ -8,7 +8,15 @@ tracks' own noise."""
 from __future__ import annotations
 
 import numpy as np
-from nav_filter_synthetic import QUIET, camera, descent, imu_block, initial_cov, measurements, true_init
+from nav_filter_synthetic import (
+    QUIET,
+    camera,
+    descent,
+    imu_block,
+    initial_cov,
+    measurements,
+    true_init,
+)
 
 from lunarsim.datasets.config import ImuConfig
 from lunarsim.nav.ekf import FilterConfig, run_filter
