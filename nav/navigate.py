@@ -249,6 +249,8 @@ def navigate_dataset(path: str | Path, *, config=None, crater: bool = True, rela
     t0 = float(imu.t[0])
     t_mid = np.array([float(f.record["t_s"]) + 0.5 * float(f.record.get("exposure_s", 0.0)) for f in frames])
     t_end = min(float(imu.t[-1]), truth.t1)
+    if max_frames is not None and len(frames) < len(ds):  # stop with the last image taken
+        t_end = min(t_end, float(t_mid[-1]) + (float(np.median(np.diff(t_mid))) if len(t_mid) > 1 else 0.0))
     sensors = [m for m in sensors if t0 < m.t <= t_end]
     pe, ae = cfg.matching.pose_error_m, math.radians(cfg.matching.attitude_error_deg)
     init = _initial_state(truth, t0, sc, rng_for(sc.seed, "nav.filter", 0), pe, ae, init_velocity_sigma_m_s)

@@ -76,3 +76,14 @@ def test_bad_inputs_exit_2_and_leave_folders_alone(dataset, tmp_path, capsys):
     err = capsys.readouterr().err
     assert "tables/imu" in err and "Traceback" not in err
     assert not (tmp_path / "o2").exists()
+
+
+def test_latency_applies_image_updates_at_their_capture_time(dataset, tmp_path):
+    out = tmp_path / "nav"
+    rc = main(["navigate", str(dataset), "-o", str(out), "--sensors", "crater,star_tracker,altimeter",
+               "--set", "nav.filter.crater_mode=loose", "--latency-s", "0.4", "--no-plots"])
+    assert rc == 0
+    ups = [u for u in _rows(out / "updates.csv") if u["kind"] == "crater"]
+    assert ups and all(abs(float(u["t_available"]) - float(u["t"]) - 0.4) < 1e-9 for u in ups)
+    assert sum(u["status"] == "accepted" for u in ups) >= 3
+    assert json.loads((out / "summary.json").read_text())["final_position_error_m"] < 10.0
