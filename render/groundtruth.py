@@ -192,7 +192,7 @@ def _frame_layers(scene, camera: Camera, pose: Pose, sun: Sun) -> dict[str, NDAr
     """One drjit kernel for a frame's per-pixel layers (float32, NaN on misses).
 
     The camera and shadow rays are traced and the angles computed in the same kernel; the
-    inputs are the cached pixel rays plus an opaque pose, so it compiles once per camera/sun.
+    inputs are the cached pixel rays plus an opaque pose and Sun, so it compiles once per camera.
     """
     import drjit as dr
 
@@ -207,7 +207,7 @@ def _frame_layers(scene, camera: Camera, pose: Pose, sun: Sun) -> dict[str, NDAr
     si = scene.scene.ray_intersect(ray, ray_flags=mi.RayFlags.Minimal | mi.RayFlags.ShadingFrame, coherent=True)
     hit = si.is_valid() & (si.t < SHADOW_RAY_MAX_M)
     n = si.sh_frame.n
-    s = mi.Vector3f(*(float(x) for x in sun.direction_site))
+    s = dr.opaque(mi.Vector3f, tuple(float(x) for x in sun.direction_site))  # data: one kernel for every Sun
     facing = hit & (dr.dot(n, s) > 0.0)
     sray = si.spawn_ray(s)  # spawn_ray offsets the origin off the surface
     sray.maxt = SHADOW_RAY_MAX_M

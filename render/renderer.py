@@ -152,6 +152,23 @@ class Renderer:
         self._geometry: tuple[int, CraterGeometry] | None = None
         self._warned_dark = False
 
+    def set_sun(self, sun: Sun, illumination: IlluminationConfig | None = None) -> None:
+        """Light the patch with another Sun (same model; see :meth:`TerrainScene.set_sun`).
+
+        The mesh, BVH and compiled kernels are kept: what a frame renders afterwards has the
+        bytes a new ``Renderer(..., sun=sun)`` would give. ``illumination``: the section the
+        Sun comes from (kept as :attr:`illumination`; its ``bounces`` must be unchanged).
+        """
+        if illumination is not None:
+            if illumination.bounces != self.illumination.bounces:
+                raise InputError(f"illumination.bounces = {illumination.bounces!r}: this renderer was built "
+                                 f"for {self.illumination.bounces!r}; build a new Renderer")
+            self.illumination = illumination
+        self.scene.set_sun(sun)
+        if self.sun.below_horizon != sun.below_horizon:
+            self._warned_dark = False
+        self.sun = sun
+
     # ---------------------------------------------------------------- checks
 
     def check_pose(self, pose: Pose) -> None:

@@ -24,7 +24,7 @@ from lunarsim.errors import InputError
 from lunarsim.frames import SiteFrame
 
 from .camera import Camera, Pose
-from .sun import SHADOW_RAY_MAX_M, Sun, integrator_dict, load_emitter
+from .sun import SHADOW_RAY_MAX_M, Sun, integrator_dict, load_emitter, relight, same_sun
 
 log = logging.getLogger(__name__)
 
@@ -177,6 +177,7 @@ class TerrainScene:
             "terrain": self.terrain,
             "sun": load_emitter(mi, sun, self._probe_points()),
         }
+        self.emitter = d["sun"]
         self.scene = mi.load_dict(d)
         self.params = mi.traverse(self.scene)
         self._pose: tuple[Pose, Pose | None] | None = None
@@ -187,6 +188,22 @@ class TerrainScene:
         hi = self.mesh.vertices_site.max(axis=0) - self.offset_site
         corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
         return np.vstack([corners, 0.5 * (lo + hi)])
+
+    def set_sun(self, sun: Sun) -> None:
+        """Light the scene with another Sun of the same model without rebuilding it.
+
+        The disk Sun is re-pointed through opaque variables (:func:`~lunarsim.render.sun.relight`):
+        no new BVH, no recompiled kernel, the bytes of a scene built with ``sun``. The point
+        Sun (Mitsuba's ``directional``) cannot move: InputError unless ``sun`` equals the
+        current one.
+        """
+        if same_sun(sun, self.sun):
+            return
+        if sun.model != self.sun.model:
+            raise InputError(f"illumination.sun_model = {sun.model!r}: this scene was built for the "
+                             f"{self.sun.model!r} Sun; build a new scene")
+        relight(self.emitter, sun)
+        self.sun = sun
 
     # ---------------------------------------------------------------- frames
 

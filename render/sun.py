@@ -180,24 +180,36 @@ def sun_disk_class(mi) -> type:
 
         def __init__(self, props):
             mi.Emitter.__init__(self, props)
-            d = np.array(props.get("direction"), dtype=np.float64).reshape(3)
-            d /= np.linalg.norm(d)
-            # Orthonormal frame around the Sun direction (float64, then float32 literals).
-            t = np.cross(d, [1.0, 0.0, 0.0] if abs(d[0]) < 0.9 else [0.0, 1.0, 0.0])
-            t /= np.linalg.norm(t)
-            b = np.cross(d, t)
-            self.axes = tuple(tuple(float(x) for x in v) for v in (d, t, b))
-            theta = 0.5 * float(props.get("angular_diameter"))
-            self.sin_half = math.sin(0.5 * theta)
-            self.weight = float(props.get("irradiance")) / (1.0 - self.sin_half**2)
             c = props.get("bsphere_center", mi.ScalarPoint3f(0.0))
             self.center = tuple(float(x) for x in c)
             self.radius = float(props.get("bsphere_radius", 1.0))
             self.m_flags = mi.EmitterFlags.DeltaDirection | mi.EmitterFlags.Infinite
+            self.set_sun(np.array(props.get("direction"), dtype=np.float64).reshape(3),
+                         float(props.get("irradiance")), float(props.get("angular_diameter")))
+
+        def set_sun(self, direction, irradiance: float, angular_diameter: float) -> None:
+            """Point the disk (render frame), set its irradiance [W m^-2] and diameter [rad].
+
+            The values are opaque drjit variables, not kernel literals: a scene re-lit this
+            way reuses its compiled kernels (and renders the bytes a new scene would).
+            """
+            d = np.asarray(direction, dtype=np.float64).reshape(3)
+            d = d / np.linalg.norm(d)
+            # Orthonormal frame around the Sun direction (float64, then float32).
+            t = np.cross(d, [1.0, 0.0, 0.0] if abs(d[0]) < 0.9 else [0.0, 1.0, 0.0])
+            t /= np.linalg.norm(t)
+            b = np.cross(d, t)
+            self.axes = tuple(tuple(float(x) for x in v) for v in (d, t, b))
+            theta = 0.5 * float(angular_diameter)
+            self.sin_half = math.sin(0.5 * theta)
+            self.weight = float(irradiance) / (1.0 - self.sin_half**2)
+            self._axes_jit = tuple(dr.opaque(mi.Vector3f, v) for v in self.axes)
+            self._sin_half_jit = dr.opaque(mi.Float, self.sin_half)
+            self._weight_jit = dr.opaque(mi.Float, self.weight)
 
         def sample_direction(self, it, sample, active=True):
-            (d, t, b) = (mi.Vector3f(*v) for v in self.axes)
-            s = dr.sqrt(sample.x) * self.sin_half
+            (d, t, b) = self._axes_jit
+            s = dr.sqrt(sample.x) * self._sin_half_jit
             sin_t = 2.0 * s * dr.sqrt(dr.maximum(1.0 - s * s, 0.0))
             cos_t = 1.0 - 2.0 * s * s
             sp, cp = dr.sincos(2.0 * dr.pi * sample.y)
@@ -212,7 +224,7 @@ def sun_disk_class(mi) -> type:
             ds.emitter = mi.EmitterPtr(self)
             ds.d = w
             ds.dist = dist
-            return ds, mi.Spectrum(self.weight)
+            return ds, mi.Spectrum(self._weight_jit)
 
         def pdf_direction(self, it, ds, active=True):
             return mi.Float(0.0)
@@ -278,6 +290,34 @@ def load_emitter(mi, sun: Sun, probe_points_render: NDArray) -> Any:
     # Constructed directly: Mitsuba's plugin lookup by name recovers from the missing C++
     # plugin through a C++ exception (see lunarsim.render.mitsuba_sensor.make_sensor).
     return sun_disk_class(mi)(props)
+
+
+def same_sun(a: Sun, b: Sun) -> bool:
+    """Whether two Suns are identical (direction, irradiance, diameter and model)."""
+    return (a.model == b.model and a.irradiance_w_m2 == b.irradiance_w_m2
+            and a.angular_diameter_rad == b.angular_diameter_rad
+            and bool(np.array_equal(a.direction_site, b.direction_site)))
+
+
+def relight(emitter: Any, sun: Sun) -> None:
+    """Re-point a ``lunarsim_sun`` emitter made by :func:`load_emitter` at ``sun``.
+
+    Goes through the values :func:`load_emitter` hands the constructor (the direction as
+    float32, as ``mi.Properties`` stores it), so the emitter is the one a new
+    ``load_emitter(mi, sun, ...)`` would give; its kernels are reused (opaque variables).
+
+    Raises
+    ------
+    InputError
+        ``sun`` is the point model (Mitsuba's ``directional``: build a new scene).
+    """
+    if sun.model != "disk" or not hasattr(emitter, "set_sun"):
+        from lunarsim.errors import InputError
+
+        raise InputError(f"illumination.sun_model = {sun.model!r}: only the 'disk' Sun can be re-lit in place")
+    d = sun.emitter_dict()
+    emitter.set_sun(np.asarray(d["direction"], dtype=np.float32).astype(np.float64), d["irradiance"],
+                    d["angular_diameter"])
 
 
 def _distance_terms(distance_au: float) -> dict:
