@@ -38,6 +38,17 @@ frame record, so float64 precision is kept through the site origin), ``incidence
 ``emission`` [rad], ``shadow`` (1 = terrain pixel whose Sun centre is hidden), ``crater_id``
 (uint32: 1 + row of the frame's label table of the innermost crater, 0 = none).
 Misses (sky) are NaN in the float layers.
+
+Shared state
+------------
+Scenarios that differ only in their ``illumination`` (or ``nav``) section - the datasets of
+one frame across a sun-elevation sweep - have the same world, trajectory, patch schedule,
+terrain patches and Sun-independent tables (catalog, truth, IMU, altimeter). The producer's
+:class:`~lunarsim.datasets.cache.TerrainCache` (``SequenceProducer.cache``, one per process)
+keeps the last few, keyed by :func:`geometry_key`, and the renderer (patch, mesh, Mitsuba
+scene) keyed by it plus the patch and the illumination fields a scene cannot change; the
+disk Sun is re-pointed in place (:meth:`lunarsim.render.renderer.Renderer.set_sun`), the
+point Sun gets a scene of its own. Frames have the same bytes with or without the cache.
 """
 
 from __future__ import annotations
@@ -54,6 +65,7 @@ from scipy.spatial.transform import Rotation
 from lunarsim.errors import ConfigError
 from lunarsim.frames import SiteFrame, direction_from_elevation_azimuth
 
+from .cache import TerrainCache, tree_key
 from .producer import FrameOutput, catalog_table
 
 log = logging.getLogger(__name__)
@@ -188,6 +200,12 @@ class SequenceProducer:
     uses_renderer = True
     chunk_frames = 4
 
+    def __init__(self, cache: TerrainCache | None = None) -> None:
+        #: The Sun-independent state shared by scenarios that differ only in their
+        #: illumination (module docstring, "Shared state"); one per producer, i.e. per process
+        #: (load_producer keeps one instance per process).
+        self.cache = TerrainCache() if cache is None else cache
+
     # ------------------------------------------------------------------ plan
 
     def _plan(self, scenario, shared: dict[str, Any] | None = None) -> dict[str, Any]:
@@ -197,7 +215,7 @@ class SequenceProducer:
         cache = self.__dict__.setdefault("_plans", {})
         if key not in cache:
             cache.clear()
-            cache[key] = shared if shared is not None else _build_plan(scenario)
+            cache[key] = shared if shared is not None else _build_plan(scenario, self.cache)
         return cache[key]
 
     def n_frames(self, scenario) -> int:
@@ -252,19 +270,29 @@ class SequenceProducer:
 
         plan = ctx["plan"]
         spec = plan["patches"][plan["frames"][k].patch]
+        il = scenario.illumination
+
+        def sun_at(site):
+            return Sun.from_pf(plan["sun_dir_pf"], site, distance_au=il.sun_distance_au, model=il.sun_model)
+
         cached = ctx["renderer"]
         if cached is None or cached[0] != spec.index:
             ctx["renderer"] = None  # free the old scene first
-            world = plan["world"]
-            patch = spec.build(world)
-            catalog = world.patch_catalog(patch)
-            il = scenario.illumination
-            sun = Sun.from_pf(plan["sun_dir_pf"], patch.site, distance_au=il.sun_distance_au,
-                              model=il.sun_model)  # fmt: skip
-            r = Renderer(scenario, patch, camera=ctx["camera"], sun=sun, catalog=catalog)
-            log.info("patch %d: %.0f m from %.3g m (%d level(s) of %d x %d nodes, %d craters)", spec.index,
-                     spec.side_m, spec.resolution_m, spec.levels, *patch_shape(patch), len(catalog))  # fmt: skip
+
+            def build():
+                world = plan["world"]
+                patch = spec.build(world)
+                catalog = world.patch_catalog(patch)
+                r = Renderer(scenario, patch, camera=ctx["camera"], sun=sun_at(patch.site), catalog=catalog)
+                log.info("patch %d: %.0f m from %.3g m (%d level(s) of %d x %d nodes, %d craters)", spec.index,
+                         spec.side_m, spec.resolution_m, spec.levels, *patch_shape(patch), len(catalog))  # fmt: skip
+                return r, catalog, patch
+
+            key = (plan["geometry_key"], spec.index, _lighting_key(scenario))
+            r, catalog, patch = self.cache.get("renderer", key, build)
             ctx["renderer"] = (spec.index, r, catalog, patch)
+        r, patch = ctx["renderer"][1], ctx["renderer"][3]
+        r.set_sun(sun_at(patch.site), il)  # the cache may share it with another Sun: re-lit in place
         return ctx["renderer"]
 
     def _poses(self, ctx, site: SiteFrame, t0: float, t1: float):
@@ -344,13 +372,24 @@ class SequenceProducer:
         out = scenario.output
         t_a = max(traj.t_start, float(times[0]) - out.measurement_margin_s)
         t_b = min(traj.t_end, float(times[-1]) + scenario.max_exposure_s + out.measurement_margin_s)
-        tables: dict[str, dict[str, NDArray]] = {}
-        cat = _sequence_catalog(scenario, plan)
-        tables["catalog"] = catalog_table(cat)
-        tables["truth"] = _truth_table(traj, t_a, t_b, out.truth_rate_hz)
         sens = scenario.trajectory.sensors
-        if sens.imu.enabled:
-            tables["imu"] = Imu(sens.imu, seed=scenario.seed, t0=traj.t_start).measure(traj, t_a, t_b).table()
+
+        def sunless() -> dict[str, dict[str, NDArray]]:  # the tables the Sun does not change
+            t = {"catalog": catalog_table(_sequence_catalog(scenario, plan)),
+                 "truth": _truth_table(traj, t_a, t_b, out.truth_rate_hz)}
+            if sens.imu.enabled:
+                t["imu"] = Imu(sens.imu, seed=scenario.seed, t0=traj.t_start).measure(traj, t_a, t_b).table()
+            if sens.altimeter.enabled:
+                alt = Altimeter(sens.altimeter, seed=scenario.seed, t0=traj.t_start, body=plan["body"])
+                res = max(min(f.ground_pixel_m for f in plan["frames"]), 1.0)
+                m = alt.measure(traj, t_a, t_b, raycast=terrain_raycaster(world, res,
+                                                                          max_range_m=sens.altimeter.max_range_m))
+                t["altimeter"] = {"index": m.index, "t": m.t, "range_m": m.range_m,
+                                  "valid": m.valid.astype(np.int8), "true_range_m": m.true_range_m}
+            return t
+
+        fixed = self.cache.get("static", (plan["geometry_key"], a, b), sunless)
+        tables: dict[str, dict[str, NDArray]] = {k: fixed[k] for k in ("catalog", "truth", "imu") if k in fixed}
         if sens.star_tracker.enabled:
             st = StarTracker(sens.star_tracker, seed=scenario.seed, t0=traj.t_start, body=plan["body"])
             s = st.measure(traj, t_a, t_b, sun_dir_pf=plan["sun_dir_pf"])
@@ -358,12 +397,8 @@ class SequenceProducer:
                                       "q_pf_from_body": s.q_pf_from_body,
                                       "q_inertial_from_body": s.q_inertial_from_body,
                                       "moon_angle_deg": s.moon_angle_deg}  # fmt: skip
-        if sens.altimeter.enabled:
-            alt = Altimeter(sens.altimeter, seed=scenario.seed, t0=traj.t_start, body=plan["body"])
-            res = max(min(f.ground_pixel_m for f in plan["frames"]), 1.0)
-            a = alt.measure(traj, t_a, t_b, raycast=terrain_raycaster(world, res, max_range_m=sens.altimeter.max_range_m))
-            tables["altimeter"] = {"index": a.index, "t": a.t, "range_m": a.range_m,
-                                   "valid": a.valid.astype(np.int8), "true_range_m": a.true_range_m}
+        if "altimeter" in fixed:
+            tables["altimeter"] = fixed["altimeter"]
         return tables
 
 
@@ -397,7 +432,38 @@ def _sun_dir_pf(scenario, site: SiteFrame) -> NDArray[np.float64]:
     return site.vector_to_pf(direction_from_elevation_azimuth(il.sun_elevation, il.sun_azimuth))
 
 
-def _build_plan(scenario) -> dict[str, Any]:
+#: Scenario sections a frame plan's world, trajectory and patch schedule do not depend on.
+_SUNLESS_SECTIONS = ("illumination", "nav")
+#: Illumination fields a renderer can change in place (the disk Sun's direction and
+#: distance, see :meth:`lunarsim.render.renderer.Renderer.set_sun`).
+_RELIGHTABLE = ("sun_elevation_deg", "sun_azimuth_deg", "sun_direction_pf", "sun_distance_au")
+
+
+def geometry_key(scenario) -> str:
+    """Key of what a scenario's frames share with any scenario that differs only in its
+    illumination (or nav) section: world, trajectory, patch schedule, terrain patches,
+    measurement tables."""
+    tree = scenario.model_dump(mode="json")
+    return tree_key({k: v for k, v in tree.items() if k not in _SUNLESS_SECTIONS})
+
+
+def _lighting_key(scenario) -> str:
+    """The illumination fields a renderer is built for (the rest it changes in place)."""
+    il = scenario.illumination.model_dump(mode="json")
+    if il["sun_model"] == "disk":
+        il = {k: v for k, v in il.items() if k not in _RELIGHTABLE}
+    return tree_key(il)
+
+
+def _build_plan(scenario, cache: TerrainCache | None = None) -> dict[str, Any]:
+    """The frame plan of a scenario: its Sun-independent part (through ``cache``) and the Sun."""
+    key = geometry_key(scenario)
+    cache = TerrainCache(0) if cache is None else cache
+    geometry = cache.get("plan", key, lambda: _build_geometry(scenario))
+    return {**geometry, "geometry_key": key, "sun_dir_pf": _sun_dir_pf(scenario, geometry["site"])}
+
+
+def _build_geometry(scenario) -> dict[str, Any]:
     from lunarsim.render.camera import Camera
     from lunarsim.terrain import World
 
@@ -415,7 +481,7 @@ def _build_plan(scenario) -> dict[str, Any]:
     camera = Camera.from_config(scenario.camera)
     frames, patches = _schedule(scenario, traj, times, camera, body.radius_m + site_h)
     return {"world": world, "trajectory": traj, "times": times, "frames": frames,
-            "patches": patches, "site": site, "body": body, "sun_dir_pf": _sun_dir_pf(scenario, site)}  # fmt: skip
+            "patches": patches, "site": site, "body": body}  # fmt: skip
 
 
 def _check_above_ground(scenario, traj, times, radius_m: float) -> None:
