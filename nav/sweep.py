@@ -434,6 +434,17 @@ def run_group(task: dict[str, Any]) -> list[dict[str, Any]]:
     return rows
 
 
+def run_bundle(tasks: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """:func:`run_group` for each task of a bundle, in order, in this process (one pool or
+    Dask task): datasets that share a terrain and pose (same seed and image time) run one
+    after another, so the producer's :class:`~lunarsim.datasets.cache.TerrainCache` builds
+    their world, patch, mesh and Mitsuba scene once and only re-lights them."""
+    rows = []
+    for t in tasks:
+        rows += run_group(t)
+    return rows
+
+
 def _num(v: Any) -> float:
     return math.nan if v is None else float(v)
 
@@ -532,6 +543,24 @@ def _groups(sw: Sweep, out: Path, todo: Sequence[tuple[int, int]], threads: int 
     return list(groups.values())
 
 
+def _bundles(tasks: list[dict[str, Any]], workers: int) -> list[list[dict[str, Any]]]:
+    """The dataset tasks bundled by what their frames share: the scenario seed and image time
+    (with common random numbers, frame k of every point), in order of first appearance; with
+    fewer bundles than twice the workers each is split in contiguous parts (each part builds
+    its terrain once) so that every worker has work."""
+    shared: dict[tuple[Any, Any], list[dict[str, Any]]] = {}
+    for t in tasks:
+        r = t["rows"][0]
+        shared.setdefault((r["seed"], r["start_s"]), []).append(t)
+    bundles = list(shared.values())
+    parts = math.ceil(2 * workers / len(bundles)) if workers > 1 and bundles else 1
+    if parts > 1:
+        bundles = [b[math.ceil(j * len(b) / parts):math.ceil((j + 1) * len(b) / parts)]
+                   for b in bundles for j in range(parts)]
+        bundles = [b for b in bundles if b]
+    return bundles
+
+
 def run_sweep(path: str | Path, out: str | Path, *, sets: Iterable[str] = (), workers: int = 1,
               max_points: int | None = None, force: bool = False, figures: bool = True,
               frames_only: bool = False, scheduler: str | None = None) -> SweepResult:
@@ -563,21 +592,24 @@ def run_sweep(path: str | Path, out: str | Path, *, sets: Iterable[str] = (), wo
     out = Path(out)
     _prepare_dir(out, sw.doc(), force=force)
     n = len(sw.points) if max_points is None else min(max_points, len(sw.points))
-    todo = [(i, f) for i in range(n) for f in range(sw.config.frames_per_point)
+    # frame-major: the datasets of frame k (one per point) follow each other (see _bundles)
+    todo = [(i, f) for f in range(sw.config.frames_per_point) for i in range(n)
             if frames_only or not _row_path(out, i, f).is_file()]
     tasks = _groups(sw, out, todo, None if workers == 1 else max(1, (os.cpu_count() or 1) // workers), frames_only)
-    log.info("sweep %s: %d points, %d rows to score in %d datasets", sw.config.name, n, len(todo), len(tasks))
+    bundles = _bundles(tasks, workers)
+    log.info("sweep %s: %d points, %d rows to score in %d datasets (%d bundles sharing a terrain)",
+             sw.config.name, n, len(todo), len(tasks), len(bundles))
     if scheduler is not None:
-        _run_dask(tasks, scheduler, workers)
-    elif workers == 1 or len(tasks) <= 1:
-        for t in tasks:
-            run_group(t)
+        _run_dask(bundles, scheduler, workers)
+    elif workers == 1 or len(bundles) <= 1:
+        for b in bundles:
+            run_bundle(b)
     else:
         import multiprocessing as mp
         from concurrent.futures import ProcessPoolExecutor
 
-        with ProcessPoolExecutor(max_workers=min(workers, len(tasks)), mp_context=mp.get_context("spawn")) as ex:
-            for _ in ex.map(run_group, tasks):
+        with ProcessPoolExecutor(max_workers=min(workers, len(bundles)), mp_context=mp.get_context("spawn")) as ex:
+            for _ in ex.map(run_bundle, bundles):
                 pass
     files = [write_frame_list(out, sw, n)]
     if frames_only:
@@ -592,14 +624,14 @@ def run_sweep(path: str | Path, out: str | Path, *, sets: Iterable[str] = (), wo
     return SweepResult(out, n, n * sw.config.frames_per_point, len(todo), time.perf_counter() - t0, files)
 
 
-def _run_dask(tasks: list[dict[str, Any]], scheduler: str, workers: int) -> None:
+def _run_dask(bundles: list[list[dict[str, Any]]], scheduler: str, workers: int) -> None:
     from lunarsim.datasets.parallel import _Dask
 
-    if not tasks:
+    if not bundles:
         return
     dask = _Dask(scheduler, workers)
     try:
-        futures = dask.client.map(run_group, tasks, pure=False)
+        futures = dask.client.map(run_bundle, bundles, pure=False)
         try:
             dask.client.gather(futures)
         finally:

@@ -100,6 +100,26 @@ def test_resume_keeps_first_point(done, tmp_path):
     assert (out / "results.csv").read_bytes() == table
 
 
+def test_datasets_sharing_a_frame_run_together(tmp_path):
+    """Frame k of every point (same seed and image time: common random numbers) forms one
+    bundle, run in one worker so the terrain is built once; few bundles are split."""
+    from lunarsim.nav.sweep import _bundles, _groups
+
+    sw = load_sweep(write_sweep(tmp_path, parameters={"illumination.sun_elevation_deg": {"values": [10, 40, 70]}},
+                                frames_per_point=2))
+    todo = [(i, f) for f in range(2) for i in range(3)]
+    tasks = _groups(sw, tmp_path, todo, None)
+    b = _bundles(tasks, workers=1)
+    assert [[(t["rows"][0]["point"], t["rows"][0]["frame"]) for t in g] for g in b] == \
+        [[(0, 0), (1, 0), (2, 0)], [(0, 1), (1, 1), (2, 1)]]
+    split = _bundles(tasks, workers=2)  # 2 bundles < 2 x 2 workers: halves, still one frame each
+    assert [len(g) for g in split] == [2, 1, 2, 1]
+    assert all(len({t["rows"][0]["frame"] for t in g}) == 1 for g in split)
+    assert sorted(id(t) for g in split for t in g) == sorted(id(t) for t in tasks)
+    own = load_sweep(write_sweep(tmp_path, "crn.yaml", common_random_numbers=False))
+    assert len(_bundles(_groups(own, tmp_path, [(0, 0), (1, 0)], None), workers=1)) == 2  # nothing shared
+
+
 def _cfg(**over) -> SweepConfig:
     doc = {"base": "x.yaml", "parameters": {"a.x_deg": {"range": [0, 10], "count": 3},
                                             "b.y_m": {"values": [1, 2]}}, **over}
