@@ -26,6 +26,12 @@ differences between points come from the swept value, not from other terrain) - 
 ``(point, k)`` with ``common_random_numbers: false``. Attitude follows the trajectory's
 attitude law at that time.
 
+Datasets that share a seed and image time (frame k of every point, with common random
+numbers) run one after another in one worker (a *bundle*, frame-major): the producer's
+:class:`~lunarsim.datasets.cache.TerrainCache` then builds frame k's world, patch, mesh and
+Mitsuba scene once and, in a sun-elevation sweep, only re-lights them for each point (same
+bytes as building each dataset alone; ``benchmarks/bench_sweep.py`` measures the gain).
+
 Datasets are keyed by the scenario without its ``nav`` section, so parameters under ``nav.``
 (e.g. the position-knowledge error ``nav.matching.pose_error_m``) reuse the same frames and
 only re-score them.
