@@ -328,6 +328,39 @@ def encode_csv(columns: Mapping[str, np.ndarray]) -> bytes:
     return buf.getvalue().encode("utf-8")
 
 
+class SharedTable(Mapping):
+    """A read-only table that several datasets write (a producer's cache holds it): its
+    normalized columns, schema and CSV bytes are computed on its first write and reused.
+
+    Parameters
+    ----------
+    columns : mapping str -> array
+        The table, as any producer table (column -> (N,) or (N, k) array); not copied, so
+        do not change the arrays afterwards.
+    """
+
+    def __init__(self, columns: Mapping[str, Any]) -> None:
+        self._columns = dict(columns)
+        self._encoded: dict[str, tuple[dict[str, str], bytes]] = {}
+
+    def __getitem__(self, key: str) -> Any:
+        return self._columns[key]
+
+    def __iter__(self):
+        return iter(self._columns)
+
+    def __len__(self) -> int:
+        return len(self._columns)
+
+    def encoded(self, name: str) -> tuple[dict[str, str], bytes]:
+        """(schema, CSV bytes) of the table written as ``name`` (as :func:`normalize_table`,
+        :func:`table_schema` and :func:`encode_csv` give them)."""
+        if name not in self._encoded:
+            cols = normalize_table(name, self._columns)
+            self._encoded[name] = (table_schema(cols), encode_csv(cols))
+        return self._encoded[name]
+
+
 def _parse(values: list[str], dtype: str | None, where: str) -> np.ndarray:
     if dtype == "str":
         return np.array(values, dtype=str)

@@ -28,7 +28,9 @@ A producer is an object with
     tables spanning only the selected images): ``catalog``, ``imu``,
     ``star_tracker``, ``altimeter``, a high-rate ``trajectory`` truth... (any names but
     ``poses``, which the writer builds from the per-frame records). A table is a mapping
-    column name -> 1-D (or (N, k), expanded) array.
+    column name -> 1-D (or (N, k), expanded) array; a
+    :class:`~lunarsim.datasets.formats.SharedTable` (a table the producer hands to several
+    datasets) is encoded once.
 
 and optionally
 

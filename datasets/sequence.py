@@ -362,6 +362,7 @@ class SequenceProducer:
     def produce_static(self, scenario, frames: tuple[int, int] | None = None) -> dict[str, dict[str, NDArray]]:
         """Catalog, truth and measurement tables of the selected frames ``[start, stop)``
         (default all): the catalog of their patches, measurements over their time span."""
+        from .formats import SharedTable
         from .navsensors import Altimeter, Imu, StarTracker, terrain_raycaster
 
         plan = self._plan(scenario)
@@ -386,7 +387,7 @@ class SequenceProducer:
                                                                           max_range_m=sens.altimeter.max_range_m))
                 t["altimeter"] = {"index": m.index, "t": m.t, "range_m": m.range_m,
                                   "valid": m.valid.astype(np.int8), "true_range_m": m.true_range_m}
-            return t
+            return {k: SharedTable(v) for k, v in t.items()}  # each CSV encoded once
 
         fixed = self.cache.get("static", (plan["geometry_key"], a, b), sunless)
         tables: dict[str, dict[str, NDArray]] = {k: fixed[k] for k in ("catalog", "truth", "imu") if k in fixed}

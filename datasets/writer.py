@@ -276,9 +276,14 @@ def write_static(root: Path, tables: Mapping[str, Any], *, fsync: bool = True) -
                 f"static table name {name!r} is reserved for the per-frame records; "
                 "call it e.g. 'trajectory'"
             )
-        cols = formats.normalize_table(name, tables[name])
-        files[table_name(name)] = formats.encode_csv(cols)
-        schemas[name] = {"file": table_name(name), "columns": formats.table_schema(cols)}
+        table = tables[name]
+        if isinstance(table, formats.SharedTable):  # encoded once for every dataset sharing it
+            schema, files[table_name(name)] = table.encoded(name)
+        else:
+            cols = formats.normalize_table(name, table)
+            files[table_name(name)] = formats.encode_csv(cols)
+            schema = formats.table_schema(cols)
+        schemas[name] = {"file": table_name(name), "columns": schema}
     info = write_files(root, files, fsync=fsync)
     marker = {"files": info, "tables": schemas}
     write_bytes(root / DONE_DIR / STATIC_MARKER, json.dumps(marker).encode(), fsync=fsync)
