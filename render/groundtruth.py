@@ -235,6 +235,7 @@ def compute_ground_truth(
     *,
     catalog: Any = None,
     crater_geometry: Any = None,
+    crater_id: NDArray[np.int64] | None = None,
 ) -> GroundTruth:
     """All ground-truth layers of one frame.
 
@@ -249,6 +250,9 @@ def compute_ground_truth(
         For the ``crater_id`` layer (all -1 without it).
     crater_geometry : lunarsim.render.labels.CraterGeometry, optional
         Precomputed geometry of (a subset of) the catalog in this site frame.
+    crater_id : (H, W) int64, optional
+        The crater-id layer of this very pose and scene, computed before (it does not depend
+        on the Sun); used as is instead of ``catalog`` / ``crater_geometry``.
     """
     h, w = camera.height, camera.width
     g = _frame_layers(scene, camera, pose, sun)
@@ -257,13 +261,16 @@ def compute_ground_truth(
     p_site = pixel_center_rays_cam(camera) @ pose.site_from_cam.as_matrix().T
     p_site *= g["t"].astype(np.float64)[:, None]
     p_site += pose.position_site
-    crater_id = np.full(len(hit), -1, dtype=np.int64)
-    if crater_geometry is None and catalog is not None and len(catalog):
-        from .labels import CraterGeometry
+    if crater_id is not None:
+        crater_id = np.asarray(crater_id, dtype=np.int64).reshape(-1)
+    else:
+        crater_id = np.full(len(hit), -1, dtype=np.int64)
+        if crater_geometry is None and catalog is not None and len(catalog):
+            from .labels import CraterGeometry
 
-        crater_geometry = CraterGeometry.from_catalog(catalog, scene.site)
-    if crater_geometry is not None and len(crater_geometry.ids):
-        crater_id[hit] = crater_geometry.id_at(p_site[hit])
+            crater_geometry = CraterGeometry.from_catalog(catalog, scene.site)
+        if crater_geometry is not None and len(crater_geometry.ids):
+            crater_id[hit] = crater_geometry.id_at(p_site[hit])
     return GroundTruth(
         range_m=g["t"].reshape(h, w),
         depth_m=g["depth"].reshape(h, w),

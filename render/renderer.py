@@ -150,6 +150,7 @@ class Renderer:
         )
         self.catalog = catalog
         self._geometry: tuple[int, CraterGeometry] | None = None
+        self._crater_ids: tuple[tuple, NDArray[np.int64]] | None = None
         self._warned_dark = False
 
     def set_sun(self, sun: Sun, illumination: IlluminationConfig | None = None) -> None:
@@ -242,11 +243,17 @@ class Renderer:
         self.check_pose(pose)
         cat = catalog if catalog is not None else self.catalog
         geom = self.crater_geometry(cat) if cat is not None and len(cat) else None
-        if geom is not None:
+        # The crater-id layer depends on the pose and the catalog, not on the Sun: kept for the
+        # last pose, so a re-lit renderer (Renderer.set_sun) does not recompute it.
+        key = (pose.position_site.tobytes(), pose.site_from_cam.as_quat().tobytes(), id(cat) if geom else None)
+        ids = self._crater_ids[1] if self._crater_ids is not None and self._crater_ids[0] == key else None
+        if geom is not None and ids is None:
             from .labels import _cull
 
             geom = geom.subset(_cull(geom, self.camera, pose, 1.0))
-        return compute_ground_truth(self.scene, self.camera, pose, self.sun, crater_geometry=geom)
+        gt = compute_ground_truth(self.scene, self.camera, pose, self.sun, crater_geometry=geom, crater_id=ids)
+        self._crater_ids = (key, gt.crater_id)
+        return gt
 
     def labels(
         self, pose: Pose, catalog: Any = None, *, ground_truth: GroundTruth | None = None
