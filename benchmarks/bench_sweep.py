@@ -20,11 +20,15 @@ Per stage it prints the median over the frames [s] and the ratio without / with 
 The machine is shared: the load average before and after is printed; compare runs made at
 the same load.
 
-Measured (2-core reference machine, load average 3.4 -> 5.6, 3 points x 2 frames, before the
-shared CSV tables and crater-id layer): per frame, generate 3.30 s with the cache vs 11.86 s
-without (x3.6: plan 0.003 vs 1.83 s, static tables 0.017 vs 5.79 s, terrain + scene 0.006 vs
-2.65 s; render 0.25, ground truth 0.59, labels 0.40, sensor 0.06, files 0.30 s either way);
-detection 0.1 s and matching 3.6-4.0 s per frame are unchanged. Run: ``nice .venv/bin/python benchmarks/bench_sweep.py [--points 3 --frames 2]``.
+Measured (2-core reference machine, load average 0.65 -> 1.20, 3 points x 2 frames): per
+frame, generate 1.16 s with the cache vs 3.77 s without (x3.2: plan 0.000 vs 0.60 s, static
+tables 0.006 vs 1.69 s, terrain + scene 0.001 vs 0.73 s, ground truth 0.08 vs 0.18 s; render
+0.07, labels 0.13, sensor 0.02, files 0.11 s either way); detection 0.05 s and matching 1.6 s
+per frame are unchanged, so a frame takes 3.8 s vs 6.1 s. (The no-cache column still reuses
+the relief calibration of terrain.world's per-process cache: a sweep worker's first frame of a
+new seed costs more, 20 s median in the full sun-elevation sweep at load 5-9.)
+
+Run: ``nice .venv/bin/python benchmarks/bench_sweep.py [--points 3 --frames 2]``.
 """
 
 from __future__ import annotations
