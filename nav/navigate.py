@@ -468,13 +468,30 @@ def _fmt(v) -> str:
     return str(v)
 
 
+def _save(fig, out: Path, stem: str) -> list[Path]:
+    """Write ``fig`` as ``stem.png`` and ``stem.pdf`` (atomic files) and close it."""
+    import io
+
+    import matplotlib.pyplot as plt
+
+    from lunarsim.datasets.atomic import write_bytes
+
+    paths = []
+    for ext in ("png", "pdf"):
+        buf = io.BytesIO()
+        fig.savefig(buf, format=ext, dpi=120)
+        write_bytes(out / f"{stem}.{ext}", buf.getvalue())
+        paths.append(out / f"{stem}.{ext}")
+    plt.close(fig)
+    return paths
+
+
 def _plots(result: dict[str, Any], out: Path) -> list[Path]:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from lunarsim.datasets.atomic import write_bytes
 
     s, summ = result["series"], result["summary"]
     t = s["t_s"] - s["t_s"][0]
@@ -502,14 +519,7 @@ def _plots(result: dict[str, Any], out: Path) -> list[Path]:
     fig.suptitle("Closed-loop navigation error (site ENU; attitude: body rotation error); "
                  "axes scaled to the last 80 % of the run")
     fig.tight_layout()
-    for ext in ("png", "pdf"):
-        import io
-
-        buf = io.BytesIO()
-        fig.savefig(buf, format=ext, dpi=120)
-        write_bytes(out / f"errors.{ext}", buf.getvalue())
-        paths.append(out / f"errors.{ext}")
-    plt.close(fig)
+    paths += _save(fig, out, "errors")
     fig, ax = plt.subplots(figsize=(8, 4))
     for k in ("position", "velocity", "attitude"):
         ax.semilogy(t, np.maximum(s[f"nees_{k}"], 1e-6), lw=1, label=k)
@@ -521,12 +531,5 @@ def _plots(result: dict[str, Any], out: Path) -> list[Path]:
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3)
     fig.tight_layout()
-    for ext in ("png", "pdf"):
-        import io
-
-        buf = io.BytesIO()
-        fig.savefig(buf, format=ext, dpi=120)
-        write_bytes(out / f"nees.{ext}", buf.getvalue())
-        paths.append(out / f"nees.{ext}")
-    plt.close(fig)
+    paths += _save(fig, out, "nees")
     return paths
