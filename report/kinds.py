@@ -15,6 +15,7 @@ Known kinds (tried in this order, see :data:`KINDS`):
 
 from __future__ import annotations
 
+import json
 import logging
 from collections.abc import Callable
 from pathlib import Path
@@ -128,8 +129,21 @@ def _sort_versions(v: Any) -> dict[str, str]:
 # ----------------------------------------------------------------------------- dataset
 
 
+def _json_keys(path: Path) -> dict:
+    try:
+        doc = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return {}
+    return doc if isinstance(doc, dict) else {}
+
+
 def is_dataset(folder: Path) -> bool:
-    return (folder / "manifest.json").is_file()
+    """A ``lunarsim generate`` manifest (other studies, e.g. Monte Carlo, write a manifest with
+    their own ``kind``)."""
+    if not (folder / "manifest.json").is_file():
+        return False
+    m = _json_keys(folder / "manifest.json")
+    return "format" in m or ("kind" not in m and ("producer" in m or "frames" in m))
 
 
 def dataset_section(src: Sources, folder: Path) -> Section:
@@ -327,7 +341,10 @@ def sweep_section(src: Sources, folder: Path) -> Section:
 
 
 def is_score(folder: Path) -> bool:
-    return (folder / "summary.json").is_file() and (folder / "frames.csv").is_file()
+    """``lunarsim score`` output: its summary names the detector (``lunarsim navigate`` also
+    writes summary.json + frames.csv, read by the generic reader)."""
+    return ((folder / "summary.json").is_file() and (folder / "frames.csv").is_file()
+            and "detector" in _json_keys(folder / "summary.json"))
 
 
 def score_section(src: Sources, folder: Path) -> Section:

@@ -167,6 +167,24 @@ def test_kinds_are_recognised(inputs):
     assert [recognise(p) for p in inputs] == ["dataset", "score", "sweep", "terrain", "results", "sensor"]
 
 
+def test_navigate_and_montecarlo_folders_are_not_taken_for_score_or_dataset(tmp_path):
+    # lunarsim navigate writes summary.json + frames.csv (no detector); lunarsim montecarlo a
+    # manifest.json of its own kind with its figures in figures/
+    nav = tmp_path / "nav"
+    write_json(nav / "summary.json", {"final_position_error_m": 0.4, "suite": {"crater": True}})
+    write_csv(nav / "frames.csv", [{"frame": i, "matches": 30 + i} for i in range(3)])
+    png(nav / "errors.png", 3)
+    mc = tmp_path / "mc"
+    write_json(mc / "manifest.json", {"kind": "lunarsim.montecarlo", "schema_version": 1, "seeds": {"root": 1}})
+    write_json(mc / "summary.json", {"runs": 4})
+    png(mc / "figures" / "errors_position.png", 4)
+    assert [recognise(nav), recognise(mc)] == ["results", "results"]
+    out = tmp_path / "rep"
+    assert main(["report", str(nav), str(mc), "-o", str(out)]) == 0
+    html = (out / "index.html").read_text()
+    assert html.count("<img") == 2
+
+
 def test_html_has_every_figure_table_and_section(report, inputs):
     page = (report / "index.html").read_text(encoding="utf-8")
     imgs = IMG.findall(page)
