@@ -442,10 +442,14 @@ _RELIGHTABLE = ("sun_elevation_deg", "sun_azimuth_deg", "sun_direction_pf", "sun
 
 def geometry_key(scenario) -> str:
     """Key of what a scenario's frames share with any scenario that differs only in its
-    illumination (or nav) section: world, trajectory, patch schedule, terrain patches,
-    measurement tables."""
+    illumination (or nav) section or in sensor fields other than the longest exposure: world,
+    trajectory, patch schedule, terrain patches, measurement tables."""
     tree = scenario.model_dump(mode="json")
-    return tree_key({k: v for k, v in tree.items() if k not in _SUNLESS_SECTIONS})
+    tree = {k: v for k, v in tree.items() if k not in _SUNLESS_SECTIONS}
+    # the detector electronics (noise, gain, ADC, PSF...) act after rendering: of the sensor
+    # only the longest exposure shapes the plan (image times, motion-blur span, table span)
+    tree["camera"] = {**tree["camera"], "sensor": {"max_exposure_s": scenario.max_exposure_s}}
+    return tree_key(tree)
 
 
 def _lighting_key(scenario) -> str:

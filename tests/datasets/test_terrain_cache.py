@@ -63,6 +63,26 @@ def test_shared_terrain_gives_the_bytes_of_fresh_builds(producer, tmp_path):
     assert len({cached[el]["layers/000000_radiance.exr"] for el in ELEVATIONS}) == 3
 
 
+def test_sensor_electronics_share_the_terrain_and_keep_the_bytes(producer, tmp_path):
+    noise = ("camera.sensor.read_noise_e=5", "camera.sensor.read_noise_e=300")
+
+    def run(cache, root):
+        producer.cache = cache
+        out = {}
+        for s in noise:
+            sc = load_scenario(DEMO_SCENARIO, [*TINY, s, "camera.sensor.exposure_mode=fixed"])
+            generate(sc, root / s, workers=1, progress=False, fsync=False)
+            out[s] = _hashes(root / s)
+        return out
+
+    shared = TerrainCache()
+    cached = run(shared, tmp_path / "cached")
+    assert shared.builds == {"plan": 1, "static": 1, "renderer": 1}, shared
+    fresh = run(TerrainCache(0), tmp_path / "fresh")
+    assert cached == fresh
+    assert cached[noise[0]]["frames/000000.png"] != cached[noise[1]]["frames/000000.png"]
+
+
 def test_point_sun_is_not_relit_in_place(producer, tmp_path):
     shared = TerrainCache()
     _sweep(producer, shared, tmp_path, ["illumination.sun_model=point"])
