@@ -225,6 +225,10 @@ class AttitudeConfig(Section):
     """Project assumption: forward-down view in braking, off-nadir in the terminal phase."""
     camera_mount_xyzw: tuple[float, float, float, float] | None = None
     """body_from_cam quaternion (scalar-last); overrides camera_tilt_deg."""
+    off_nadir_deg: float = Field(0.0, ge=0.0, lt=90.0)
+    """nadir: the boresight tilted this far from nadir towards the flight direction (a
+    forward-looking oblique view; the viewing-angle study). 0: straight down. The laws point
+    the camera itself, so ``camera_tilt_deg`` (the mount) does not change the view."""
     quaternion_xyzw: tuple[float, float, float, float] | None = None
     """user: fixed ``<frame>_from_body`` quaternion (scalar-last)."""
     table: list[tuple[float, float, float, float, float]] | None = None
@@ -239,6 +243,9 @@ class AttitudeConfig(Section):
         for row in self.table or ():
             if not 0.0 < math.hypot(*row[1:]) < math.inf:
                 raise ValueError(f"table row at t = {row[0]!r}: expected a non-zero quaternion")
+        if self.off_nadir_deg > 0 and self.kind != "nadir":
+            raise ValueError(f"off_nadir_deg = {self.off_nadir_deg!r} applies to kind 'nadir' only "
+                             f"(kind = {self.kind!r}): set kind: nadir or off_nadir_deg: 0")
         if self.kind == "user" and (self.quaternion_xyzw is None) == (self.table is None):
             raise ValueError("attitude kind 'user' needs exactly one of quaternion_xyzw or table")
         if self.table is not None:

@@ -162,12 +162,16 @@ def _forward(k: Kinematics) -> NDArray:
 
 @dataclass(frozen=True)
 class NadirLaw:
-    """Camera boresight to nadir, image up along the flight direction."""
+    """Camera boresight to nadir, image up along the flight direction; ``off_nadir_rad`` tilts
+    the boresight from nadir towards the flight direction (image top towards the horizon)."""
 
     cam_from_body: Rotation
+    off_nadir_rad: float = 0.0
 
     def __call__(self, k: Kinematics) -> Rotation:
-        pf_from_cam = Rotation.from_matrix(_frame(-_unit(k.r), -_forward(k)))
+        nadir, fwd = -_unit(k.r), _forward(k)
+        b = nadir if self.off_nadir_rad == 0 else math.cos(self.off_nadir_rad) * nadir + math.sin(self.off_nadir_rad) * fwd
+        pf_from_cam = Rotation.from_matrix(_frame(b, -fwd))
         return pf_from_cam * self.cam_from_body
 
 
@@ -237,9 +241,10 @@ class TableLaw:
         return rot
 
 
-def nadir_law(cam_from_body: Rotation) -> AttitudeLaw:
-    """Camera boresight to nadir, image up along the flight direction."""
-    return NadirLaw(cam_from_body)
+def nadir_law(cam_from_body: Rotation, off_nadir_rad: float = 0.0) -> AttitudeLaw:
+    """Camera boresight to nadir (or ``off_nadir_rad`` from it, forward), image up along the
+    flight direction."""
+    return NadirLaw(cam_from_body, float(off_nadir_rad))
 
 
 def target_law(
@@ -540,7 +545,7 @@ def _attitude_law(config: AttitudeConfig, motion, site: SiteFrame, imported) -> 
     if kind == "auto":
         kind = "file" if imported is not None else "target"
     if kind == "nadir":
-        return nadir_law(cam_from_body)
+        return nadir_law(cam_from_body, math.radians(config.off_nadir_deg))
     if kind == "target":
         return target_law(cam_from_body, site.origin_pf)
     if kind == "thrust":
