@@ -133,6 +133,18 @@ class MatchResult:
         return CraterDetections(**t)
 
 
+def centre_points(geom, depth_fraction: float) -> np.ndarray:
+    """The 3-D point (frame of ``geom``) a detected crater centre images: the rim centre
+    lowered into the bowl by ``depth_fraction`` of the crater's current depth
+    (``MatchConfig.centre_depth_fraction``; 0 or no depths: the rim centre)."""
+    x = geom.center_site
+    if depth_fraction > 0 and geom.depth_to_diameter is not None:
+        fresh_d = 2.0 * np.sqrt(geom.a_m * geom.b_m) / (1.0 if geom.crest_scale is None else geom.crest_scale)
+        depth = np.nan_to_num(geom.depth_to_diameter * fresh_d)
+        x = x - depth_fraction * depth[:, None] * geom.up_site
+    return x
+
+
 def _pinhole_predictions(geom, camera, pose, keep=None):
     """Predicted ellipse centre, projected 3-D centre, radius [px] and range [m] (pinhole).
 
@@ -470,12 +482,7 @@ def match_craters(detections: CraterDetections, geom, camera, pose_pred, *, posi
     # -- 3. hypothesise and verify (position hypotheses with the predicted attitude)
     r_pred_rot = pose_pred.site_from_cam
     c_pred = pose_pred.position_site
-    x_site = geom.center_site
-    if cfg.centre_depth_fraction > 0 and geom.depth_to_diameter is not None:
-        # the point a detection's centre images: the rim centre lowered into the bowl
-        fresh_d = 2.0 * np.sqrt(geom.a_m * geom.b_m) / (1.0 if geom.crest_scale is None else geom.crest_scale)
-        depth = np.nan_to_num(geom.depth_to_diameter * fresh_d)
-        x_site = x_site - cfg.centre_depth_fraction * depth[:, None] * geom.up_site
+    x_site = centre_points(geom, cfg.centre_depth_fraction)
     npair = cand_d.size
     blocks = _guided_pair_blocks(rng, cfg.iterations, cand_d, cand_k, det_px, ell, tol, rng_m, position_sigma_m,
                                  attitude_sigma_rad, cfg.search_k, radius_px=det_r,

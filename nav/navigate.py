@@ -159,17 +159,6 @@ def _est_pose(state, camera_model, site):
     return Pose.from_pf(site, pf_from_body * camera_model.body_from_cam, pf_from_i.apply(state.p))
 
 
-def _crater_points(geom, idx: np.ndarray, depth_fraction: float) -> np.ndarray:
-    """The 3-D point (planet-fixed) a detected centre images (nav.matching's rule)."""
-    x = geom.center_site[idx]
-    if depth_fraction > 0 and geom.depth_to_diameter is not None:
-        scale = 1.0 if geom.crest_scale is None else geom.crest_scale[idx]
-        fresh_d = 2.0 * np.sqrt(geom.a_m[idx] * geom.b_m[idx]) / scale
-        depth = np.nan_to_num(geom.depth_to_diameter[idx] * fresh_d)
-        x = x - depth_fraction * depth[:, None] * geom.up_site[idx]
-    return x
-
-
 def navigate_dataset(path: str | Path, *, config=None, crater: bool = True, relative: bool = True,
                      star_tracker: bool = True, altimeter: bool = True, latency_s: float = 0.0,
                      max_frames: int | None = None, raycast=None,
@@ -208,13 +197,14 @@ def navigate_dataset(path: str | Path, *, config=None, crater: bool = True, rela
     """
     import lunarsim.datasets as lds
     from lunarsim.datasets.navsensors import sphere_raycaster
+    from lunarsim.frames import MOON
     from lunarsim.render.camera import Camera
     from lunarsim.rng import rng_for
 
     from .detector import BaselineDetector
     from .ekf import NavigationFilter
     from .evaluate import _CatalogPf, frame_meta, frame_truth
-    from .matching import _pinhole_predictions, match_craters
+    from .matching import _pinhole_predictions, centre_points, match_craters
     from .measurements import CraterLosMeasurement, FeatureMeasurement, PositionFixMeasurement
     from .tracking import KltTracker, MotionPrediction
 
@@ -255,7 +245,7 @@ def navigate_dataset(path: str | Path, *, config=None, crater: bool = True, rela
     pe, ae = cfg.matching.pose_error_m, math.radians(cfg.matching.attitude_error_deg)
     init = _initial_state(truth, t0, sc, rng_for(sc.seed, "nav.filter", 0), pe, ae, init_velocity_sigma_m_s)
     filt = NavigationFilter(init, imu, fcfg, imu_cfg, cam_model, raycast, None, bool(getattr(sc.trajectory.motion, "j2", False)),
-                   _body(), None)
+                   MOON, None)
     if latency_s > 0:
         filt.enable_history()
     detector = BaselineDetector(cfg.detector)
@@ -312,10 +302,11 @@ def navigate_dataset(path: str | Path, *, config=None, crater: bool = True, rela
                     order = np.argsort(dets.radius_px[di], kind="stable")
                     keep = np.sort(order[np.linspace(0, len(di) - 1, max_craters).round().astype(int)])
                     di, ki = di[keep], ki[keep]
-                ell, ctr, _, _, _ = _pinhole_predictions(geom.subset(ki), camera, pose)
+                sub = geom.subset(ki)
+                ell, ctr, _, _, _ = _pinhole_predictions(sub, camera, pose)
                 det_px = camera.undistort(np.column_stack([dets.u_px[di], dets.v_px[di]]), check=False)
                 uv = det_px - (ell - ctr)
-                pts = site.to_pf(_crater_points(geom, ki, cfg.matching.centre_depth_fraction))
+                pts = site.to_pf(centre_points(sub, cfg.matching.centre_depth_fraction))
                 sig = np.full(len(di), max(float(res.sigma_px), cfg.matching.centre_sigma_px))
                 recs.append(CraterLosMeasurement(t, uv, sig, pts, np.full(len(di), cfg.matching.catalog_sigma_m),
                                                  np.asarray(geom.ids)[ki].astype(np.int64), t + latency_s))
@@ -350,12 +341,6 @@ def navigate_dataset(path: str | Path, *, config=None, crater: bool = True, rela
     return _assemble(res, truth, site0, frame_rows, str(ds.path), dict(crater=crater, relative=relative,
                      star_tracker=star_tracker, altimeter=altimeter, latency_s=latency_s,
                      crater_mode=fcfg.crater_mode, relative_mode=fcfg.relative_mode))
-
-
-def _body():
-    from lunarsim.frames import MOON
-
-    return MOON
 
 
 def _assemble(res, truth: _Truth, site, frame_rows, dataset: str, suite: dict) -> dict[str, Any]:
