@@ -258,6 +258,50 @@ class AttitudeConfig(Section):
 # ----------------------------------------------------------------------------- image times
 
 
+#: Largest prescribed blur of each kind [px] (the schema's range); the scenario also keeps each
+#: below MAX_BLUR_IMAGE_FRACTION x the smaller image side (the terrain patch's margin around the
+#: footprint covers that much extra view).
+MAX_BLUR_PX = 256.0
+MAX_BLUR_IMAGE_FRACTION = 0.1
+
+
+class ImageBlurConfig(Section):
+    """Prescribed camera motion over each exposure, on top of the trajectory (blur studies).
+
+    The thesis's motion-blur studies (§10.2) sweep the blur itself in image pixels at a fixed
+    exposure (so brightness and noise do not change): this section adds, symmetrically about
+    the frame's mid-exposure pose (the labels' and ground truth's pose, which stays the
+    trajectory's), a camera motion that gives each kind of blur its size in pixels
+    (:mod:`lunarsim.datasets.blur`). Distances refer to the boresight's ground point on the
+    sphere at the site's terrain level (depth ``Z`` from the mid-exposure pose); the corner
+    radius is ``r = hypot(width_px, height_px) / 2``:
+
+    * ``translation_px``: the camera translates parallel to the image plane by
+      ``translation_px * Z / f`` so the boresight ground point moves that many pixels;
+    * ``rotation_px``: the camera rolls about its boresight by ``2 asin(rotation_px / 2r)``, so
+      the image corners move that many pixels (the rotational blur of image processing: arcs
+      about the image centre; a rotation about an axis in the image plane shifts the image
+      like a translation and is the translational study's business);
+    * ``zoom_px``: the camera moves along its boresight (towards the ground) by
+      ``zoom_px * Z / r``, so the image corners move radially that many pixels.
+
+    All zero (the default): the poses are the trajectory's alone, byte for byte.
+    """
+
+    translation_px: float = Field(0.0, ge=0.0, le=MAX_BLUR_PX)
+    translation_direction_deg: float | None = Field(None, ge=0.0, lt=360.0)
+    """Direction of the camera's displacement in the image, from image +x (columns) towards +y
+    (rows) [deg]; None: along the flight direction (the velocity's component in the image
+    plane at shutter open; image +x when the camera moves along its boresight)."""
+    rotation_px: float = Field(0.0, ge=0.0, le=MAX_BLUR_PX)
+    zoom_px: float = Field(0.0, ge=0.0, le=MAX_BLUR_PX)
+
+    @property
+    def enabled(self) -> bool:
+        """Whether any prescribed motion is added."""
+        return self.translation_px > 0.0 or self.rotation_px > 0.0 or self.zoom_px > 0.0
+
+
 class ImageTimesConfig(Section):
     """Image times: ``start_s + k / frame_rate_hz`` for k < count (or up to start + duration)."""
 
@@ -268,6 +312,8 @@ class ImageTimesConfig(Section):
     frame_rate_hz: float = Field(1.0, gt=0.0)
     """Images per second. The exposure (shutter open time) is the camera's:
     ``camera.sensor.exposure_s``, or up to ``auto_exposure.max_exposure_s`` in auto mode."""
+    blur: ImageBlurConfig = Field(default_factory=ImageBlurConfig)
+    """Prescribed motion blur [px] added over each exposure (default none)."""
 
     @model_validator(mode="after")
     def _one(self):

@@ -4,7 +4,10 @@
 image time ``t_k`` (:func:`~lunarsim.datasets.trajectory.image_times`):
 
 1. the camera poses at shutter open (``t_k``) and close (``t_k + exposure``) come from the
-   truth trajectory (motion blur integrates between them in the renderer's Python sensor);
+   truth trajectory (motion blur integrates between them in the renderer's Python sensor),
+   plus the prescribed blur motion of ``trajectory.images.blur`` when set
+   (:mod:`lunarsim.datasets.blur`: symmetric about the mid-exposure pose, which stays the
+   trajectory's);
 2. the frame's footprint is the ground seen through the image border from both poses, on
    the reference sphere at the site height; for a single patch, rays above the horizon are
    clipped at ``horizon_range_factor`` x the boresight range;
@@ -334,6 +337,14 @@ class SequenceProducer:
         site = patch.site
         exposure = self._exposure(ctx, scenario, index, renderer, site)
         p_open, p_close = self._poses(ctx, site, fp.t_s, fp.t_s + exposure)
+        blur = scenario.trajectory.images.blur
+        if blur.enabled:  # prescribed blur on top of the trajectory's motion (lunarsim.datasets.blur)
+            from .blur import blurred_poses
+
+            v_pf = plan["trajectory"].state(np.array([fp.t_s])).velocity_pf[0]
+            p_open, p_close = blurred_poses(p_open, p_close, blur, ctx["camera"], site, frame=index,
+                                            ground_radius_m=float(np.linalg.norm(fp.footprint_center_pf)),
+                                            velocity_pf=v_pf)  # fmt: skip
         radiance = renderer.render(p_open, p_close, frame=index)
         p_mid = p_open.interpolate(p_close, 0.5)
         gt = renderer.ground_truth(p_mid, catalog=catalog)
@@ -442,13 +453,18 @@ _RELIGHTABLE = ("sun_elevation_deg", "sun_azimuth_deg", "sun_direction_pf", "sun
 
 def geometry_key(scenario) -> str:
     """Key of what a scenario's frames share with any scenario that differs only in its
-    illumination (or nav) section or in sensor fields other than the longest exposure: world,
-    trajectory, patch schedule, terrain patches, measurement tables."""
+    illumination (or nav) section, in sensor fields other than the longest exposure or in the
+    prescribed blur (``trajectory.images.blur``): world, trajectory, patch schedule, terrain
+    patches, measurement tables."""
     tree = scenario.model_dump(mode="json")
     tree = {k: v for k, v in tree.items() if k not in _SUNLESS_SECTIONS}
     # the detector electronics (noise, gain, ADC, PSF...) act after rendering: of the sensor
     # only the longest exposure shapes the plan (image times, motion-blur span, table span)
     tree["camera"] = {**tree["camera"], "sensor": {"max_exposure_s": scenario.max_exposure_s}}
+    # a prescribed blur moves the poses within the exposure only (the patch margin covers it,
+    # see ImageBlurConfig): the plan and terrain of a blur sweep's frame are shared
+    images = {k: v for k, v in tree["trajectory"]["images"].items() if k != "blur"}
+    tree["trajectory"] = {**tree["trajectory"], "images": images}
     return tree_key(tree)
 
 

@@ -22,7 +22,7 @@ from typing import Any
 import yaml
 from pydantic import BaseModel, Field, ValidationError, model_validator
 
-from lunarsim.datasets.config import OutputConfig, TrajectoryConfig
+from lunarsim.datasets.config import MAX_BLUR_IMAGE_FRACTION, OutputConfig, TrajectoryConfig
 from lunarsim.nav.config import NavConfig
 from lunarsim.render.config import CameraConfig, IlluminationConfig, RenderConfig
 from lunarsim.terrain.config import TerrainConfig
@@ -75,6 +75,20 @@ class Scenario(Section):
                 f"camera.sensor exposure {longest!r} s must be shorter than the frame period "
                 f"1 / trajectory.images.frame_rate_hz = {period!r} s"
             )
+        return self
+
+    @model_validator(mode="after")
+    def _blur_fits_patch_margin(self):
+        blur = self.trajectory.images.blur
+        limit = MAX_BLUR_IMAGE_FRACTION * min(self.camera.width_px, self.camera.height_px)
+        for name in ("translation_px", "rotation_px", "zoom_px"):
+            value = getattr(blur, name)
+            if value > limit:
+                raise ValueError(
+                    f"trajectory.images.blur.{name} = {value!r}: expected at most "
+                    f"{MAX_BLUR_IMAGE_FRACTION:g} x the smaller image side ({limit:g} px for "
+                    f"camera {self.camera.width_px} x {self.camera.height_px} px)"
+                )
         return self
 
     @property

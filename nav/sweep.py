@@ -485,9 +485,14 @@ def blur_px(record: dict[str, Any], camera) -> dict[str, float]:
 
     ``blur_translation_px``: image displacement of the boresight ground point
     (``footprint_center_pf_m_*``) from the camera's motion at fixed (open) attitude;
-    ``blur_rotation_px``: the attitude change times the focal length; ``blur_zoom_px``: the
+    ``blur_rotation_px``: the largest image displacement the attitude change alone causes at
+    the image centre and the four outer corners (at the open position: a pointing change moves
+    the centre by about ``f`` x the angle, a roll about the boresight moves the corners along
+    their arc, ``2 r sin(angle / 2)`` with ``r`` the corner radius); ``blur_zoom_px``: the
     relative range change to that point times the half-diagonal of the image (radial smear at
-    the corners). NaN when the record lacks the poses (e.g. synthetic producers).
+    the corners). The prescribed blur of ``trajectory.images.blur``
+    (:mod:`lunarsim.datasets.blur`) is sized with these definitions. NaN when the record lacks
+    the poses (e.g. synthetic producers).
     """
     from scipy.spatial.transform import Rotation
 
@@ -501,15 +506,21 @@ def blur_px(record: dict[str, Any], camera) -> dict[str, float]:
         r0, r1 = (Rotation.from_quat(vec(q, "xyzw")) for q in ("q_open_pf_from_cam", "q_close_pf_from_cam"))
     except (KeyError, TypeError, ValueError):
         return nan
+    f = np.array([camera.fx, camera.fy])
 
     def uv(rot, p):
         x = rot.inv().apply(g - p)
-        return np.array([camera.fx * x[0] / x[2], camera.fy * x[1] / x[2]])
+        return f * x[:2] / x[2]
 
+    # image centre and outer corners, relative to the principal point [px] -> rays -> close attitude
+    w, h = 0.5 * camera.width_px, 0.5 * camera.height_px
+    pts = np.array([[0.0, 0.0], [-w, -h], [w, -h], [-w, h], [w, h]])
+    rays = (r1.inv() * r0).apply(np.column_stack([pts / f, np.ones(len(pts))]))
+    moved = f * rays[:, :2] / rays[:, 2:]
     d0, d1 = np.linalg.norm(g - p0), np.linalg.norm(g - p1)
     half_diag = 0.5 * math.hypot(camera.width_px, camera.height_px)
     return {"blur_translation_px": float(np.linalg.norm(uv(r0, p1) - uv(r0, p0))),
-            "blur_rotation_px": float((r0.inv() * r1).magnitude() * camera.fx),
+            "blur_rotation_px": float(np.max(np.linalg.norm(moved - pts, axis=1))),
             "blur_zoom_px": float(abs(d1 - d0) / (0.5 * (d0 + d1)) * half_diag)}
 
 
