@@ -74,7 +74,7 @@ def blur_motion_cam(blur, camera, depth_m: float, velocity_cam: NDArray | None =
         Roll about the boresight (+z) from open to close [rad].
     """
     d = np.zeros(3)
-    if blur.translation_px > 0.0:
+    if blur.translation_blur_px > 0.0:
         if blur.translation_direction_deg is not None:
             phi = math.radians(blur.translation_direction_deg)
             e = np.array([math.cos(phi), math.sin(phi)])
@@ -83,11 +83,11 @@ def blur_motion_cam(blur, camera, depth_m: float, velocity_cam: NDArray | None =
             n = float(np.linalg.norm(v))
             e = v / n if n > _MIN_IMAGE_PLANE_SPEED_M_S else np.array([1.0, 0.0])
         # a shift (dx, dy) moves a point at depth Z by -(fx dx, fy dy) / Z pixels
-        d[:2] = blur.translation_px * depth_m * np.array([e[0] / camera.fx, e[1] / camera.fy])
+        d[:2] = blur.translation_blur_px * depth_m * np.array([e[0] / camera.fx, e[1] / camera.fy])
     r = corner_radius_px(camera.width, camera.height)
-    if blur.zoom_px > 0.0:
-        d[2] = blur.zoom_px * depth_m / r
-    roll = 2.0 * math.asin(blur.rotation_px / (2.0 * r)) if blur.rotation_px > 0.0 else 0.0
+    if blur.zoom_blur_px > 0.0:
+        d[2] = blur.zoom_blur_px * depth_m / r
+    roll = 2.0 * math.asin(blur.rotation_blur_px / (2.0 * r)) if blur.rotation_blur_px > 0.0 else 0.0
     return d, roll
 
 

@@ -276,30 +276,31 @@ class ImageBlurConfig(Section):
     sphere at the site's terrain level (depth ``Z`` from the mid-exposure pose); the corner
     radius is ``r = hypot(width_px, height_px) / 2``:
 
-    * ``translation_px``: the camera translates parallel to the image plane by
-      ``translation_px * Z / f`` so the boresight ground point moves that many pixels;
-    * ``rotation_px``: the camera rolls about its boresight by ``2 asin(rotation_px / 2r)``, so
-      the image corners move that many pixels (the rotational blur of image processing: arcs
-      about the image centre; a rotation about an axis in the image plane shifts the image
-      like a translation and is the translational study's business);
-    * ``zoom_px``: the camera moves along its boresight (towards the ground) by
-      ``zoom_px * Z / r``, so the image corners move radially that many pixels.
+    * ``translation_blur_px``: the camera translates parallel to the image plane by
+      ``translation_blur_px * Z / f`` so the boresight ground point moves that many pixels;
+    * ``rotation_blur_px``: the camera rolls about its boresight by
+      ``2 asin(rotation_blur_px / 2r)``, so the image corners move that many pixels (the
+      rotational blur of image processing: arcs about the image centre; a rotation about an
+      axis in the image plane shifts the image like a translation and is the translational
+      study's business);
+    * ``zoom_blur_px``: the camera moves along its boresight (towards the ground) by
+      ``zoom_blur_px * Z / r``, so the image corners move radially that many pixels.
 
     All zero (the default): the poses are the trajectory's alone, byte for byte.
     """
 
-    translation_px: float = Field(0.0, ge=0.0, le=MAX_BLUR_PX)
+    translation_blur_px: float = Field(0.0, ge=0.0, le=MAX_BLUR_PX)
     translation_direction_deg: float | None = Field(None, ge=0.0, lt=360.0)
     """Direction of the camera's displacement in the image, from image +x (columns) towards +y
     (rows) [deg]; None: along the flight direction (the velocity's component in the image
     plane at shutter open; image +x when the camera moves along its boresight)."""
-    rotation_px: float = Field(0.0, ge=0.0, le=MAX_BLUR_PX)
-    zoom_px: float = Field(0.0, ge=0.0, le=MAX_BLUR_PX)
+    rotation_blur_px: float = Field(0.0, ge=0.0, le=MAX_BLUR_PX)
+    zoom_blur_px: float = Field(0.0, ge=0.0, le=MAX_BLUR_PX)
 
     @property
     def enabled(self) -> bool:
         """Whether any prescribed motion is added."""
-        return self.translation_px > 0.0 or self.rotation_px > 0.0 or self.zoom_px > 0.0
+        return self.translation_blur_px > 0.0 or self.rotation_blur_px > 0.0 or self.zoom_blur_px > 0.0
 
 
 class ImageTimesConfig(Section):

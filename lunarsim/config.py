@@ -81,7 +81,7 @@ class Scenario(Section):
     def _blur_fits_patch_margin(self):
         blur = self.trajectory.images.blur
         limit = MAX_BLUR_IMAGE_FRACTION * min(self.camera.width_px, self.camera.height_px)
-        for name in ("translation_px", "rotation_px", "zoom_px"):
+        for name in ("translation_blur_px", "rotation_blur_px", "zoom_blur_px"):
             value = getattr(blur, name)
             if value > limit:
                 raise ValueError(

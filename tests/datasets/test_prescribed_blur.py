@@ -61,7 +61,7 @@ def _blur(p_open, p_close, **kw):
 @pytest.mark.parametrize("kind", ["translation", "rotation", "zoom"])
 def test_blur_px_measures_the_prescribed_pixels(kind, n_px):
     still = _nadir_pose()
-    p0, p1 = _blur(still, still, **{f"{kind}_px": n_px})
+    p0, p1 = _blur(still, still, **{f"{kind}_blur_px": n_px})
     got = blur_px(_record(p0, p1), _CamCfg)
     assert got[f"blur_{kind}_px"] == pytest.approx(n_px, rel=2e-3)
     for other in {"translation", "rotation", "zoom"} - {kind}:
@@ -74,17 +74,17 @@ def test_blur_px_measures_the_prescribed_pixels(kind, n_px):
 def test_sizes_follow_the_analytic_camera_motion():
     still = _nadir_pose()
     z, r = ALTITUDE_M, corner_radius_px(W, H)  # depth of the nadir ground point, corner radius
-    p0, p1 = _blur(still, still, translation_px=8.0, translation_direction_deg=90.0)
+    p0, p1 = _blur(still, still, translation_blur_px=8.0, translation_direction_deg=90.0)
     d_cam = still.site_from_cam.inv().apply(p1.position_site - p0.position_site)
     np.testing.assert_allclose(d_cam, [0.0, 8.0 * z / CAM.fy, 0.0], atol=1e-9)  # along image +v
-    p0, p1 = _blur(still, still, zoom_px=8.0)
+    p0, p1 = _blur(still, still, zoom_blur_px=8.0)
     d_cam = still.site_from_cam.inv().apply(p1.position_site - p0.position_site)
     np.testing.assert_allclose(d_cam, [0.0, 0.0, 8.0 * z / r], atol=1e-9)  # towards the ground
-    p0, p1 = _blur(still, still, rotation_px=8.0)
+    p0, p1 = _blur(still, still, rotation_blur_px=8.0)
     rel = p0.site_from_cam.inv() * p1.site_from_cam
     np.testing.assert_allclose(rel.as_rotvec(), [0.0, 0.0, 2 * math.asin(4.0 / r)], atol=1e-12)  # roll
     # default direction: along the flight direction (north = image -v for this nadir camera)
-    p0, p1 = _blur(still, still, translation_px=8.0)
+    p0, p1 = _blur(still, still, translation_blur_px=8.0)
     d_cam = still.site_from_cam.inv().apply(p1.position_site - p0.position_site)
     np.testing.assert_allclose(d_cam, [0.0, -8.0 * z / CAM.fy, 0.0], atol=1e-9)
 
@@ -94,7 +94,7 @@ def test_blur_adds_to_the_trajectory_motion_and_keeps_its_mid_pose():
     p_close = Pose(Rotation.from_rotvec([0.0, 0.0, 1e-4]) * p_open.site_from_cam, np.array([0.05, 0.0, ALTITUDE_M - 0.02]))
     mid = p_open.interpolate(p_close, 0.5)
     base = blur_px(_record(p_open, p_close), _CamCfg)
-    p0, p1 = _blur(p_open, p_close, translation_px=3.0, rotation_px=2.0, zoom_px=5.0)
+    p0, p1 = _blur(p_open, p_close, translation_blur_px=3.0, rotation_blur_px=2.0, zoom_blur_px=5.0)
     m = p0.interpolate(p1, 0.5)
     np.testing.assert_allclose(m.position_site, mid.position_site, atol=1e-9)
     assert (m.site_from_cam.inv() * mid.site_from_cam).magnitude() < 1e-12
@@ -106,11 +106,11 @@ def test_blur_adds_to_the_trajectory_motion_and_keeps_its_mid_pose():
 
 
 def test_blur_over_the_patch_margin_is_refused_naming_the_field():
-    with pytest.raises(ConfigError, match=r"trajectory\.images\.blur\.rotation_px = 20\.0.*at most"):
+    with pytest.raises(ConfigError, match=r"trajectory\.images\.blur\.rotation_blur_px = 20\.0.*at most"):
         load_scenario(DEMO_SCENARIO, ["camera.width_px=128", "camera.height_px=128",
-                                      "trajectory.images.blur.rotation_px=20"])  # fmt: skip
-    with pytest.raises(ConfigError, match=r"trajectory\.images\.blur\.zoom_px"):
-        load_scenario(DEMO_SCENARIO, ["trajectory.images.blur.zoom_px=-1"])
+                                      "trajectory.images.blur.rotation_blur_px=20"])  # fmt: skip
+    with pytest.raises(ConfigError, match=r"trajectory\.images\.blur\.zoom_blur_px"):
+        load_scenario(DEMO_SCENARIO, ["trajectory.images.blur.zoom_blur_px=-1"])
 
 
 TINY = ["camera.width_px=64", "camera.height_px=64", "render.spp=1", "trajectory.images.count=1",
@@ -121,7 +121,7 @@ TINY = ["camera.width_px=64", "camera.height_px=64", "render.spp=1", "trajectory
 
 def test_generated_frame_has_the_blur_and_unchanged_labels(tmp_path):
     plain = load_scenario(DEMO_SCENARIO, TINY)
-    blurred = load_scenario(DEMO_SCENARIO, TINY + ["trajectory.images.blur.zoom_px=5"])
+    blurred = load_scenario(DEMO_SCENARIO, TINY + ["trajectory.images.blur.zoom_blur_px=5"])
     generate(plain, tmp_path / "plain", workers=1, progress=False)
     generate(blurred, tmp_path / "zoom", workers=1, progress=False)
     a, b = open_dataset(tmp_path / "plain")[0], open_dataset(tmp_path / "zoom")[0]
@@ -184,7 +184,7 @@ def test_rendered_markers_streak_by_the_prescribed_pixels(kind):
     rays = still.site_from_cam.apply(cam.unproject(uv))
     pts = still.position_site + rays * (-still.position_site[2] / rays[:, 2])[:, None]  # on the ground, z = 0
     scene = _marker_scene(mi, cam, pts, still, spp=64)
-    cfg = ImageBlurConfig(**{f"{kind}_px": STREAK_PX, "translation_direction_deg": 0.0})
+    cfg = ImageBlurConfig(**{f"{kind}_blur_px": STREAK_PX, "translation_direction_deg": 0.0})
     p0, p1 = blurred_poses(still, still, cfg, cam, SITE, ground_radius_m=MOON.radius_m)
     img_still = _render(mi, scene, still, still, seed=1)
     img_blur = _render(mi, scene, p0, p1, seed=2)

@@ -181,14 +181,18 @@ def test_foreign_results_folder_refused(done, tmp_path, capsys):
 def test_ready_sweeps_validate():
     files = sorted((REPO / "configs" / "sweeps").glob("*.yaml"))
     names = {f.stem for f in files}
-    assert {"sun_elevation", "image_noise", "viewing_angle", "motion_blur", "position_knowledge",
-            "execution_time"} <= names
+    assert {"sun_elevation", "image_noise", "viewing_angle", "motion_blur_translation", "motion_blur_rotation",
+            "motion_blur_zoom", "position_knowledge", "execution_time"} <= names
     for f in files:
         sw = load_sweep(f)
         assert sw.points and all(len(fr) == sw.config.frames_per_point for fr in sw.frames), f
     sun = load_sweep(REPO / "configs" / "sweeps" / "sun_elevation.yaml")
     el = [p["illumination.sun_elevation_deg"] for p in sun.points]
     assert len(el) == 12 and el[0] == 2 and el[-1] == 90 and sun.config.frames_per_point == 20
+    for kind in ("translation", "rotation", "zoom"):  # the blur itself is swept, in pixels
+        mb = load_sweep(REPO / "configs" / "sweeps" / f"motion_blur_{kind}.yaml")
+        assert [p[f"trajectory.images.blur.{kind}_blur_px"] for p in mb.points] == [0, 1, 2, 4, 8, 16]
+        assert mb.config.frames_per_point == 10
     pk = load_sweep(REPO / "configs" / "sweeps" / "position_knowledge.yaml")
     assert {p["trajectory.motion.altitude_km"] for p in pk.points} == {50, 15, 10}
     assert math.isclose(pk.frames[0][0]["scenario"]["trajectory"]["motion"]["altitude_km"], 50)
