@@ -259,8 +259,9 @@ class AttitudeConfig(Section):
 
 
 #: Largest prescribed blur of each kind [px] (the schema's range); the scenario also keeps each
-#: below MAX_BLUR_IMAGE_FRACTION x the smaller image side (the terrain patch's margin around the
-#: footprint covers that much extra view).
+#: below MAX_BLUR_IMAGE_FRACTION x the smaller image side (the margin of a frame's own terrain
+#: patch around its footprint covers that much extra view; the producer warns when the blurred
+#: view leaves a patch reused from an earlier frame).
 MAX_BLUR_PX = 256.0
 MAX_BLUR_IMAGE_FRACTION = 0.1
 

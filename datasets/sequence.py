@@ -345,6 +345,12 @@ class SequenceProducer:
             p_open, p_close = blurred_poses(p_open, p_close, blur, ctx["camera"], site, frame=index,
                                             ground_radius_m=float(np.linalg.norm(fp.footprint_center_pf)),
                                             velocity_pf=v_pf)  # fmt: skip
+            spec = plan["patches"][fp.patch]
+            if not blur_view_covered(spec, (p_open, p_close), ctx["camera"], site, fp.footprint_center_pf,
+                                     scenario.output.patches.horizon_range_factor):  # fmt: skip
+                log.warning("frame %d: the view of the prescribed blur (trajectory.images.blur) leaves terrain "
+                            "patch %d (a patch reused from an earlier frame); its edge pixels may see "
+                            "no terrain", index, spec.index)  # fmt: skip
         radiance = renderer.render(p_open, p_close, frame=index)
         p_mid = p_open.interpolate(p_close, 0.5)
         gt = renderer.ground_truth(p_mid, catalog=catalog)
@@ -586,6 +592,25 @@ def _schedule(scenario, traj, times, camera, radius_m: float):
                 patches.append(spec)
         frames.append(FramePlan(float(times[k]), expo, center, radius, g, spec.index))
     return frames, patches
+
+
+def blur_view_covered(spec: PatchSpec, poses, camera, site: SiteFrame, footprint_center_pf: NDArray,
+                      horizon_range_factor: float) -> bool:
+    """Whether a single patch covers the ground the image border sees from ``poses`` (the
+    shutter-open and -close poses with a prescribed blur, which the schedule does not know),
+    on the sphere through ``footprint_center_pf``, as the schedule measures it (step 3).
+    Clipmaps always count as covering (their coarsest level reaches the horizon)."""
+    if spec.levels != 1:
+        return True
+    radius_m = float(np.linalg.norm(footprint_center_pf))
+    rays_cam = camera.unproject(border_pixels(camera.width, camera.height))
+    pts = []
+    for pose in poses:
+        rot, pos = pose.pf_from_cam(site), pose.position_pf(site)
+        p_c, hit_c = ground_points(pos, rot.apply([0.0, 0.0, 1.0])[None], radius_m, np.inf)
+        r_c = float(np.linalg.norm(p_c[0] - pos)) if hit_c[0] else float(np.linalg.norm(pos) - radius_m)
+        pts.append(ground_points(pos, rot.apply(rays_cam), radius_m, max(horizon_range_factor * r_c, 1.0))[0])
+    return _covers(spec, np.concatenate(pts))
 
 
 def _level(res: float, extent: float, cfg) -> float:

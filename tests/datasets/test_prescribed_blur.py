@@ -201,3 +201,19 @@ def test_rendered_markers_streak_by_the_prescribed_pixels(kind):
         across = _variance_along(img_blur, q, e[::-1] * [-1, 1], half) - _variance_along(img_still, q, e[::-1] * [-1, 1], half)
         assert math.sqrt(max(12.0 * grow, 0.0)) == pytest.approx(want, abs=0.4), (q, want)
         assert abs(across) < 0.15, (q, across)
+
+
+def test_blurred_view_outside_a_reused_patch_is_detected():
+    """The schedule sizes patches from the trajectory's poses; the producer warns when a
+    prescribed blur's view leaves a patch (a tight one here: 10 m beyond the still view)."""
+    from lunarsim.datasets.sequence import PatchSpec, blur_view_covered
+
+    still = _nadir_pose()
+    half_width_m = ALTITUDE_M * (W / 2) / CAM.fx  # image x = east, the wider side
+    ground = SITE.origin_pf
+    spec = PatchSpec(0, tuple(ground.tolist()), 2 * (half_width_m + 10.0), 4.0)
+    assert blur_view_covered(spec, (still, still), CAM, SITE, ground, 3.0)
+    p0, p1 = _blur(still, still, translation_blur_px=12.0, translation_direction_deg=0.0)  # +-52 m east
+    assert not blur_view_covered(spec, (p0, p1), CAM, SITE, ground, 3.0)
+    p0, p1 = _blur(still, still, translation_blur_px=12.0, translation_direction_deg=90.0)  # along the short side
+    assert blur_view_covered(spec, (p0, p1), CAM, SITE, ground, 3.0)
