@@ -4,7 +4,10 @@
 image time ``t_k`` (:func:`~lunarsim.datasets.trajectory.image_times`):
 
 1. the camera poses at shutter open (``t_k``) and close (``t_k + exposure``) come from the
-   truth trajectory (motion blur integrates between them in the renderer's Python sensor);
+   truth trajectory (motion blur integrates between them in the renderer's Python sensor),
+   plus the prescribed blur motion of ``trajectory.images.blur`` when set
+   (:mod:`lunarsim.datasets.blur`: symmetric about the mid-exposure pose, which stays the
+   trajectory's);
 2. the frame's footprint is the ground seen through the image border from both poses, on
    the reference sphere at the site height; for a single patch, rays above the horizon are
    clipped at ``horizon_range_factor`` x the boresight range;
@@ -334,6 +337,20 @@ class SequenceProducer:
         site = patch.site
         exposure = self._exposure(ctx, scenario, index, renderer, site)
         p_open, p_close = self._poses(ctx, site, fp.t_s, fp.t_s + exposure)
+        blur = scenario.trajectory.images.blur
+        if blur.enabled:  # prescribed blur on top of the trajectory's motion (lunarsim.datasets.blur)
+            from .blur import blurred_poses
+
+            v_pf = plan["trajectory"].state(np.array([fp.t_s])).velocity_pf[0]
+            p_open, p_close = blurred_poses(p_open, p_close, blur, ctx["camera"], site, frame=index,
+                                            ground_radius_m=float(np.linalg.norm(fp.footprint_center_pf)),
+                                            velocity_pf=v_pf)  # fmt: skip
+            spec = plan["patches"][fp.patch]
+            if not blur_view_covered(spec, (p_open, p_close), ctx["camera"], site, fp.footprint_center_pf,
+                                     scenario.output.patches.horizon_range_factor):  # fmt: skip
+                log.warning("frame %d: the view of the prescribed blur (trajectory.images.blur) leaves terrain "
+                            "patch %d (a patch reused from an earlier frame); its edge pixels may see "
+                            "no terrain", index, spec.index)  # fmt: skip
         radiance = renderer.render(p_open, p_close, frame=index)
         p_mid = p_open.interpolate(p_close, 0.5)
         gt = renderer.ground_truth(p_mid, catalog=catalog)
@@ -442,13 +459,18 @@ _RELIGHTABLE = ("sun_elevation_deg", "sun_azimuth_deg", "sun_direction_pf", "sun
 
 def geometry_key(scenario) -> str:
     """Key of what a scenario's frames share with any scenario that differs only in its
-    illumination (or nav) section or in sensor fields other than the longest exposure: world,
-    trajectory, patch schedule, terrain patches, measurement tables."""
+    illumination (or nav) section, in sensor fields other than the longest exposure or in the
+    prescribed blur (``trajectory.images.blur``): world, trajectory, patch schedule, terrain
+    patches, measurement tables."""
     tree = scenario.model_dump(mode="json")
     tree = {k: v for k, v in tree.items() if k not in _SUNLESS_SECTIONS}
     # the detector electronics (noise, gain, ADC, PSF...) act after rendering: of the sensor
     # only the longest exposure shapes the plan (image times, motion-blur span, table span)
     tree["camera"] = {**tree["camera"], "sensor": {"max_exposure_s": scenario.max_exposure_s}}
+    # a prescribed blur moves the poses within the exposure only (the patch margin covers it,
+    # see ImageBlurConfig): the plan and terrain of a blur sweep's frame are shared
+    images = {k: v for k, v in tree["trajectory"]["images"].items() if k != "blur"}
+    tree["trajectory"] = {**tree["trajectory"], "images": images}
     return tree_key(tree)
 
 
@@ -570,6 +592,25 @@ def _schedule(scenario, traj, times, camera, radius_m: float):
                 patches.append(spec)
         frames.append(FramePlan(float(times[k]), expo, center, radius, g, spec.index))
     return frames, patches
+
+
+def blur_view_covered(spec: PatchSpec, poses, camera, site: SiteFrame, footprint_center_pf: NDArray,
+                      horizon_range_factor: float) -> bool:
+    """Whether a single patch covers the ground the image border sees from ``poses`` (the
+    shutter-open and -close poses with a prescribed blur, which the schedule does not know),
+    on the sphere through ``footprint_center_pf``, as the schedule measures it (step 3).
+    Clipmaps always count as covering (their coarsest level reaches the horizon)."""
+    if spec.levels != 1:
+        return True
+    radius_m = float(np.linalg.norm(footprint_center_pf))
+    rays_cam = camera.unproject(border_pixels(camera.width, camera.height))
+    pts = []
+    for pose in poses:
+        rot, pos = pose.pf_from_cam(site), pose.position_pf(site)
+        p_c, hit_c = ground_points(pos, rot.apply([0.0, 0.0, 1.0])[None], radius_m, np.inf)
+        r_c = float(np.linalg.norm(p_c[0] - pos)) if hit_c[0] else float(np.linalg.norm(pos) - radius_m)
+        pts.append(ground_points(pos, rot.apply(rays_cam), radius_m, max(horizon_range_factor * r_c, 1.0))[0])
+    return _covers(spec, np.concatenate(pts))
 
 
 def _level(res: float, extent: float, cfg) -> float:
