@@ -64,6 +64,7 @@ import json
 import logging
 import math
 import os
+import re
 import shutil
 import time
 from collections.abc import Iterable, Sequence
@@ -116,6 +117,37 @@ class ParameterSpec(BaseModel):
         return [float(v) for v in np.linspace(lo, hi, self.count)] if self.count > 1 else [float(lo)]
 
 
+class DetectorSpec(BaseModel):
+    """One detector of a sweep: the baseline, a named baseline variant (``set``: ``nav.*``
+    overrides, e.g. ``nav.detector.template_threshold=4``) or a folder of detection files."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    name: str = Field(min_length=1, max_length=200)
+    set: list[str] = Field(default_factory=list)
+    """``nav.PATH=VALUE`` overrides of every frame's nav section (baseline variants)."""
+    folder: str | None = None
+    """Folder of detection files (relative to the sweep file); see the module docstring."""
+
+    @model_validator(mode="after")
+    def _check(self):
+        if self.folder is not None and self.set:
+            raise ValueError(f"detector {self.name!r}: give folder (detection files) or set (a baseline variant), "
+                             "not both")
+        for item in self.set:
+            path = item.split("=", 1)[0].strip()
+            if "=" not in item or not path.startswith("nav."):
+                raise ValueError(f"detector {self.name!r}: set entry {item!r}: expected nav.PATH=VALUE, e.g. "
+                                 "nav.detector.template_threshold=4 (a variant changes only the nav section)")
+        if self.name == "baseline" and (self.set or self.folder is not None):
+            raise ValueError("detector name 'baseline' is the plain baseline; give a variant or folder another name")
+        return self
+
+    @property
+    def kind(self) -> str:
+        return "folder" if self.folder is not None else "variant" if self.set else "baseline"
+
+
 class SweepConfig(BaseModel):
     """A validated sweep file (module docstring)."""
 
@@ -134,11 +166,19 @@ class SweepConfig(BaseModel):
     start_s: tuple[float, float] | None = None
     """Image time drawn uniformly in [lo, hi] per frame [s]; None: the base scenario's."""
     common_random_numbers: bool = True
-    score: list[Literal["detection", "matching", "fix"]] = Field(default_factory=lambda: ["detection"])
-    detector: str = "baseline"
-    """``baseline`` or a folder (relative to the sweep file) of detection files per dataset:
+    score: list[Literal["detection", "matching", "fix", "tracking"]] = Field(default_factory=lambda: ["detection"])
+    track_images: int = Field(4, ge=2, le=1000)
+    """With ``tracking`` scored: images per frame's dataset (a sequence at the scenario's
+    ``trajectory.images.frame_rate_hz`` from the frame's image time); unused otherwise."""
+    tracker: str = "baseline"
+    """``baseline`` (:class:`~lunarsim.nav.tracking.KltTracker` with the frame's ``nav.tracker``)
+    or a folder (relative to the sweep file) of ``<dataset key>/tracks.csv`` files."""
+    detector: str | list[str | DetectorSpec] = "baseline"
+    """``baseline``, a folder (relative to the sweep file) of detection files per dataset:
     ``<folder>/<dataset key>/000000.json`` (or ``.csv``; schema :mod:`lunarsim.nav.detections`)
-    for the frame listed in ``frames.csv`` (``lunarsim sweep --frames-only`` writes it)."""
+    for the frame listed in ``frames.csv`` (``lunarsim sweep --frames-only`` writes it), or a
+    list of such entries and ``{name: ..., set: [nav.PATH=VALUE, ...]}`` baseline variants
+    (``{name: ..., folder: ...}`` names a folder); every detector scores the same frames."""
     seed: int = Field(0, ge=0, le=2**63 - 1)
     x: str | None = None
     """Parameter on the figures' x axis (default: the first); the others give one curve each."""
@@ -166,13 +206,31 @@ class SweepConfig(BaseModel):
         for k in self.parameters:
             if k in RESERVED or (k == "trajectory.images.start_s" and self.start_s is not None):
                 raise ValueError(f"parameters.{k}: set by the sweep per frame; it cannot be swept")
-        if self.x is not None and self.x not in self.parameters:
-            raise ValueError(f"x = {self.x!r}: expected one of the parameters {sorted(self.parameters)}")
+        if self.x is not None and self.x not in self.parameters and self.x != "snr":
+            raise ValueError(f"x = {self.x!r}: expected one of the parameters {sorted(self.parameters)} or 'snr'")
+        specs = self.detectors
+        if not specs:
+            raise ValueError("detector = []: expected 'baseline', a folder or a list of at least one detector")
+        names = [d.name for d in specs]
+        dup = sorted({n for n in names if names.count(n) > 1})
+        if dup:
+            raise ValueError(f"detector: names {dup} given more than once; expected one name per detector")
         return self
 
     @property
     def match(self) -> bool:
         return "matching" in self.score or "fix" in self.score
+
+    @property
+    def tracking(self) -> bool:
+        return "tracking" in self.score
+
+    @property
+    def detectors(self) -> list[DetectorSpec]:
+        """The detectors (the single-string form as a one-entry list)."""
+        items = [self.detector] if isinstance(self.detector, str) else list(self.detector)
+        return [d if isinstance(d, DetectorSpec) else DetectorSpec(name=d) if d == "baseline"
+                else DetectorSpec(name=d, folder=d) for d in items]
 
     @property
     def x_param(self) -> str:
@@ -197,9 +255,31 @@ class Sweep:
     def doc(self) -> dict[str, Any]:
         """What ``sweep.json`` holds (everything that decides the results), with its hash."""
         cfg = self.config.model_dump(mode="json")
-        det = cfg.pop("detector")  # not in the hash: frames made with --frames-only are scored later
+        cfg.pop("detector")  # not in the hash: frames made with --frames-only are scored later
+        cfg.pop("tracker")  # the same
+        if not self.config.tracking:  # unused: a sweep without tracking keeps its hash
+            cfg.pop("track_images")
         body = {"version": SWEEP_VERSION, "sweep": cfg, "base_tree": self.base_tree, "points": self.points}
-        return {**body, "sha256": _sha(body), "detector": det}
+        return {**body, "sha256": _sha(body), "detector": self.detector_defs(),
+                "tracker": (self.tracker_dir() if self.config.tracking else None) or "baseline"}
+
+    def detector_defs(self) -> list[dict[str, Any]]:
+        """What defines each detector's rows: ``{"name", "kind", "folder" | "set"}`` (folders resolved)."""
+        out = []
+        for d in self.config.detectors:
+            e: dict[str, Any] = {"name": d.name, "kind": d.kind}
+            if d.folder is not None:
+                e["folder"] = str((self.source.parent / d.folder).resolve())
+            if d.set:
+                e["set"] = list(d.set)
+            out.append(e)
+        return out
+
+    def tracker_dir(self) -> str | None:
+        """The folder of external ``tracks.csv`` files (None: the baseline tracker)."""
+        if self.config.tracker == "baseline":
+            return None
+        return str((self.source.parent / self.config.tracker).resolve())
 
 
 def _sha(obj: Any) -> str:
@@ -299,6 +379,14 @@ def load_sweep(path: str | Path, sets: Iterable[str] = ()) -> Sweep:
             except ConfigError as e:
                 msg = str(e).replace("--set ", "")
                 raise ConfigError(f"{src}: parameters.{k} = {v!r}: {msg}") from None
+    for j, d in enumerate(cfg.detectors):  # a variant's nav overrides, against the schema
+        if d.set:
+            try:
+                validate(apply_overrides(fixed, d.set), source=f"base {base}")
+            except ConfigError as e:
+                msg = str(e).replace("--set ", "")
+                raise ConfigError(f"{src}: detector[{j}] ({d.name}).set = {list(d.set)!r}: {msg}") from None
+    count = cfg.track_images if cfg.tracking else 1
     frames = []
     for i, pt in enumerate(points):
         tree_i = apply_overrides(fixed, [_override(k, v) for k, v in pt.items()])
@@ -306,7 +394,7 @@ def load_sweep(path: str | Path, sets: Iterable[str] = ()) -> Sweep:
         for f in range(cfg.frames_per_point):
             key = (f,) if cfg.common_random_numbers else (i, f)
             seed = int_seed(cfg.seed, "sweep.frame", *key)
-            sets_f = [f"seed={seed}", "trajectory.images.count=1"]
+            sets_f = [f"seed={seed}", f"trajectory.images.count={count}"]
             start = None
             if cfg.start_s is not None:
                 lo, hi = cfg.start_s
@@ -352,15 +440,61 @@ def _prepare_dir(out: Path, doc: dict[str, Any], *, force: bool) -> None:
                 shutil.rmtree(out / name, ignore_errors=True)
             for name in ("results.csv", "results.parquet", "points.csv", SWEEP_FILE):
                 (out / name).unlink(missing_ok=True)
-        elif old.get("detector") != doc["detector"]:
-            if any((out / "points").glob("*/frame_*.json")) and not force:
-                raise OutputError(f"-o {out}: holds rows scored with detector = {old.get('detector')!r}, not "
-                                  f"{doc['detector']!r}; nothing was changed: choose another directory, or --force")
-            shutil.rmtree(out / "points", ignore_errors=True)
+        elif old.get("detector") != doc["detector"] or old.get("tracker", "baseline") != doc["tracker"]:
+            _check_scored_rows(out, old, doc, force=force)
         else:
             return
     out.mkdir(parents=True, exist_ok=True)
     _atomic_text(meta, json.dumps(doc, indent=1) + "\n")
+
+
+def _check_scored_rows(out: Path, old: dict[str, Any], doc: dict[str, Any], *, force: bool) -> None:
+    """The same sweep with other detectors (or tracker): keep the rows of every detector still
+    defined the same way; refuse (without ``force``) when rows exist of a detector that this
+    run drops or defines differently, or any rows when the tracker changed (the tables would
+    lose or mix them); with ``force`` remove those rows."""
+    old_det = old.get("detector")
+    if old_det == "baseline":  # version-1 form of the plain baseline: the same rows
+        old_det = [{"name": "baseline", "kind": "baseline"}]
+    tracker_changed = old.get("tracker", "baseline") != doc["tracker"]
+    if not isinstance(old_det, list) or tracker_changed:  # a version-1 folder (one detector) or another tracker
+        stale = [None] if any((out / "points").glob("*/frame_*.json")) or any(
+            (out / "points").glob("*/*/frame_*.json")) else []
+        what = (f"tracker = {old.get('tracker', 'baseline')!r}, not {doc['tracker']!r}" if tracker_changed else
+                f"detector = {old_det!r}, not {[d['name'] for d in doc['detector']]!r}")
+    else:
+        new = {d["name"]: d for d in doc["detector"]}
+        stale = [d for d in old_det if new.get(d["name"]) != d and _has_rows(out, d["name"])]
+        what = "; ".join(f"detector {d['name']!r} ({d.get('folder') or d.get('set') or d['kind']})"
+                         + (" is not in this sweep's detectors" if d["name"] not in new else
+                            f" defined differently now ({_det_text(new[d['name']])})") for d in stale)
+    if stale and not force:
+        raise OutputError(f"-o {out}: holds rows scored with {what}; nothing was changed: choose another directory, "
+                          "or --force to remove those rows")
+    for d in stale:
+        if d is None:
+            shutil.rmtree(out / "points", ignore_errors=True)
+        else:
+            for p in _row_files(out, d["name"]):
+                p.unlink()
+
+
+def _det_text(d: dict[str, Any]) -> str:
+    return str(d.get("folder") or d.get("set") or d["kind"])
+
+
+def _slug(name: str) -> str:
+    """Folder of a (non-baseline) detector's rows: its name made file-safe, plus a short hash."""
+    return "det-" + re.sub(r"[^A-Za-z0-9._-]+", "_", name)[-40:] + "-" + _sha(name)[:8]
+
+
+def _row_files(out: Path, name: str) -> list[Path]:
+    pattern = "*/frame_*.json" if name == "baseline" else f"*/{_slug(name)}/frame_*.json"
+    return sorted((out / "points").glob(pattern))
+
+
+def _has_rows(out: Path, name: str) -> bool:
+    return bool(_row_files(out, name))
 
 
 def _first_diff(old: dict[str, Any], new: dict[str, Any]) -> str:
@@ -385,8 +519,11 @@ def _atomic_bytes(path: Path, data: bytes) -> None:
 # --------------------------------------------------------------------------- one dataset, its rows
 
 
-def _row_path(out: Path, point: int, frame: int) -> Path:
-    return out / "points" / f"{point:04d}" / f"frame_{frame:04d}.json"
+def _row_path(out: Path, point: int, frame: int, detector: str = "baseline") -> Path:
+    """Row file of (point, frame) scored by ``detector``: ``points/NNNN/frame_KKKK.json`` for
+    the baseline, ``points/NNNN/<detector slug>/frame_KKKK.json`` for the others."""
+    d = out / "points" / f"{point:04d}"
+    return (d if detector == "baseline" else d / _slug(detector)) / f"frame_{frame:04d}.json"
 
 
 def _ensure_dataset(root: Path, scenario_tree: dict[str, Any], producer: str | None, threads: int | None) -> float:
@@ -407,37 +544,85 @@ def _ensure_dataset(root: Path, scenario_tree: dict[str, Any], producer: str | N
 
 
 def run_group(task: dict[str, Any]) -> list[dict[str, Any]]:
-    """Generate one dataset (if needed) and score every (point, frame) row that uses it.
+    """Generate one dataset (if needed) and score every (point, frame) row that uses it, once
+    per detector that has no row yet.
 
     ``task``: ``out``, ``key``, ``scenario`` (JSON tree), ``producer``, ``match``, ``threads``,
-    ``rows`` (list of ``{"point", "frame", "values", "seed", "start_s", "nav"}``), ``detector``
-    (None: the baseline; else the folder of detection files), ``frames_only``.
+    ``rows`` (list of ``{"point", "frame", "values", "seed", "start_s", "nav", "detectors"}``:
+    the names still to score), ``detectors`` (name -> ``{"folder": None | folder of detection
+    files, "set": nav overrides}``), ``tracking`` (None, or ``{"images", "folder"}``: the
+    sequence length and the folder of external tracks, None for the baseline), ``frames_only``.
     Runs in a pool worker; picklable in and out.
     """
-    from lunarsim.nav.config import NavConfig
-
-    from .evaluate import score_dataset
-
     out = Path(task["out"])
     ds = out / "datasets" / task["key"]
     gen_s = _ensure_dataset(ds, task["scenario"], task["producer"], task.get("threads"))
     if task.get("frames_only"):
         return []
-    det = task.get("detector") or "baseline"
-    if det != "baseline":
-        det = str(Path(det) / task["key"])
-        if not Path(det).is_dir():
-            raise InputError(f"detector {task['detector']}: no folder {task['key']} of detection files for dataset "
-                             f"{ds} (see {out / 'frames.csv'}); expected {det}/000000.json or .csv")
+    for name, d in task["detectors"].items():
+        if d["folder"] is not None and not (Path(d["folder"]) / task["key"]).is_dir():
+            raise InputError(f"detector {name} = {d['folder']}: no folder {task['key']} of detection files for dataset "
+                             f"{ds} (see {out / 'frames.csv'}); expected {Path(d['folder']) / task['key']}/000000.json "
+                             "or .csv")
+    trk = task.get("tracking")
+    if trk is not None and trk["folder"] is not None and not (Path(trk["folder"]) / task["key"] / "tracks.csv").is_file():
+        raise InputError(f"tracker = {trk['folder']}: no tracks file for dataset {ds} (see {out / 'frames.csv'}); "
+                         f"expected {Path(trk['folder']) / task['key'] / 'tracks.csv'}")
     rows = []
     for r in task["rows"]:
-        res = score_dataset(ds, detector=det, config=NavConfig.model_validate(r["nav"]), match=task["match"])
-        row = _frame_row(r, res, gen_s, task["key"], match=task["match"])
-        p = _row_path(out, r["point"], r["frame"])
-        p.parent.mkdir(parents=True, exist_ok=True)
-        _atomic_text(p, json.dumps(row) + "\n")
-        rows.append(row)
+        tracked: dict[str, dict[str, Any]] = {}  # tracker config -> row columns (tracking ignores the detector)
+        for name in r["detectors"]:
+            row = _score_row(ds, task, r, name, gen_s, tracked)
+            p = _row_path(out, r["point"], r["frame"], name)
+            p.parent.mkdir(parents=True, exist_ok=True)
+            _atomic_text(p, json.dumps(row) + "\n")
+            rows.append(row)
     return rows
+
+
+def _nav_for(nav_tree: dict[str, Any], sets: Sequence[str]):
+    """The NavConfig of a frame's nav section with a detector variant's ``nav.*`` overrides."""
+    from lunarsim.config import apply_overrides
+    from lunarsim.nav.config import NavConfig
+
+    return NavConfig.model_validate(apply_overrides({"nav": nav_tree}, sets)["nav"] if sets else nav_tree)
+
+
+def _score_row(ds: Path, task: dict[str, Any], r: dict[str, Any], name: str, gen_s: float,
+               tracked: dict[str, dict[str, Any]]) -> dict[str, Any]:
+    """Score one (point, frame) with detector ``name``: detection (and matching) on the first
+    image, tracking over the sequence (shared between detectors with one tracker config)."""
+    from .evaluate import score_dataset
+
+    d = task["detectors"][name]
+    nav = _nav_for(r["nav"], d["set"])
+    det = "baseline" if d["folder"] is None else str(Path(d["folder"]) / task["key"])
+    res = score_dataset(ds, detector=det, config=nav, match=task["match"], max_frames=1)
+    row = _frame_row(r, res, gen_s, task["key"], match=task["match"], detector=name)
+    trk = task.get("tracking")
+    if trk is not None:
+        ck = json.dumps(nav.tracker.model_dump(mode="json"), sort_keys=True)
+        if ck not in tracked:
+            tracked[ck] = track_columns(ds, nav.tracker, images=trk["images"], folder=trk["folder"], key=task["key"])
+        row.update(tracked[ck])
+    return row
+
+
+def track_columns(ds: Path, config, *, images: int, folder: str | None, key: str) -> dict[str, Any]:
+    """The tracking columns of a row: the baseline KLT tracker (``config``) or the external
+    ``<folder>/<key>/tracks.csv`` over the dataset's first ``images`` images, scored against
+    the range layer and true poses (:func:`lunarsim.nav.tracking.track_dataset`)."""
+    from .tracking import ALIVE_AFTER, track_dataset
+
+    tracks = None if folder is None else Path(folder) / key / "tracks.csv"
+    s = track_dataset(ds, config=config, tracks=tracks, max_frames=images)["summary"]
+    cols = {"track_images": s["n_frames"], "track_n_tracks": s["n_tracks"], "track_n_scored": s["n_scored"],
+            "track_n_tracks_scored": s["n_tracks_scored"],
+            **{f"track_alive_after_{n}": _num(s[f"alive_after_{n}"]) for n in ALIVE_AFTER if n < images},
+            "track_median_length": _num(s["median_track_length"]), "track_rms_px": _num(s["rms_px"]),
+            "track_median_px": _num(s["median_px"]), "track_p95_px": _num(s["p95_px"]),
+            "track_frac_over_1px": _num(s["frac_tracks_over_1px"]), "track_ms_per_frame": _num(s["ms_per_frame"])}
+    return cols
 
 
 def run_bundle(tasks: list[dict[str, Any]]) -> list[dict[str, Any]]:
@@ -455,17 +640,21 @@ def _num(v: Any) -> float:
     return math.nan if v is None else float(v)
 
 
-def _frame_row(r: dict[str, Any], res: dict[str, Any], gen_s: float, key: str, *, match: bool) -> dict[str, Any]:
+def _frame_row(r: dict[str, Any], res: dict[str, Any], gen_s: float, key: str, *, match: bool,
+               detector: str = "baseline") -> dict[str, Any]:
     """One tidy results row (strict setting for detection; identification and fix, NaN when not
-    scored)."""
+    scored; the frame's SNR, :mod:`lunarsim.nav.snr`)."""
     import lunarsim.datasets as lds
+
+    from .snr import frame_snr
 
     fs = res["frames"]["strict"][0]
     ident = res["identification"]["frames"][0].row()
     ds = lds.open(res["dataset"])
     rec = ds[0].record
-    row = {"point": r["point"], "frame": r["frame"], **r["values"], "seed": r["seed"], "start_s": r["start_s"],
-           "altitude_m": _num(rec.get("altitude_m")), "exposure_s": _num(rec.get("exposure_s")),
+    row = {"point": r["point"], "frame": r["frame"], "detector": detector, **r["values"], "seed": r["seed"],
+           "start_s": r["start_s"], "altitude_m": _num(rec.get("altitude_m")), "exposure_s": _num(rec.get("exposure_s")),
+           **frame_snr(ds[0], ds.scenario),
            **blur_px(rec, ds.scenario.camera), "dataset": key,
            "n_detections": fs.n_detections, "n_labels": fs.n_labels, "tp": fs.tp, "fp": fs.fp, "fn": fs.fn}
     row.update({k: _num(v) for k, v in fs.rates().items()})
@@ -529,23 +718,30 @@ class SweepResult:
     files: list[Path]
 
 
-def _detector_dir(sw: Sweep) -> str | None:
-    if sw.config.detector == "baseline":
-        return None
-    return str((sw.source.parent / sw.config.detector).resolve())
+def _detector_tasks(sw: Sweep) -> dict[str, dict[str, Any]]:
+    """name -> ``{"folder": resolved folder | None, "set": [...]}`` of every detector of the sweep."""
+    return {d["name"]: {"folder": d.get("folder"), "set": d.get("set", [])} for d in sw.detector_defs()}
 
 
-def _groups(sw: Sweep, out: Path, todo: Sequence[tuple[int, int]], threads: int | None,
+def _groups(sw: Sweep, out: Path, todo: Sequence[tuple], threads: int | None,
             frames_only: bool = False) -> list[dict[str, Any]]:
+    """One task per dataset; ``todo``: ``(point, frame)`` (every detector) or ``(point, frame,
+    detector names)``."""
     groups: dict[str, dict[str, Any]] = {}
-    for i, f in todo:
+    dets = _detector_tasks(sw)
+    tracking = {"images": sw.config.track_images, "folder": sw.tracker_dir()} if sw.config.tracking else None
+    for item in todo:
+        i, f = item[0], item[1]
+        names = list(item[2]) if len(item) > 2 else list(dets)
         fr = sw.frames[i][f]
         key = dataset_key(fr["scenario"], sw.config.producer)
         g = groups.setdefault(key, {"out": str(out), "key": key, "scenario": fr["scenario"], "threads": threads,
                                     "producer": sw.config.producer, "match": sw.config.match, "rows": [],
-                                    "detector": _detector_dir(sw), "frames_only": frames_only})
+                                    "detectors": {n: dets[n] for n in names}, "tracking": tracking,
+                                    "frames_only": frames_only})
+        g["detectors"].update({n: dets[n] for n in names})
         g["rows"].append({"point": i, "frame": f, "values": sw.points[i], "seed": fr["seed"],
-                          "start_s": fr["start_s"], "nav": fr["scenario"]["nav"]})
+                          "start_s": fr["start_s"], "nav": fr["scenario"]["nav"], "detectors": names})
     return list(groups.values())
 
 
@@ -591,16 +787,26 @@ def run_sweep(path: str | Path, out: str | Path, *, sets: Iterable[str] = (), wo
     if max_points is not None and max_points < 1:
         raise InputError(f"--max-points = {max_points!r}: expected a positive number of points")
     sw = load_sweep(path, sets)
-    det = _detector_dir(sw)
-    if det is not None and not frames_only and not Path(det).is_dir():
-        raise ConfigError(f"{sw.source}: detector = {sw.config.detector!r}: expected 'baseline' or a folder of "
-                          f"detection files ({det} is not a folder); --frames-only lists the frames to detect on")
+    for d in sw.detector_defs() if not frames_only else []:
+        if d.get("folder") is not None and not Path(d["folder"]).is_dir():
+            raise ConfigError(f"{sw.source}: detector {d['name']!r}: expected 'baseline', a baseline variant or a folder "
+                              f"of detection files ({d['folder']} is not a folder); --frames-only lists the frames to "
+                              "detect on")
+    trk = sw.tracker_dir() if sw.config.tracking else None
+    if trk is not None and not frames_only and not Path(trk).is_dir():
+        raise ConfigError(f"{sw.source}: tracker = {sw.config.tracker!r}: expected 'baseline' or a folder of tracks "
+                          f"files ({trk} is not a folder); --frames-only lists the sequences to track")
     out = Path(out)
     _prepare_dir(out, sw.doc(), force=force)
     n = len(sw.points) if max_points is None else min(max_points, len(sw.points))
     # frame-major: the datasets of frame k (one per point) follow each other (see _bundles)
-    todo = [(i, f) for f in range(sw.config.frames_per_point) for i in range(n)
-            if frames_only or not _row_path(out, i, f).is_file()]
+    names = [d.name for d in sw.config.detectors]
+    todo = []
+    for f in range(sw.config.frames_per_point):
+        for i in range(n):
+            missing = [d for d in names if not _row_path(out, i, f, d).is_file()]
+            if frames_only or missing:
+                todo.append((i, f, names if frames_only else missing))
     tasks = _groups(sw, out, todo, None if workers == 1 else max(1, (os.cpu_count() or 1) // workers), frames_only)
     bundles = _bundles(tasks, workers)
     log.info("sweep %s: %d points, %d rows to score in %d datasets (%d bundles sharing a terrain)",
@@ -619,15 +825,15 @@ def run_sweep(path: str | Path, out: str | Path, *, sets: Iterable[str] = (), wo
                 pass
     files = [write_frame_list(out, sw, n)]
     if frames_only:
-        return SweepResult(out, n, n * sw.config.frames_per_point, 0, time.perf_counter() - t0, files)
+        return SweepResult(out, n, n * sw.config.frames_per_point * len(names), 0, time.perf_counter() - t0, files)
     files += write_tables(out, sw, n)
     if figures:
         from .sweep_figures import contact_sheet, sweep_figures
 
         files += sweep_figures(out, sw.config)
-        if sw.config.detector == "baseline":  # the sheet draws the baseline's detections
-            files += contact_sheet(out, sw, n)
-    return SweepResult(out, n, n * sw.config.frames_per_point, len(todo), time.perf_counter() - t0, files)
+        files += contact_sheet(out, sw, n)  # the first baseline (or variant) detector's detections
+    n_rows = n * sw.config.frames_per_point * len(names)
+    return SweepResult(out, n, n_rows, sum(len(t[2]) for t in todo), time.perf_counter() - t0, files)
 
 
 def _run_dask(bundles: list[list[dict[str, Any]]], scheduler: str, workers: int) -> None:
@@ -649,20 +855,27 @@ def _run_dask(bundles: list[list[dict[str, Any]]], scheduler: str, workers: int)
 # --------------------------------------------------------------------------- tables
 
 
-def read_rows(out: Path, n_points: int, frames_per_point: int) -> list[dict[str, Any]]:
+def read_rows(out: Path, n_points: int, frames_per_point: int,
+              detectors: Sequence[str] = ("baseline",)) -> list[dict[str, Any]]:
+    """The scored rows, ordered by point, frame and detector (rows of an earlier version,
+    without a ``detector`` column, get the detector's name)."""
     rows = []
     for i in range(n_points):
         for f in range(frames_per_point):
-            p = _row_path(out, i, f)
-            if p.is_file():
-                rows.append(json.loads(p.read_text(encoding="utf-8")))
+            for d in detectors:
+                p = _row_path(out, i, f, d)
+                if p.is_file():
+                    r = json.loads(p.read_text(encoding="utf-8"))
+                    if "detector" not in r:
+                        r = {"point": r.get("point"), "frame": r.get("frame"), "detector": d, **r}
+                    rows.append(r)
     return rows
 
 
 def _csv_bytes(rows: list[dict[str, Any]]) -> bytes:
     buf = io.StringIO()
-    cols = list(rows[0]) if rows else ["point", "frame"]
-    w = csv.DictWriter(buf, fieldnames=cols, lineterminator="\n")
+    cols = list(dict.fromkeys(k for r in rows for k in r)) if rows else ["point", "frame"]
+    w = csv.DictWriter(buf, fieldnames=cols, lineterminator="\n", restval="")
     w.writeheader()
     for r in rows:
         w.writerow({k: ("" if isinstance(v, float) and not math.isfinite(v) else v) for k, v in r.items()})
@@ -685,9 +898,35 @@ def pooled(rows: list[dict[str, Any]]) -> dict[str, float]:
     out["fixes"] = sum(bool(r["fix"]) for r in rows)
     for k in ("centre_err_px_median", "radius_err_px_median", "position_error_m", "detect_time_s", "match_time_s",
               "generate_time_s"):
-        v = np.array([_num(r[k]) for r in rows], float)
-        v = v[np.isfinite(v)]
-        out[k if k.endswith("median") else f"{k}_median"] = float(np.median(v)) if v.size else math.nan
+        out[k if k.endswith("median") else f"{k}_median"] = _median(rows, k)
+    if any("snr" in r for r in rows):
+        out["snr_median"] = _median(rows, "snr")
+    if rows and "track_rms_px" in rows[0]:
+        out.update(pooled_tracking(rows))
+    return out
+
+
+def _median(rows: list[dict[str, Any]], k: str) -> float:
+    v = np.array([_num(r.get(k)) for r in rows], float)
+    v = v[np.isfinite(v)]
+    return float(np.median(v)) if v.size else math.nan
+
+
+def pooled_tracking(rows: list[dict[str, Any]]) -> dict[str, float]:
+    """Pooled tracking figures of frame rows: the RMS error over every scored observation
+    (``sqrt(sum n_i rms_i^2 / sum n_i)``), the fraction of scored tracks ever off by more than
+    1 px (sum of counts, then the ratio) and medians over the frames of the other figures."""
+    n = np.array([_num(r["track_n_scored"]) for r in rows])
+    rms = np.array([_num(r["track_rms_px"]) for r in rows])
+    ok = np.isfinite(rms) & (n > 0)
+    nt = np.array([_num(r["track_n_tracks_scored"]) for r in rows])
+    frac = np.array([_num(r["track_frac_over_1px"]) for r in rows])
+    okf = np.isfinite(frac) & (nt > 0)
+    out = {"track_rms_px": float(np.sqrt(np.sum(n[ok] * rms[ok] ** 2) / np.sum(n[ok]))) if ok.any() else math.nan,
+           "track_frac_over_1px": float(np.sum(frac[okf] * nt[okf]) / np.sum(nt[okf])) if okf.any() else math.nan}
+    for k in [c for c in rows[0] if c.startswith("track_alive_after_")] + [
+            "track_median_length", "track_p95_px", "track_ms_per_frame"]:
+        out[f"{k}_median"] = _median(rows, k)
     return out
 
 
@@ -704,20 +943,24 @@ def write_frame_list(out: Path, sw: Sweep, n_points: int) -> Path:
             if (out / img).is_file():
                 rows.append({"point": i, "frame": f, **sw.points[i], "seed": fr["seed"], "dataset": key,
                              "image": img.as_posix(), "detections": f"{key}/000000.json"})
+                if sw.config.tracking:  # the sequence: images 0 .. track_images - 1 of the dataset
+                    rows[-1].update(images=sw.config.track_images, tracks=f"{key}/tracks.csv")
     _atomic_bytes(out / "frames.csv", _csv_bytes(rows))
     return out / "frames.csv"
 
 
 def write_tables(out: Path, sw: Sweep, n_points: int) -> list[Path]:
     """``results.csv``, ``results.parquet`` (pyarrow) and ``points.csv``, each written atomically."""
-    rows = read_rows(out, n_points, sw.config.frames_per_point)
+    names = [d.name for d in sw.config.detectors]
+    rows = read_rows(out, n_points, sw.config.frames_per_point, names)
     files = [out / "results.csv", out / "points.csv"]
     _atomic_bytes(files[0], _csv_bytes(rows))
     pts = []
     for i in range(n_points):
-        mine = [r for r in rows if r["point"] == i]
-        if mine:
-            pts.append({"point": i, **sw.points[i], **pooled(mine)})
+        for d in names:
+            mine = [r for r in rows if r["point"] == i and r["detector"] == d]
+            if mine:
+                pts.append({"point": i, "detector": d, **sw.points[i], **pooled(mine)})
     _atomic_bytes(files[1], _csv_bytes(pts))
     try:
         import pyarrow as pa
@@ -727,7 +970,8 @@ def write_tables(out: Path, sw: Sweep, n_points: int) -> list[Path]:
         return files
     if rows:
         buf = pa.BufferOutputStream()
-        pq.write_table(pa.Table.from_pylist(rows), buf)
+        cols = list(dict.fromkeys(k for r in rows for k in r))  # rows of an earlier version may lack some
+        pq.write_table(pa.Table.from_pylist([{k: r.get(k) for k in cols} for r in rows]), buf)
         _atomic_bytes(out / "results.parquet", buf.getvalue().to_pybytes())
         files.append(out / "results.parquet")
     return files

@@ -7,12 +7,17 @@ and PDF:
 * ``b_false_rates``: false detection rate and (when scored) false match rate;
 * ``c_crater_accuracy``: median centre and radius error of the true positives [px];
 * ``d_position_fix``: position-fix error [m] (when fixes are scored);
-* ``e_execution_time``: detector, matcher and frame-generation time [s].
+* ``e_execution_time``: detector, matcher and frame-generation time [s];
+* ``f_tracking`` (when tracking is scored): track RMS error [px] (pooled over the frames'
+  scored observations), fraction of tracks ever off by more than 1 px (pooled over the
+  scored tracks) and the fraction of tracks alive after one frame (median of the frames).
 
 The x axis is the sweep's ``x`` parameter (default: the first); every combination of the
-other parameters is one curve. Rates are pooled over a point's frames (sums of counts, then
-the ratio), errors and times are medians of the per-frame values; the bands are 95 %
-bootstrap intervals over the frames (frames resampled with replacement,
+other parameters is one curve, and so is every detector when the sweep scores several.
+``x: snr`` puts each point at the median SNR of its frames (the ``snr`` column,
+:mod:`lunarsim.nav.snr`), one curve per detector. Rates are pooled over a point's frames
+(sums of counts, then the ratio), errors and times are medians of the per-frame values; the
+bands are 95 % bootstrap intervals over the frames (frames resampled with replacement,
 :data:`BOOTSTRAP` times, a fixed seed).
 """
 
@@ -70,6 +75,28 @@ def _median_stat(col: str):
     return stat
 
 
+def _rms_stat(col: str, count: str):
+    """Pooled RMS over the frames' observations: sqrt(sum n_i rms_i^2 / sum n_i)."""
+    def stat(rows: list[dict[str, str]], idx: np.ndarray) -> float:
+        n = np.array([_f(rows[i][count]) for i in idx])
+        v = np.array([_f(rows[i][col]) for i in idx])
+        ok = np.isfinite(v) & (n > 0)
+        return float(np.sqrt(np.sum(n[ok] * v[ok] ** 2) / np.sum(n[ok]))) if ok.any() else math.nan
+
+    return stat
+
+
+def _weighted_stat(col: str, count: str):
+    """A pooled fraction: sum n_i f_i / sum n_i (the counts behind the frames' fractions)."""
+    def stat(rows: list[dict[str, str]], idx: np.ndarray) -> float:
+        n = np.array([_f(rows[i][count]) for i in idx])
+        v = np.array([_f(rows[i][col]) for i in idx])
+        ok = np.isfinite(v) & (n > 0)
+        return float(np.sum(n[ok] * v[ok]) / np.sum(n[ok])) if ok.any() else math.nan
+
+    return stat
+
+
 #: metric name -> (label, statistic over frame rows)
 METRICS: dict[str, tuple[str, Any]] = {
     "detection_rate": ("detection rate", _ratio_stat("tp", ("tp", "fn"))),
@@ -82,6 +109,9 @@ METRICS: dict[str, tuple[str, Any]] = {
     "detect_time_s": ("detector time [s]", _median_stat("detect_time_s")),
     "match_time_s": ("matcher time [s]", _median_stat("match_time_s")),
     "generate_time_s": ("frame generation time [s]", _median_stat("generate_time_s")),
+    "track_rms_px": ("track RMS error [px]", _rms_stat("track_rms_px", "track_n_scored")),
+    "track_frac_over_1px": ("tracks off by > 1 px", _weighted_stat("track_frac_over_1px", "track_n_tracks_scored")),
+    "track_alive_after_1": ("tracks alive after 1 frame", _median_stat("track_alive_after_1")),
 }
 
 
@@ -126,6 +156,24 @@ def _plot(ax, rows, x: str, others: list[str], metric: str, style: str, name_pre
             ax.fill_between(xv, lo, hi, color=line.get_color(), alpha=0.2, linewidth=0)
 
 
+#: x column of figures against the SNR (``x: snr``) and its axis label.
+SNR_X = "snr_point_median"
+SNR_LABEL = "SNR (mean signal / temporal noise, median of the frames)"
+
+
+def _at_median(rows: list[dict[str, str]], col: str, keys: list[str]) -> list[dict[str, str]]:
+    """Rows with ``SNR_X``: the median ``col`` of the rows sharing their ``keys`` values and detector."""
+    groups: dict[tuple, list[float]] = {}
+    for r in rows:
+        groups.setdefault((*(r[k] for k in keys), r.get("detector")), []).append(_f(r[col]))
+    med = {}
+    for k, v in groups.items():
+        a = np.array(v)
+        a = a[np.isfinite(a)]
+        med[k] = f"{float(np.median(a)):.6g}" if a.size else "nan"
+    return [{**r, SNR_X: med[(*(r[k] for k in keys), r.get("detector"))]} for r in rows]
+
+
 def sweep_figures(out: str | Path, cfg) -> list[Path]:
     """Write figures (a)-(e) of a sweep folder into ``out/figures`` (PNG + PDF); returns the paths."""
     from matplotlib.figure import Figure
@@ -136,6 +184,10 @@ def sweep_figures(out: str | Path, cfg) -> list[Path]:
         return []
     x = cfg.x_param
     others = [k for k in cfg.parameters if k != x]
+    if x == "snr":  # a column, not a parameter: each point at the median SNR of its frames
+        rows, x, others = _at_median(rows, "snr", list(cfg.parameters)), SNR_X, []
+    if len({r.get("detector", "baseline") for r in rows}) > 1:  # one curve per detector (and other values)
+        others = [*others, "detector"]
     fig_dir = out / "figures"
     fig_dir.mkdir(exist_ok=True)
     panels = {
@@ -144,6 +196,8 @@ def sweep_figures(out: str | Path, cfg) -> list[Path]:
         "c_crater_accuracy": [("centre_err_px_median", "radius_err_px_median")],
         "d_position_fix": [("position_error_m", None)] if cfg.match else [],
         "e_execution_time": [("detect_time_s", "match_time_s" if cfg.match else None), ("generate_time_s", None)],
+        "f_tracking": [("track_rms_px", "track_frac_over_1px"), ("track_alive_after_1", None)]
+        if cfg.tracking and "track_rms_px" in rows[0] else [],
     }
     paths = []
     for name, spec in panels.items():
@@ -154,9 +208,9 @@ def sweep_figures(out: str | Path, cfg) -> list[Path]:
         axes = np.atleast_1d(fig.subplots(1, len(metrics)))
         for ax, m in zip(axes, metrics, strict=True):
             _plot(ax, rows, x, others, m, "o-")
-            ax.set_xlabel(axis_label(x))
+            ax.set_xlabel(SNR_LABEL if x == SNR_X else axis_label(x))
             ax.set_ylabel(METRICS[m][0])
-            if m.endswith("rate"):
+            if m.endswith("rate") or m in ("track_frac_over_1px", "track_alive_after_1"):
                 ax.set_ylim(-0.02, 1.02)
             ax.grid(alpha=0.3)
             ax.legend(fontsize="small", title="95 % bootstrap band", title_fontsize="x-small")
@@ -217,12 +271,13 @@ def contact_sheet(out: str | Path, sweep, n_points: int) -> list[Path]:
     from matplotlib.figure import Figure
     from matplotlib.patches import Patch
 
-    from lunarsim.nav.config import NavConfig
-
-    from .sweep import dataset_key
+    from .sweep import _nav_for, dataset_key
 
     out = Path(out)
     cfg = sweep.config
+    drawn = next((d for d in cfg.detectors if d.folder is None), None)
+    if drawn is None:  # only detection files: the sheet draws the baseline's (or a variant's) detections
+        return []
     chosen = cfg.contact_points if cfg.contact_points is not None else sorted({0, (n_points - 1) // 2, n_points - 1})
     chosen = [i for i in chosen if 0 <= i < n_points]
     if not chosen:
@@ -232,7 +287,7 @@ def contact_sheet(out: str | Path, sweep, n_points: int) -> list[Path]:
     for ax, i in zip(axes, chosen, strict=True):
         fr = sweep.frames[i][0]
         ds = out / "datasets" / dataset_key(fr["scenario"], cfg.producer)
-        rgb, c = frame_overlay(ds, NavConfig.model_validate(fr["scenario"]["nav"]))
+        rgb, c = frame_overlay(ds, _nav_for(fr["scenario"]["nav"], drawn.set))
         ax.imshow(rgb, interpolation="nearest")
         vals = "\n".join(f"{k.rsplit('.', 1)[-1]} = {v:.4g}" if isinstance(v, float) else f"{k.rsplit('.', 1)[-1]} = {v}"
                          for k, v in sweep.points[i].items())
@@ -240,7 +295,8 @@ def contact_sheet(out: str | Path, sweep, n_points: int) -> list[Path]:
         ax.set_axis_off()
     fig.legend(handles=[Patch(color=np.array(col) / 255, label=t) for col, t in
                         ((TP_RGB, "true positive"), (FP_RGB, "false alarm"), (MISS_RGB, "missed crater"))],
-               loc="outside lower center", ncol=3, fontsize="small")
+               loc="outside lower center", ncol=3, fontsize="small", title=f"detector {drawn.name}",
+               title_fontsize="small")
     (out / "figures").mkdir(exist_ok=True)
     paths = []
     for ext in ("png", "pdf"):

@@ -1035,6 +1035,7 @@ def summarise_scores(s: TrackScores) -> dict[str, Any]:
         "median_track_length": float(np.median(length)) if len(length) else math.nan,
         **_stats(s.error_px),
         "rms_step_px": _stats(s.step_error_px)["rms_px"],
+        "n_tracks_scored": int(scored.sum()),
         "frac_tracks_over_1px": float(np.mean(worst[scored] > OFF_PX)) if scored.any() else math.nan,
         "frac_observations_over_1px": float(np.mean(s.error_px[fin] > OFF_PX)) if fin.any() else math.nan,
         "ms_per_frame": float(1e3 * np.median(times[1:] if len(times) > 1 else times)) if times else math.nan,

@@ -151,7 +151,7 @@ def test_grid_and_lhs_designs():
     ({"parameters": {}}, "parameters"),
     ({"parameters": {"illumination.sun_elevation_deg": {"values": []}}}, "parameters.illumination.sun_elevation_deg"),
     ({"parameters": {"seed": {"values": [1, 2]}}}, "parameters.seed"),
-    ({"score": ["detection", "tracking"]}, "score"),
+    ({"score": ["detection", "trackng"]}, "score"),  # tracking is a score now (issue 14); a typo is not
 ])
 def test_bad_sweep_files_exit_2(tmp_path, capsys, over, needle):
     sw = write_sweep(tmp_path, **over)
