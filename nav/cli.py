@@ -122,7 +122,7 @@ def _sweep(args: argparse.Namespace) -> int:
         raise Interrupted(f"interrupted; the rows scored so far are kept in {args.output}: run the same command "
                           "again to finish the sweep") from None
     kept = res.n_rows - res.scored
-    print(f"{res.path}: {res.n_points} points, {res.n_rows} frames ({res.scored} scored now"
+    print(f"{res.path}: {res.n_points} points, {res.n_rows} rows (frames x detectors; {res.scored} scored now"
           f"{f', {kept} kept from an earlier run' if kept else ''}) in {res.seconds:.1f} s")
     print("wrote " + ", ".join(str(p) for p in res.files))
     return 0
@@ -179,8 +179,10 @@ def add_parsers(sub) -> None:
     w.add_argument("--scheduler", metavar="ADDR", help="Dask: 'local' starts a LocalCluster of --workers processes; "
                    "tcp://host:port uses an existing cluster (workers must see DIR). Default: a local process pool")
     w.add_argument("--max-points", type=int, default=None, metavar="N", help="run only the first N points now")
-    w.add_argument("--force", action="store_true", help="replace the results of another sweep in DIR")
+    w.add_argument("--force", action="store_true", help="replace the results of another sweep in DIR (or remove "
+                   "the rows of detectors, or of a tracker, that this run drops or defines differently)")
     w.add_argument("--no-figures", action="store_true", help="tables only")
     w.add_argument("--frames-only", action="store_true", help="generate the frames and DIR/frames.csv only (to run "
-                   "your own detector on them, then `detector: FOLDER` in the sweep file), score nothing")
+                   "your own detector or tracker on them, then `detector: FOLDER` / `tracker: FOLDER` in the sweep file), "
+                   "score nothing")
     w.set_defaults(func=_sweep)

@@ -174,6 +174,19 @@ def _at_median(rows: list[dict[str, str]], col: str, keys: list[str]) -> list[di
     return [{**r, SNR_X: med[(*(r[k] for k in keys), r.get("detector"))]} for r in rows]
 
 
+def axes_of(rows: list[dict[str, str]], cfg) -> tuple[list[dict[str, str]], str, list[str]]:
+    """(rows, x column, curve columns) of the figures: the sweep's x parameter and one curve per
+    combination of the other parameters and, when the table holds several, per detector;
+    ``x: snr``: each point at the median SNR of its frames (:data:`SNR_X`)."""
+    x = cfg.x_param
+    others = [k for k in cfg.parameters if k != x]
+    if x == "snr":  # a column, not a parameter
+        rows, x, others = _at_median(rows, "snr", list(cfg.parameters)), SNR_X, []
+    if len({r.get("detector", "baseline") for r in rows}) > 1:
+        others = [*others, "detector"]
+    return rows, x, others
+
+
 def sweep_figures(out: str | Path, cfg) -> list[Path]:
     """Write figures (a)-(e) of a sweep folder into ``out/figures`` (PNG + PDF); returns the paths."""
     from matplotlib.figure import Figure
@@ -182,12 +195,7 @@ def sweep_figures(out: str | Path, cfg) -> list[Path]:
     rows = _read(out / "results.csv")
     if not rows:
         return []
-    x = cfg.x_param
-    others = [k for k in cfg.parameters if k != x]
-    if x == "snr":  # a column, not a parameter: each point at the median SNR of its frames
-        rows, x, others = _at_median(rows, "snr", list(cfg.parameters)), SNR_X, []
-    if len({r.get("detector", "baseline") for r in rows}) > 1:  # one curve per detector (and other values)
-        others = [*others, "detector"]
+    rows, x, others = axes_of(rows, cfg)
     fig_dir = out / "figures"
     fig_dir.mkdir(exist_ok=True)
     panels = {
