@@ -10,7 +10,9 @@ and PDF:
 * ``e_execution_time``: detector, matcher and frame-generation time [s];
 * ``f_tracking`` (when tracking is scored): track RMS error [px] (pooled over the frames'
   scored observations), fraction of tracks ever off by more than 1 px (pooled over the
-  scored tracks) and the fraction of tracks alive after one frame (median of the frames).
+  scored tracks) and the fraction of tracks alive after one frame (median of the frames);
+  one curve for all detectors whose rows carry the same tracks (tracking does not depend on
+  the detector unless a variant sets ``nav.tracker``).
 
 The x axis is the sweep's ``x`` parameter (default: the first); every combination of the
 other parameters is one curve, and so is every detector when the sweep scores several.
@@ -158,7 +160,7 @@ def _plot(ax, rows, x: str, others: list[str], metric: str, style: str, name_pre
 
 #: x column of figures against the SNR (``x: snr``) and its axis label.
 SNR_X = "snr_point_median"
-SNR_LABEL = "SNR (mean signal / temporal noise, median of the frames)"
+SNR_LABEL = "SNR (median of the frames)"
 
 
 def _at_median(rows: list[dict[str, str]], col: str, keys: list[str]) -> list[dict[str, str]]:
@@ -185,6 +187,22 @@ def axes_of(rows: list[dict[str, str]], cfg) -> tuple[list[dict[str, str]], str,
     if len({r.get("detector", "baseline") for r in rows}) > 1:
         others = [*others, "detector"]
     return rows, x, others
+
+
+def _tracking_rows(rows: list[dict[str, str]], others: list[str]) -> tuple[list[dict[str, str]], list[str]]:
+    """Rows and curve columns of the tracking figure: the tracks of a frame are the same for
+    every detector (unless a variant sets ``nav.tracker``), so one curve per distinct set of
+    tracking figures: the first detector's rows, plus those of a detector whose differ."""
+    cols = [c for c in rows[0] if c.startswith("track_") and c != "track_ms_per_frame"]
+    by_det: dict[str, dict[tuple, tuple]] = {}
+    for r in rows:
+        by_det.setdefault(r.get("detector", "baseline"), {})[(r["point"], r["frame"])] = tuple(r[c] for c in cols)
+    kept: list[str] = []
+    for d, figs in by_det.items():
+        if not any(by_det[k] == figs for k in kept):
+            kept.append(d)
+    shown = [r for r in rows if r.get("detector", "baseline") in kept]
+    return shown, (others if len(kept) > 1 else [o for o in others if o != "detector"])
 
 
 def sweep_figures(out: str | Path, cfg) -> list[Path]:
@@ -214,15 +232,25 @@ def sweep_figures(out: str | Path, cfg) -> list[Path]:
         metrics = [m for pair in spec for m in pair if m]
         fig = Figure(figsize=(4.2 * len(metrics), 3.6))
         axes = np.atleast_1d(fig.subplots(1, len(metrics)))
+        shown, curve_by = rows, others
+        if name == "f_tracking" and "detector" in others:  # tracking does not depend on the detector
+            shown, curve_by = _tracking_rows(rows, others)
         for ax, m in zip(axes, metrics, strict=True):
-            _plot(ax, rows, x, others, m, "o-")
+            _plot(ax, shown, x, curve_by, m, "o-")
             ax.set_xlabel(SNR_LABEL if x == SNR_X else axis_label(x))
+            if x == SNR_X:
+                from matplotlib.ticker import LogLocator, NullFormatter, ScalarFormatter
+
+                ax.set_xscale("log")
+                ax.xaxis.set_major_locator(LogLocator(base=10, subs=(1.0, 2.0, 5.0)))
+                ax.xaxis.set_major_formatter(ScalarFormatter())
+                ax.xaxis.set_minor_formatter(NullFormatter())
             ax.set_ylabel(METRICS[m][0])
             if m.endswith("rate") or m in ("track_frac_over_1px", "track_alive_after_1"):
                 ax.set_ylim(-0.02, 1.02)
             ax.grid(alpha=0.3)
             ax.legend(fontsize="small", title="95 % bootstrap band", title_fontsize="x-small")
-        fig.suptitle(f"{cfg.name}: {len(rows)} frames, x = {x}", fontsize="medium")
+        fig.suptitle(f"{cfg.name}: {len(rows)} rows, x = {cfg.x_param}", fontsize="medium")
         fig.tight_layout()
         for ext in ("png", "pdf"):
             p = fig_dir / f"{name}.{ext}"
