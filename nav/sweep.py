@@ -12,8 +12,9 @@ point and what to score::
     design: grid                  # grid: every combination; lhs: Latin hypercube of `points`
     frames_per_point: 20
     start_s: [700, 760]           # image time drawn uniformly per frame (the altitude band)
-    score: [detection, matching]  # detection always; matching / fix: match from a perturbed pose
-    detector: baseline            # or a folder of detection files per frame (your detector)
+    score: [detection, matching]  # detection always; matching / fix: match from a perturbed pose;
+                                  # tracking: track an image sequence (track_images)
+    detector: baseline            # or a folder of detection files per frame (your detector), or a list
     seed: 1
 
 What is randomised per frame
@@ -36,6 +37,43 @@ Datasets are keyed by the scenario without its ``nav`` section, so parameters un
 (e.g. the position-knowledge error ``nav.matching.pose_error_m``) reuse the same frames and
 only re-score them.
 
+Several detectors
+-----------------
+``detector`` may be a list: ``baseline``, folders of detection files (as below; the string is
+the detector's name, or ``{name: mine, folder: FOLDER}``) and named baseline variants
+``{name: strict, set: [nav.detector.template_threshold=5]}`` (``nav.*`` overrides of every
+frame's nav section, validated against the scenario schema when the sweep is loaded). The
+frames are generated once and scored once per detector: each row has a ``detector`` column
+and its own file (the baseline's ``points/NNNN/frame_KKKK.json``, another detector's
+``points/NNNN/det-<name>-<hash>/frame_KKKK.json``), a rerun scores only the (point, frame,
+detector) rows missing, ``points.csv`` pools per (point, detector) and the figures draw one
+curve per detector. The detectors are not part of the sweep's hash: adding one to a finished
+folder scores only it; a folder holding rows of a detector that the sweep drops or defines
+differently (another folder or set) is refused unless ``--force``, which removes those rows.
+
+Tracking
+--------
+With ``tracking`` in ``score`` each frame's dataset holds ``track_images`` (>= 2) images from
+the frame's image time at the scenario's ``trajectory.images.frame_rate_hz`` (its key then
+differs from a one-image frame's; a sweep without tracking keeps its keys and hash).
+Detection and matching are scored on the first image; the baseline
+:class:`~lunarsim.nav.tracking.KltTracker` (the frame's ``nav.tracker``) runs over the sequence
+and is scored against the range layer and true poses (:func:`~lunarsim.nav.tracking.track_dataset`):
+``track_*`` columns (tracks, alive after n < track_images frames, median length, RMS / median /
+p95 error [px], fraction of scored tracks ever off by > 1 px, ms per frame). ``points.csv``
+pools the RMS over the scored observations and the fraction over the scored tracks (and gives
+medians of the rest); ``figures/f_tracking`` draws them. Your own tracker: ``tracker:
+<folder>`` with ``<folder>/<dataset key>/tracks.csv`` (:data:`~lunarsim.nav.tracking.TRACK_COLUMNS`,
+frames 0 .. track_images - 1 of the dataset; ``frames.csv`` names each sequence and its
+tracks file); rows scored with one tracker are not resumed with another without ``--force``.
+
+SNR
+---
+Every row has ``snr`` and ``signal_e``: the frame's mean signal electrons over the terrain
+(from its noise-free radiance layer through the sensor model at the recorded exposure) over
+the EMVA 1288 temporal noise (:mod:`lunarsim.nav.snr`); ``points.csv`` has their median.
+``x: snr`` draws the figures against each point's median SNR instead of a parameter.
+
 Your own detector
 -----------------
 ``lunarsim sweep SWEEP.yaml -o DIR --frames-only`` generates every frame and lists them in
@@ -47,10 +85,11 @@ run the sweep again into ``DIR``: the frames are reused and scored with those de
 
 Output folder
 -------------
-``sweep.json`` (the resolved sweep, its points and hash), ``datasets/<key>/`` (the frames,
-``lunarsim generate`` datasets), ``points/NNNN/frame_KKKK.json`` (one scored row each, written
-atomically), ``frames.csv`` (where each frame's image is), ``results.csv`` / ``results.parquet`` (one row per point and frame),
-``points.csv`` (pooled per point). A rerun skips every row already scored (resume); a folder
+``sweep.json`` (the resolved sweep, its points and hash, the detectors and tracker),
+``datasets/<key>/`` (the frames, ``lunarsim generate`` datasets), ``points/NNNN/[det-.../]frame_KKKK.json``
+(one scored row each, written atomically), ``frames.csv`` (where each frame's image is),
+``results.csv`` / ``results.parquet`` (one row per point, frame and detector), ``points.csv``
+(pooled per point and detector). A rerun skips every row already scored (resume); a folder
 of another sweep is refused.
 """
 

@@ -56,6 +56,7 @@ CAPTIONS: dict[str, str] = {
     "c_crater_accuracy": "Crater centre and radius accuracy vs the swept value",
     "d_position_fix": "Position-fix error vs the swept value",
     "e_execution_time": "Execution time vs the swept value",
+    "f_tracking": "Feature-tracking error and track survival vs the swept value",
     "contact_sheet": "Example frames at chosen sweep values (true positives, false alarms, misses)",
     "rates_vs_size": "Detection rates vs crater size",
 }
