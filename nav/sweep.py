@@ -607,11 +607,17 @@ def run_group(task: dict[str, Any]) -> list[dict[str, Any]]:
     if trk is not None and trk["folder"] is not None and not (Path(trk["folder"]) / task["key"] / "tracks.csv").is_file():
         raise InputError(f"tracker = {trk['folder']}: no tracks file for dataset {ds} (see {out / 'frames.csv'}); "
                          f"expected {Path(trk['folder']) / task['key'] / 'tracks.csv'}")
+    import lunarsim.datasets as lds
+
+    from .snr import frame_snr
+
+    d0 = lds.open(ds)
+    snr = frame_snr(d0[0], d0.scenario)  # of the frame: the same for every row and detector
     rows = []
     for r in task["rows"]:
         tracked: dict[str, dict[str, Any]] = {}  # tracker config -> row columns (tracking ignores the detector)
         for name in r["detectors"]:
-            row = _score_row(ds, task, r, name, gen_s, tracked)
+            row = _score_row(ds, task, r, name, gen_s, tracked, snr)
             p = _row_path(out, r["point"], r["frame"], name)
             p.parent.mkdir(parents=True, exist_ok=True)
             _atomic_text(p, json.dumps(row) + "\n")
@@ -628,7 +634,7 @@ def _nav_for(nav_tree: dict[str, Any], sets: Sequence[str]):
 
 
 def _score_row(ds: Path, task: dict[str, Any], r: dict[str, Any], name: str, gen_s: float,
-               tracked: dict[str, dict[str, Any]]) -> dict[str, Any]:
+               tracked: dict[str, dict[str, Any]], snr: dict[str, float]) -> dict[str, Any]:
     """Score one (point, frame) with detector ``name``: detection (and matching) on the first
     image, tracking over the sequence (shared between detectors with one tracker config)."""
     from .evaluate import score_dataset
@@ -637,7 +643,7 @@ def _score_row(ds: Path, task: dict[str, Any], r: dict[str, Any], name: str, gen
     nav = _nav_for(r["nav"], d["set"])
     det = "baseline" if d["folder"] is None else str(Path(d["folder"]) / task["key"])
     res = score_dataset(ds, detector=det, config=nav, match=task["match"], max_frames=1)
-    row = _frame_row(r, res, gen_s, task["key"], match=task["match"], detector=name)
+    row = _frame_row(r, res, gen_s, task["key"], match=task["match"], detector=name, snr=snr)
     trk = task.get("tracking")
     if trk is not None:
         ck = json.dumps(nav.tracker.model_dump(mode="json"), sort_keys=True)
@@ -680,12 +686,10 @@ def _num(v: Any) -> float:
 
 
 def _frame_row(r: dict[str, Any], res: dict[str, Any], gen_s: float, key: str, *, match: bool,
-               detector: str = "baseline") -> dict[str, Any]:
+               detector: str = "baseline", snr: dict[str, float] | None = None) -> dict[str, Any]:
     """One tidy results row (strict setting for detection; identification and fix, NaN when not
-    scored; the frame's SNR, :mod:`lunarsim.nav.snr`)."""
+    scored; ``snr``: the frame's ``snr`` and ``signal_e``, :func:`lunarsim.nav.snr.frame_snr`)."""
     import lunarsim.datasets as lds
-
-    from .snr import frame_snr
 
     fs = res["frames"]["strict"][0]
     ident = res["identification"]["frames"][0].row()
@@ -693,7 +697,7 @@ def _frame_row(r: dict[str, Any], res: dict[str, Any], gen_s: float, key: str, *
     rec = ds[0].record
     row = {"point": r["point"], "frame": r["frame"], "detector": detector, **r["values"], "seed": r["seed"],
            "start_s": r["start_s"], "altitude_m": _num(rec.get("altitude_m")), "exposure_s": _num(rec.get("exposure_s")),
-           **frame_snr(ds[0], ds.scenario),
+           **(snr or {"snr": math.nan, "signal_e": math.nan}),
            **blur_px(rec, ds.scenario.camera), "dataset": key,
            "n_detections": fs.n_detections, "n_labels": fs.n_labels, "tp": fs.tp, "fp": fs.fp, "fn": fs.fn}
     row.update({k: _num(v) for k, v in fs.rates().items()})
