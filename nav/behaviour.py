@@ -709,15 +709,20 @@ def _sun(row: dict) -> float:
 
 
 def read_scored_rows(paths: Sequence[str | Path]) -> list[dict]:
-    """Per-frame rows of scored results: a sweep folder (``results.csv``) or a ``lunarsim
-    score`` folder (``frames.csv``, setting ``strict``; plus the per-frame identification /
+    """Per-frame rows of scored results: a sweep folder (``results.csv``; of a sweep of several
+    detectors the first detector's rows) or a ``lunarsim score`` folder (``frames.csv``, setting ``strict``; plus the per-frame identification /
     fix rows of ``identification.csv``, else the ``summary.json`` identification counts as
     one row)."""
     rows: list[dict] = []
     for p in map(Path, paths):
         if (p / "results.csv").is_file() and (p / "sweep.json").is_file():
             with (p / "results.csv").open(encoding="utf-8") as f:
-                rows += list(csv.DictReader(f))
+                got = list(csv.DictReader(f))
+            names = list(dict.fromkeys(r.get("detector", "baseline") for r in got))
+            if len(names) > 1:  # a sweep of several detectors: fit one, not their mixture
+                log.warning("--fit %s: the sweep scored detectors %s; fitting the first, %r", p, names, names[0])
+                got = [r for r in got if r.get("detector", "baseline") == names[0]]
+            rows += got
         elif (p / "frames.csv").is_file() and (p / "summary.json").is_file():
             with (p / "frames.csv").open(encoding="utf-8") as f:
                 rows += [r for r in csv.DictReader(f) if r.get("setting", "strict") == "strict"]

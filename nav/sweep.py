@@ -614,8 +614,8 @@ def run_group(task: dict[str, Any]) -> list[dict[str, Any]]:
     d0 = lds.open(ds)
     snr = frame_snr(d0[0], d0.scenario)  # of the frame: the same for every row and detector
     rows = []
+    tracked: dict[str, dict[str, Any]] = {}  # tracker config -> columns: the dataset's tracks, whatever the detector
     for r in task["rows"]:
-        tracked: dict[str, dict[str, Any]] = {}  # tracker config -> row columns (tracking ignores the detector)
         for name in r["detectors"]:
             row = _score_row(ds, task, r, name, gen_s, tracked, snr)
             p = _row_path(out, r["point"], r["frame"], name)
@@ -636,7 +636,7 @@ def _nav_for(nav_tree: dict[str, Any], sets: Sequence[str]):
 def _score_row(ds: Path, task: dict[str, Any], r: dict[str, Any], name: str, gen_s: float,
                tracked: dict[str, dict[str, Any]], snr: dict[str, float]) -> dict[str, Any]:
     """Score one (point, frame) with detector ``name``: detection (and matching) on the first
-    image, tracking over the sequence (shared between detectors with one tracker config)."""
+    image, tracking over the sequence (``tracked``: done once per tracker config and dataset)."""
     from .evaluate import score_dataset
 
     d = task["detectors"][name]

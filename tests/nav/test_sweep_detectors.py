@@ -171,3 +171,11 @@ def test_a_folder_detector_beside_the_baseline(tmp_path):
     assert [r["detector"] for r in rs] == ["baseline", "perfect"] * 2
     for r in rs[1::2]:
         assert float(r["detection_rate"]) == 1.0 and float(r["false_detection_rate"]) == 0.0
+
+
+def test_behaviour_fit_reads_one_detector_of_a_sweep(several):
+    from lunarsim.nav.behaviour import read_scored_rows
+
+    _, out = several
+    got = read_scored_rows([out])
+    assert len(got) == 4 and {r["detector"] for r in got} == {"baseline"}  # not the blind variant's misses
