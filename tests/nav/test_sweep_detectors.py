@@ -179,3 +179,27 @@ def test_behaviour_fit_reads_one_detector_of_a_sweep(several):
     _, out = several
     got = read_scored_rows([out])
     assert len(got) == 4 and {r["detector"] for r in got} == {"baseline"}  # not the blind variant's misses
+
+
+def test_a_folder_of_the_one_detector_version_resumes(tmp_path, capsys):
+    """A results folder written before detector lists (sweep.json ``detector: "baseline"``, rows
+    without ``detector`` / ``snr``) resumes as the baseline's: nothing rescored, the tables get
+    the detector column."""
+    import json
+
+    sw = write_sweep(tmp_path, frames_per_point=1, detector="baseline")
+    out = tmp_path / "out"
+    assert main(["sweep", str(sw), "-o", str(out), "--no-figures"]) == 0
+    meta = json.loads((out / "sweep.json").read_text())
+    meta["detector"] = "baseline"
+    meta.pop("tracker")
+    (out / "sweep.json").write_text(json.dumps(meta))
+    for p in (out / "points").rglob("frame_*.json"):
+        row = json.loads(p.read_text())
+        p.write_text(json.dumps({k: v for k, v in row.items() if k not in ("detector", "snr", "signal_e")}))
+    capsys.readouterr()
+    assert main(["sweep", str(sw), "-o", str(out), "--no-figures"]) == 0
+    assert "0 scored now" in capsys.readouterr().out
+    rs = rows(out / "results.csv")
+    assert [r["detector"] for r in rs] == ["baseline", "baseline"] and "snr" not in rs[0]  # kept as scored
+    assert json.loads((out / "sweep.json").read_text())["detector"] == [{"name": "baseline", "kind": "baseline"}]
