@@ -58,8 +58,9 @@ def stages(f, cfg: DetectorConfig, repeat: int) -> None:
         f"scale space ({len(cand)} maxima)": lambda: D.template_candidates(img, sun, cfg, noise=noise),
         f"overlaps ({len(keep)} kept)": lambda: D.suppress_overlaps(cand.u, cand.v, cand.radius, cand.strength),
         "crest profiles": lambda: D.rim_profiles(D.gaussian_blur(img, cfg.rim_smooth_px), c.u, c.v, c.radius, sun, cfg),
-        "confidence": lambda: D.confidence_from_features(D.confidence_features(c, rim, noise, cfg),
-                                                         cfg.confidence_weights),
+        "confidence": lambda: D.confidence_from_features(
+            D.confidence_features(c, rim, D.lobe_means(smooth, c.u, c.v, c.radius, sun), noise, cfg),
+            cfg.confidence_weights),
     }
     for name, fn in parts.items():
         w, _, cpu = timed(fn, repeat)

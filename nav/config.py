@@ -21,7 +21,7 @@ from .montecarlo import MonteCarloConfig
 from .tracking import TrackerConfig
 
 #: number of confidence features of the template detector (``nav.detector.CONFIDENCE_FEATURES``)
-N_CONFIDENCE_FEATURES = 7
+N_CONFIDENCE_FEATURES = 11
 
 
 class MatchThresholds(Section):
@@ -81,12 +81,34 @@ class DetectorConfig(Section):
     centre_shift_gain: float = Field(0.4, ge=0.0, le=2.0)
     """The centre moves along the Sun axis by this times half the difference of the two crest
     radii (corrects the matched filter's lean towards the lit wall)."""
-    confidence_weights: tuple[float, ...] = (-4.761, 2.593, 0.9874, -2.227, 2.106, -0.3683, 0.9537, -1.175)
+    confidence_weights: tuple[float, ...] = (-4.653, -0.3513, 0.137, -3.612, 2.231, -1.701, 2.082,
+                                             -2.563, 2.293, -0.4859, -0.767, 0.3807)
     """Logistic confidence, P(the detection is a crater: a lenient match): intercept and one
     weight per feature of ``nav.detector.CONFIDENCE_FEATURES`` (fitted by
-    benchmarks/fit_detector_confidence.py on the tuning seeds 10 and 11)."""
-    min_confidence: float = Field(0.0, ge=0.0, le=1.0)
-    """Detections below this confidence are dropped."""
+    benchmarks/fit_detector_confidence.py on the tuning frames 5-9 of the sweep frames of
+    benchmarks/detect_sweep_frames.py -- orbit 10-50 km, Sun 2-90 deg over mare and
+    highlands, read noise 1-1000 e- -- and 100 featureless noise frames; 45,266 candidates).
+    Eight numbers (the 7-feature model of earlier versions, stored in older datasets) are
+    read with zero weights for the four lobe features."""
+    min_confidence: float = Field(0.6, ge=0.0, le=1.0)
+    """Operating point: detections below this confidence are dropped (0: every candidate).
+
+    0.6 maximises the strict F1 pooled over the tuning frames of
+    benchmarks/detect_sweep_frames.py (frames 5-9 of each swept value; the reported figures
+    use the other terrain seeds, frames 0-4) -- and with it the pooled quality, F1 / (2 - F1)
+    -- and also the mean of the per-condition strict qualities: F1 0.385 -> 0.418, mean
+    quality 0.252 -> 0.267, FDR 0.62 -> 0.50 at DR 0.389 -> 0.357 (thresholds 0.4-0.7 are
+    within 0.013 in F1; 0.9 loses half the detections). One global threshold on a probability
+    is what the confidence is fitted for; the per-frame rule ``keep_rule = "expected_f1"`` was
+    measured as well and is not better (below)."""
+    keep_rule: str = Field("threshold", pattern="^(threshold|expected_f1)$")
+    """Per-frame operating point (``nav.detector.operating_point``), applied after
+    ``min_confidence``: ``threshold``: nothing more; ``expected_f1``: the k most confident
+    detections maximising the frame's expected F1, 2 sum_{i<=k} p_i / (k + sum_i p_i), with
+    the confidences p taken as probabilities of being a crater. On the tuning frames (see
+    ``min_confidence``) ``expected_f1`` alone gives pooled strict F1 0.403 (mean quality 0.261)
+    against 0.418 (0.267) for the 0.6 threshold, and on top of a threshold >= 0.5 it keeps
+    the same detections."""
 
     # -- preprocessing -------------------------------------------------------------------
     denoise_sigma_px: float = Field(1.0, ge=0.0)
@@ -193,6 +215,18 @@ class DetectorConfig(Section):
     image gradient) or ``pairs`` (orientation histogram of shade->lit object vectors). The sign
     is always chosen by the pairing statistics (the sign giving the cheaper, more numerous
     pairs)."""
+
+    @model_validator(mode="before")
+    @classmethod
+    def _seven_feature_weights(cls, data):
+        """Weights of the 7-feature confidence model (intercept + 7, before the lobe features;
+        stored in the resolved scenario of earlier datasets) get zero weights for the four
+        lobe features: the confidence they meant, unchanged."""
+        if isinstance(data, dict):
+            w = data.get("confidence_weights")
+            if isinstance(w, list | tuple) and len(w) == 8:
+                data = {**data, "confidence_weights": (*w, 0.0, 0.0, 0.0, 0.0)}
+        return data
 
     @model_validator(mode="after")
     def _ranges(self):

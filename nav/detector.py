@@ -1032,12 +1032,60 @@ def rim_profiles(img: np.ndarray, u, v, r, sun: np.ndarray, cfg: DetectorConfig)
     return RimProfile(rs, ra, gsv.astype(np.float64), gav.astype(np.float64))
 
 
+@dataclass
+class Lobes:
+    """Mean log intensity of a candidate's two interior halves and of its surroundings.
+
+    Attributes (K candidates)
+    ----------
+    sun, anti : (K,) float64, interior half on the Sun side / the anti-sun side (0.25-0.65 r,
+        within 60 deg of the Sun axis)
+    ring : (K,) float64, the annulus 1.6-2.0 r around the candidate (all azimuths)
+    """
+
+    sun: np.ndarray
+    anti: np.ndarray
+    ring: np.ndarray
+
+    @property
+    def odd(self) -> np.ndarray:
+        """(anti - sun) / 2: the shading part (a dip's Sun-side wall is dark, its far wall lit)."""
+        return 0.5 * (self.anti - self.sun)
+
+    @property
+    def even(self) -> np.ndarray:
+        """(anti + sun) / 2 - ring: the part symmetric about the centre (albedo: a bright halo
+        or ray, a dark patch; or a cast shadow larger than the lit wall)."""
+        return 0.5 * (self.anti + self.sun) - self.ring
+
+
+def lobe_means(img: np.ndarray, u, v, r, sun: np.ndarray) -> Lobes:
+    """:class:`Lobes` of circles (u, v, r) [px] on a (smoothed) :func:`log_shading` image."""
+    m = np.size(u)
+    if m == 0:
+        z = np.zeros(0)
+        return Lobes(z, z, z)
+    u, v, r = (np.asarray(x, dtype=np.float64) for x in (u, v, r))
+    th = np.linspace(0.0, 2.0 * np.pi, 24, endpoint=False)
+    c, phi = np.cos(th), th + math.atan2(sun[1], sun[0])
+
+    def mean(t, sel):
+        rho = r[:, None] * np.asarray(t)[None, :]
+        uu = u[:, None, None] + rho[:, None, :] * np.cos(phi[sel])[None, :, None]
+        vv = v[:, None, None] + rho[:, None, :] * np.sin(phi[sel])[None, :, None]
+        return _sample(img, vv, uu).reshape(m, -1).mean(axis=1).astype(np.float64)
+
+    inner = (0.25, 0.45, 0.65)
+    return Lobes(mean(inner, c >= 0.5), mean(inner, c <= -0.5), mean((1.6, 2.0), np.ones(th.size, bool)))
+
+
 CONFIDENCE_FEATURES = ("log_strength", "edge_sun", "edge_anti", "edge_balance", "radius_agreement",
-                       "log_radius", "shift")
+                       "log_radius", "shift", "lobe_odd", "lobe_bright", "lobe_dark", "lobe_symmetry")
 assert len(CONFIDENCE_FEATURES) == N_CONFIDENCE_FEATURES  # one definition: the config's count
 
 
-def confidence_features(cand: TemplateCandidates, rim: RimProfile, noise: float, cfg: DetectorConfig) -> np.ndarray:
+def confidence_features(cand: TemplateCandidates, rim: RimProfile, lobes: Lobes, noise: float,
+                        cfg: DetectorConfig) -> np.ndarray:
     """(K, F) float64 features of :data:`CONFIDENCE_FEATURES` for the confidence model.
 
     log_strength: log of the template response [MAD units]; edge_sun, edge_anti: crest edge
@@ -1046,10 +1094,21 @@ def confidence_features(cand: TemplateCandidates, rim: RimProfile, noise: float,
     does); radius_agreement: -|log(crest radius / template radius)| (a crater's crests lie
     where its scale says); log_radius: log of the radius [px]; shift: |crest offset along the
     Sun axis| / radius.
+
+    The lobe features (:func:`lobe_means` at the detected circle) separate shading from
+    albedo. The matched filter is antisymmetric along the Sun axis, so a symmetric bright spot
+    gives no response at its own centre, but a strong one beside it, where the spot takes the
+    place of a lit far wall with nothing dark facing it: on orbit frames (50 km, 113 m pixels)
+    most false candidates sit on the bright haloes and rays of small young craters.
+    lobe_odd: log1p(max(odd, 0) / noise), the shading contrast; lobe_bright, lobe_dark:
+    log1p(max(+-even, 0) / noise), the symmetric brightening / darkening of the interior
+    against its surroundings; lobe_symmetry: min(|even| / |odd|, 5) (a dip's interior is
+    mostly odd).
     """
     gs, ga = np.maximum(rim.g_sun, 0.0), np.maximum(rim.g_anti, 0.0)
     n = max(noise, 1e-6)
     r_edge = cfg.rim_edge_scale * 0.5 * (rim.r_sun + rim.r_anti)
+    odd, even = lobes.odd, lobes.even
     f = np.stack([
         np.log(np.maximum(cand.strength, 1e-6)),
         np.log1p(gs / n), np.log1p(ga / n),
@@ -1057,6 +1116,9 @@ def confidence_features(cand: TemplateCandidates, rim: RimProfile, noise: float,
         -np.abs(np.log(np.maximum(r_edge, 1e-6) / cand.radius)),
         np.log(cand.radius),
         np.abs(0.5 * (rim.r_sun - rim.r_anti)) / cand.radius,
+        np.log1p(np.maximum(odd, 0.0) / n),
+        np.log1p(np.maximum(even, 0.0) / n), np.log1p(np.maximum(-even, 0.0) / n),
+        np.minimum(np.abs(even) / np.maximum(np.abs(odd), 1e-3), 5.0),
     ], 1)  # fmt: skip
     return f
 
@@ -1111,8 +1173,6 @@ def detect_template(image: np.ndarray, sun: np.ndarray | None, cfg: DetectorConf
             (a.r_sun, a.r_anti, a.g_sun, a.g_anti), (rest.r_sun, rest.r_anti, rest.g_sun, rest.g_anti), strict=True)))
     else:
         rim = rim_profiles(smooth, cand.u, cand.v, cand.radius, sun, cfg)
-    feats = confidence_features(cand, rim, noise, cfg)
-    conf = confidence_from_features(feats, cfg.confidence_weights)
     # radius: geometric blend of the scale and the crest estimates; centre: half the crest
     # offset along the Sun axis (the template's centre leans towards the brighter wall)
     r_edge = cfg.rim_edge_scale * 0.5 * (rim.r_sun + rim.r_anti)
@@ -1123,6 +1183,8 @@ def detect_template(image: np.ndarray, sun: np.ndarray | None, cfg: DetectorConf
     shift = np.clip(shift, -0.35 * cand.radius, 0.35 * cand.radius)
     u, v = cand.u + shift * sun[0], cand.v + shift * sun[1]
     ell = np.stack([u, v, radius, radius, np.zeros_like(radius)], 1)
+    feats = confidence_features(cand, rim, lobe_means(smooth, u, v, radius, sun), noise, cfg)
+    conf = confidence_from_features(feats, cfg.confidence_weights)
     return ell, conf, sun, {"candidates": len(keep), "estimated": estimated, "features": feats}
 
 
@@ -1209,11 +1271,12 @@ class BaselineDetector:
             sun = self._estimate_sun(img, extract_objects(shade_m, cfg), extract_objects(lit_m, cfg))[0]
         ell, conf, sun, info = detect_template(image, sun, cfg, pool=self._pool() if cfg.threads > 1 else None)
         d = 2.0 * ell[:, 2]
-        ok = np.all(np.isfinite(ell), axis=1) & (d >= cfg.min_diameter_px) & (conf >= cfg.min_confidence)
+        ok = np.all(np.isfinite(ell), axis=1) & (d >= cfg.min_diameter_px)
         if cfg.max_diameter_px is not None:
             ok &= d <= cfg.max_diameter_px
         ell, conf = ell[ok], conf[ok]
-        keep = _suppress_duplicates(ell, conf)
+        keep = np.flatnonzero(_suppress_duplicates(ell, conf))
+        keep = keep[operating_point(conf[keep], cfg)]
         dets = CraterDetections.from_arrays(*ell[keep].T, confidence=conf[keep])
         self.last = DetectionDiagnostics(sun, not given, 0, 0, info["candidates"], time.perf_counter() - t0)
         log.debug("detect (template): %d candidates, %d detections, %.1f ms", info["candidates"], len(dets),
@@ -1255,6 +1318,21 @@ class BaselineDetector:
         keep = _suppress_duplicates(ell, conf)
         ell, conf = ell[keep], conf[keep]
         return CraterDetections.from_arrays(*ell.T, confidence=conf)
+
+
+def operating_point(confidence: np.ndarray, cfg: DetectorConfig) -> np.ndarray:
+    """(M,) bool: the detections of one frame (after duplicate suppression) that the detector
+    returns, from their confidences: ``confidence >= cfg.min_confidence``, and with
+    ``keep_rule = "expected_f1"`` the k most confident of those, k maximising
+    2 sum_{i<=k} p_i / (k + sum_i p_i) (p sorted decreasing; the numerator is the expected
+    number of craters among the k kept, the denominator estimates kept + craters present)."""
+    conf = np.asarray(confidence, dtype=np.float64)
+    keep = conf >= cfg.min_confidence
+    if cfg.keep_rule == "expected_f1" and keep.any():
+        p = np.sort(conf[keep])[::-1]
+        f1 = 2.0 * np.cumsum(p) / (np.arange(1, p.size + 1) + p.sum())
+        keep &= conf >= p[int(np.argmax(f1))]
+    return keep
 
 
 def _suppress_duplicates(ell: np.ndarray, conf: np.ndarray) -> np.ndarray:
