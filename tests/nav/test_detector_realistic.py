@@ -3,17 +3,25 @@
 Frames from ``nav_render``: the default realistic terrain (mare 3.5 Gyr: degraded craters,
 maturity albedo, roughness, boulders; highlands 3.9 Gyr) rendered with Hapke photometry and
 the EMVA sensor, 256 px, 1000 m nadir, 1.4 m per pixel, terrain seed 3 (the detector was tuned
-on seeds 10 and 11). Scored against the label table (the crests the terrain shows), labels
->= 10 px. The bounds sit between what the template detector measures and what the earlier
-detectors measured on the same frames (in brackets: pairing method; the template untuned,
-i.e. before the crest-correction gain, log zero, noise floor and confidence fit):
+on other seeds: the confidence on frames 5-9 of the sweep frames of
+``benchmarks/detect_sweep_frames.py``). Scored against the label table (the crests the
+terrain shows), labels >= 10 px. Measured with the defaults (11-feature confidence,
+``min_confidence`` 0.6); in brackets every candidate kept (``min_confidence`` 0) and the
+pairing method:
 
-* mare, Sun 20 deg: strict DR 0.36, quality 0.31 (pairs 0.11, 0.09);
-* mare, Sun 65 deg: strict DR 0.32, quality 0.25 (pairs 0.04, 0.03);
-* centre offset along the Sun axis, median over the four frames: -0.03 px (+0.16 px with no
-  crest correction, -0.26 px untuned);
-* confidence AUC over the four frames, craters vs detections matching no crater (lenient):
-  0.81 (pairs 0.57, untuned 0.71); true vs false at the strict setting: 0.78 (0.56, 0.68).
+* mare, Sun 20 deg: strict DR 0.35, FDR 0.30, quality 0.31 (all candidates 0.35 / 0.32 /
+  0.30; pairs quality 0.09);
+* mare, Sun 65 deg: strict DR 0.31, FDR 0.28, quality 0.28 (all candidates 0.32 / 0.49 /
+  0.25; pairs quality 0.03): the operating point removes 27 of 99 detections, 20 false
+  ones (33 -> 13), 6 on don't-care labels and 1 true one (35 -> 34);
+* highlands, Sun 30 / 15 deg: strict DR 0.16 / 0.17, FDR 0.60 / 0.65 (the operating point
+  changes neither: the false detections there are confident);
+* centre offset along the Sun axis, median over the four frames: -0.01 px (+0.16 px with no
+  crest correction);
+* confidence AUC over all candidates of the four frames, craters vs detections matching no
+  crater (lenient): 0.74; true vs false at the strict setting: 0.75. (The 7-feature
+  confidence, fitted on renders like these, gave 0.81 / 0.78 here, but 0.69 on the held-out
+  sweep frames, where the 11-feature one gives 0.84.)
 
 Each test reuses the module's frames (rendered once into pytest's cache, ~30 s; then ~0.1 s).
 """
@@ -76,7 +84,7 @@ def test_default_method_is_the_template():
     assert NavConfig().detector.method == "template"
 
 
-@pytest.mark.parametrize("cond, min_dr, min_quality", [(MARE20, 0.25, 0.20), (MARE65, 0.22, 0.13)])
+@pytest.mark.parametrize("cond, min_dr, min_quality", [(MARE20, 0.30, 0.26), (MARE65, 0.26, 0.23)])
 def test_strict_rates_on_realistic_mare(frames, cond, min_dr, min_quality):
     f = frames[cond]
     assert int((f.labels["visible"] & (f.labels["diameter_px"] >= NAV.min_diameter_px)).sum()) >= 60
@@ -96,27 +104,40 @@ def test_centre_bias_along_sun_is_corrected(frames):
 
 
 def test_confidence_separates_craters_from_relief_dips(frames):
+    every = DetectorConfig(min_confidence=0.0)  # the ranking of all candidates
     pos, neg, spos, sneg = [], [], [], []
     for f in frames.values():
-        d, s = _score(f, DetectorConfig(), "lenient")
+        d, s = _score(f, every, "lenient")
         pos.append(d.confidence[s.det_status == 1])
         neg.append(d.confidence[s.det_status == 0])  # matches no crater at all
-        d, s = _score(f, DetectorConfig(), "strict")
+        d, s = _score(f, every, "strict")
         spos.append(d.confidence[s.det_status == 1])
         sneg.append(d.confidence[s.det_status == 0])
     pos, neg = np.concatenate(pos), np.concatenate(neg)
     assert pos.size >= 50 and neg.size >= 15
-    assert _auc(pos, neg) >= 0.76
-    assert _auc(np.concatenate(spos), np.concatenate(sneg)) >= 0.74
+    assert _auc(pos, neg) >= 0.70
+    assert _auc(np.concatenate(spos), np.concatenate(sneg)) >= 0.70
     assert np.all((pos > 0) & (pos < 1))
+
+
+def test_default_operating_point_cuts_false_detections_under_a_high_sun(frames):
+    # mare, Sun 65 deg: half the detections of all candidates are false at the strict setting
+    f = frames[MARE65]
+    _, s_all = _score(f, DetectorConfig(min_confidence=0.0), "strict")
+    _, s_def = _score(f, DetectorConfig(), "strict")
+    m_all, m_def = summarise([s_all], NAV), summarise([s_def], NAV)
+    assert m_all["false_detection_rate"] >= 0.42, m_all
+    assert m_def["false_detection_rate"] <= 0.36, m_def
+    assert m_def["detection_rate"] >= m_all["detection_rate"] - 0.03
+    assert m_def["quality"] > m_all["quality"]
 
 
 def test_featureless_noise_gets_low_confidence():
     rng = np.random.default_rng(7)
     img = (2000 + rng.normal(0, 40, (256, 256))).astype(np.uint16)
-    d = BaselineDetector().detect(img, DetectionMeta.from_sun_azimuth(0.3))
+    d = BaselineDetector(DetectorConfig(min_confidence=0.0)).detect(img, DetectionMeta.from_sun_azimuth(0.3))
     assert np.all(d.confidence < 0.5), np.sort(d.confidence)[-5:]
-    assert len(BaselineDetector(DetectorConfig(min_confidence=0.5)).detect(img, DetectionMeta.from_sun_azimuth(0.3))) == 0
+    assert len(BaselineDetector().detect(img, DetectionMeta.from_sun_azimuth(0.3))) == 0
 
 
 def test_template_is_invariant_to_dn_gain(frames):
