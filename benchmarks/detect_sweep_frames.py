@@ -222,6 +222,14 @@ def tune(groups: dict, nav: NavConfig, det: BaselineDetector) -> None:
               f"{r['detection_rate']:.3f}  {np.nanmean(list(qs.values())):.3f} {qs[worst]:.3f}  {worst}", flush=True)
 
 
+def _value(text: str):
+    """A --set value: JSON (numbers, lists) where it parses, else the string."""
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError:
+        return text
+
+
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--frames", type=int, nargs="+", default=[0, 1, 2, 3, 4],
@@ -232,11 +240,11 @@ def main(argv=None) -> None:
     p.add_argument("--json", type=Path)
     p.add_argument("--before", type=Path)
     p.add_argument("--tune", action="store_true", help="print the global-threshold table (Sun given)")
-    p.add_argument("--set", nargs="*", default=[], metavar="FIELD=VALUE", help="detector config overrides")
+    p.add_argument("--set", nargs="*", default=[], metavar="FIELD=VALUE", help="detector config overrides (JSON values), e.g. min_confidence=0.8")
     a = p.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
     nav = NavConfig()
-    over = dict(kv.split("=", 1) for kv in a.set)
+    over = {k: _value(v) for k, v in (kv.split("=", 1) for kv in a.set)}
     det = BaselineDetector(nav.detector.model_validate({**nav.detector.model_dump(), **over}))
     # every candidate is detected (and cached) once; the operating point is applied afterwards
     cand = BaselineDetector(det.config.model_copy(update=CANDIDATES))
