@@ -41,6 +41,13 @@ class DetectorConfig(Section):
 
     Intensities are first normalised to [0, 1] by the ``clip_percentiles`` of the frame, so the
     threshold offsets below are fractions of the frame's dynamic range.
+
+    Operating point (template method): every detection carries a confidence, a logistic
+    P(crater) (``confidence_weights``), and the detector returns those at or above
+    ``min_confidence`` (0.6: the threshold maximising strict F1 -- equivalently quality --
+    on tuning frames of all sweep conditions, not on the frames it is reported on; see
+    ``min_confidence``); ``keep_rule`` can add a per-frame rule. Set ``min_confidence = 0``
+    to get every candidate (ranking, AP, refitting).
     """
 
     method: str = Field("template", pattern="^(template|pairs)$")
@@ -80,7 +87,12 @@ class DetectorConfig(Section):
     """Weight of the crest estimate in the radius (geometric mean with the scale estimate)."""
     centre_shift_gain: float = Field(0.4, ge=0.0, le=2.0)
     """The centre moves along the Sun axis by this times half the difference of the two crest
-    radii (corrects the matched filter's lean towards the lit wall)."""
+    radii (corrects the matched filter's lean towards the lit wall). The residual offset along
+    the Sun axis on the sweep frames (benchmarks/detect_sweep_frames.py, lenient matches) is
+    proportional to the radius: ~0 at Sun 18-50 deg, -0.02..-0.06 r at 10 deg, -0.2 r (mare;
+    highlands -0.11 r) at 2 deg, and at 74-82 deg -0.04 r on frames 0-4 but +0.02..+0.07 r on
+    frames 5-6. A larger gain barely moves the 2 deg residual (gain 0.4 / 0.7 / 1.0: -0.16 /
+    -0.14 / -0.12 r on frames 5-6) while it biases 18-50 deg, so it is not corrected here."""
     confidence_weights: tuple[float, ...] = (-4.653, -0.3513, 0.137, -3.612, 2.231, -1.701, 2.082,
                                              -2.563, 2.293, -0.4859, -0.767, 0.3807)
     """Logistic confidence, P(the detection is a crater: a lenient match): intercept and one
@@ -100,7 +112,12 @@ class DetectorConfig(Section):
     quality 0.252 -> 0.267, FDR 0.62 -> 0.50 at DR 0.389 -> 0.357 (thresholds 0.4-0.7 are
     within 0.013 in F1; 0.9 loses half the detections). One global threshold on a probability
     is what the confidence is fitted for; the per-frame rule ``keep_rule = "expected_f1"`` was
-    measured as well and is not better (below)."""
+    measured as well and is not better (below). On the held-out frames 0-4 (39 conditions,
+    Sun given), against every candidate of the 7-feature confidence: pooled strict DR 0.40 ->
+    0.37, FDR 0.61 -> 0.48, quality 0.25 -> 0.28, lenient FDR 0.25 -> 0.11 (the 7-feature
+    confidence at 0.6: FDR 0.56, quality 0.26); orbit 50 km: 725 -> 201 detections per frame,
+    strict FDR 0.98 -> 0.88 (most of the rest lie on labelled craters below 10 px, don't
+    care); mare Sun 66 deg 0.68 -> 0.54; highlands Sun 2 deg 0.93 -> 0.87."""
     keep_rule: str = Field("threshold", pattern="^(threshold|expected_f1)$")
     """Per-frame operating point (``nav.detector.operating_point``), applied after
     ``min_confidence``: ``threshold``: nothing more; ``expected_f1``: the k most confident

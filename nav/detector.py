@@ -6,8 +6,10 @@ the log image, s the Sun direction -- searched over position and scale, each sca
 in units of its texture (or of the pixel noise where the texture is weaker); the rim crests
 along the Sun axis then refine the radius and move the centre (the filter leans towards the
 lit wall); a logistic confidence (P(crater), fitted on realistic renders by
-``benchmarks/fit_detector_confidence.py``) scores each detection. Without a given Sun
-direction the axis and sign come from the pairing statistics below.
+``benchmarks/fit_detector_confidence.py``; its lobe features tell shading from albedo spots,
+:func:`confidence_features`) scores each detection, and :func:`operating_point` keeps those
+at or above ``min_confidence``. Without a given Sun direction the axis and sign come from the
+pairing statistics below.
 
 ``method = "pairs"``: the original baseline, kept selectable. The algorithm of Simard
 Bilodeau's thesis (ch. 5; Simard Bilodeau, Clerc, Drai & de Lafontaine, IFAC 2014), itself
