@@ -52,13 +52,19 @@ from lunarsim.nav.detector import BaselineDetector, operating_point  # noqa: E40
 from lunarsim.nav.evaluate import frame_meta  # noqa: E402
 from lunarsim.nav.scoring import CraterLabels, rates, score_frame  # noqa: E402
 
+#: Where the sweep folders are: ``$LUNARSIM_SWEEPS`` (default /tmp). Make them with
+#: ``lunarsim sweep configs/sweeps/<file> -o $LUNARSIM_SWEEPS/<folder> --workers 2`` for
+#: position_knowledge.yaml -> sw_position_knowledge, sun_elevation.yaml -> sweep_sun_main,
+#: sun_elevation_highlands.yaml -> sweep_sun_high, viewing_angle.yaml (frames_per_point=5)
+#: -> sw_viewing_angle5, image_noise.yaml -> sw_image_noise; a missing folder is skipped.
+SWEEP_ROOT = os.environ.get("LUNARSIM_SWEEPS", "/tmp")
 #: name -> (sweep folder, swept column of frames.csv, short label of the value)
 SWEEPS = {
-    "orbit_mare": ("/tmp/sw_position_knowledge", "trajectory.motion.altitude_km", "alt_km"),
-    "sun_mare": ("/tmp/sweep_sun_main", "illumination.sun_elevation_deg", "sun_deg"),
-    "sun_highlands": ("/tmp/sweep_sun_high", "illumination.sun_elevation_deg", "sun_deg"),
-    "off_nadir": ("/tmp/sw_viewing_angle5", "trajectory.attitude.off_nadir_deg", "off_deg"),
-    "read_noise": ("/tmp/sw_image_noise", "camera.sensor.read_noise_e", "noise_e"),
+    "orbit_mare": (f"{SWEEP_ROOT}/sw_position_knowledge", "trajectory.motion.altitude_km", "alt_km"),
+    "sun_mare": (f"{SWEEP_ROOT}/sweep_sun_main", "illumination.sun_elevation_deg", "sun_deg"),
+    "sun_highlands": (f"{SWEEP_ROOT}/sweep_sun_high", "illumination.sun_elevation_deg", "sun_deg"),
+    "off_nadir": (f"{SWEEP_ROOT}/sw_viewing_angle5", "trajectory.attitude.off_nadir_deg", "off_deg"),
+    "read_noise": (f"{SWEEP_ROOT}/sw_image_noise", "camera.sensor.read_noise_e", "noise_e"),
 }
 TUNE_POINTS = (*(("threshold", t) for t in (0.0, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9)),
                *(("expected_f1", t) for t in (0.0, 0.4, 0.5, 0.6)))
