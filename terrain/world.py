@@ -377,7 +377,7 @@ class World:
         return float(ext[0]), float(ext[1]), nx, ny
 
     def patch(self, center: ArrayLike, extent_m: float | tuple[float, float], resolution_m: float, *,
-              population: Population | None = None) -> HeightPatch:
+              population: Population | None = None, offset_m: tuple[float, float] | None = None) -> HeightPatch:
         """Heights on a regular grid of the site frame at ``center``.
 
         Parameters
@@ -391,16 +391,20 @@ class World:
         population : Population, optional
             Craters to stamp instead of the world's own (e.g. a user's list from
             :meth:`make_population`); resolved (overprinting, degradation) the same way.
+        offset_m : (2,) float, optional
+            Centre of the grid (east, north) [m] in the site frame at ``center`` (default: its
+            origin): the nodes are ``offset + (i - (n - 1) / 2) resolution_m``, so grids of
+            one site frame on one lattice share their nodes (the windows of a clipmap).
         """
         self._ready()
-        return self._build_patch(center, extent_m, resolution_m, population=population)
+        return self._build_patch(center, extent_m, resolution_m, population=population, offset_m=offset_m)
 
     def crater_patch(self, center: ArrayLike, extent_m: float | tuple[float, float], resolution_m: float) -> HeightPatch:
         """:meth:`patch` of the crater layer alone (no relief, DEM or boulders)."""
         return self._build_patch(center, extent_m, resolution_m, relief=False)
 
     def _build_patch(self, center, extent_m, resolution_m, *, relief: bool = True,
-                     population: Population | None = None) -> HeightPatch:
+                     population: Population | None = None, offset_m=None) -> HeightPatch:
         """The patch (``relief=False``: the crater layer alone, without a catalog)."""
         _, _, nx, ny = self._check_patch_args(extent_m, resolution_m)
         res = float(resolution_m)
@@ -408,6 +412,12 @@ class World:
         site = SiteFrame.at_latlon(lat, lon, body=self.body)
         x = (np.arange(nx) - (nx - 1) / 2) * res
         y = (np.arange(ny) - (ny - 1) / 2) * res
+        if offset_m is not None:
+            off = np.asarray(offset_m, dtype=np.float64).reshape(-1)
+            if off.size != 2 or not np.all(np.isfinite(off)) or np.abs(off).max() > 0.25 * np.pi * self.radius_m:
+                raise InputError(f"offset_m = {offset_m!r}: expected finite (east, north) metres within an "
+                                 f"eighth of a circumference ({0.25 * np.pi * self.radius_m:.4g} m)")
+            x, y = x + off[0], y + off[1]
         xy_of = SiteGridMap(self.map, site.origin_pf, site.pf_from_site.as_matrix())
         h = self.relief.on_grid(xy_of, x, y, res, self._dem_res()) if relief else np.zeros((ny, nx))
         if self.dem is not None and relief:

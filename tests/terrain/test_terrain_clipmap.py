@@ -9,8 +9,17 @@ import pytest
 
 from lunarsim.errors import InputError
 from lunarsim.frames import MOON, SiteFrame
-from lunarsim.terrain import CraterCatalog, HeightPatch
-from lunarsim.terrain.clipmap import Clipmap, build_clipmap, levels_for, view_reach
+from lunarsim.terrain import CraterCatalog, HeightPatch, clipmap
+from lunarsim.terrain.clipmap import (
+    HORIZON_RELIEF_M,
+    Clipmap,
+    build_clipmap,
+    build_windowed,
+    check_windows,
+    frustum_windows,
+    levels_for,
+    view_reach,
+)
 
 
 def _surface(x, y):
@@ -125,3 +134,111 @@ def test_view_reach_is_the_horizon_for_a_horizontal_ray():
     horizon = r * math.acos(r / (r + h))
     assert not hit[2]
     assert reach == pytest.approx(horizon + math.sqrt(2 * r * 500.0), rel=1e-9)
+
+
+# ---------------------------------------------------------------- frustum-fitted windows
+
+
+def _view(site, altitude_m, off_nadir_deg, n=17, fov_deg=50.0, width_px=64):
+    """Camera position (pf) over the site origin's ground, tilted north by off_nadir_deg
+    towards the origin, and the rays (pf) of an n x n grid over a square image."""
+    th = math.radians(off_nadir_deg)
+    f = 0.5 * width_px / math.tan(math.radians(0.5 * fov_deg))
+    z = np.array([0.0, math.sin(th), -math.cos(th)])  # boresight, site ENU
+    x = np.array([1.0, 0.0, 0.0])
+    y = np.cross(z, x)
+    u, v = np.meshgrid(np.linspace(-0.5 * width_px, 0.5 * width_px, n), np.linspace(-0.5 * width_px, 0.5 * width_px, n))
+    d = u.reshape(-1, 1) * x + v.reshape(-1, 1) * y + f * z
+    cam_site = np.array([0.0, -altitude_m * math.tan(th), altitude_m])
+    return site.to_pf(cam_site[None])[0], site.vector_to_pf(d).reshape(n, n, 3), f
+
+
+def _finest_level(windows, res, xy):
+    """Index of the finest window holding each point (len(windows) where none does)."""
+    k_of = np.full(len(xy), len(windows))
+    for k in range(len(windows) - 1, -1, -1):
+        i0, i1, j0, j1 = windows[k]
+        r = res * 2**k
+        inside = (xy[:, 0] >= j0 * r) & (xy[:, 0] <= j1 * r) & (xy[:, 1] >= i0 * r) & (xy[:, 1] <= i1 * r)
+        k_of[inside] = k
+    return k_of
+
+
+@pytest.mark.parametrize("off_nadir_deg", [0.0, 45.0, 60.0])
+def test_frustum_windows_cover_the_view_with_cells_at_most_the_stated_pixels(off_nadir_deg):
+    # Fitted on a 17 x 17 grid of rays, checked on a 101 x 101 grid: every ground point the
+    # image sees (sphere at the site level, and +-relief: where a ray may meet the terrain) is
+    # in a window whose cell is at most max_cell_px pixels at its slant range, the nearest one
+    # in the finest level (the near field keeps the patch cell), all within the region.
+    site = SiteFrame.at_latlon(0.2, 0.3)
+    R, h, mcp, relief = MOON.radius_m, 2000.0, 1.5, 150.0
+    cam, rays, f = _view(site, h, off_nadir_deg)
+    _, dense, _ = _view(site, h, off_nadir_deg, n=101)
+    center = site.origin_pf
+    res = 2.0 ** math.floor(math.log2(h / math.cos(math.radians(off_nadir_deg)) / f))
+    windows, region = frustum_windows(cam[None], rays[None], center, R, res, f, max_cell_px=mcp, relief_m=relief)
+    check_windows(windows)
+    d = dense.reshape(-1, 3) / np.linalg.norm(dense.reshape(-1, 3), axis=1, keepdims=True)
+    for rad in (R - relief, R, R + relief):
+        b = d @ cam
+        t = -b - np.sqrt(b * b - (cam @ cam - rad**2))
+        p = cam + t[:, None] * d
+        xy = site.from_pf(p / np.linalg.norm(p, axis=1, keepdims=True) * R)[:, :2]
+        k = _finest_level(windows, res, xy)
+        assert (k < len(windows)).all(), f"{np.count_nonzero(k == len(windows))} ground points in no window"
+        cell = res * 2.0**k
+        assert (cell <= mcp * t / f * (1 + 1e-9)).all(), f"cell / pixel footprint up to {np.max(cell * f / t):.3f}"
+        assert k[np.argmin(t)] == 0
+        assert (clipmap._outside(xy, region) <= 1e-6 * t).all()
+    # a coarser level only where the finer cell is not needed: not one level per octave of range
+    assert len(windows) <= 2 + math.ceil(math.log2(np.max(t) / np.min(t)))
+
+
+def test_frustum_windows_of_a_near_horizon_view_reach_past_the_horizon():
+    # 80 deg off-nadir with a 50 deg field: the top of the image sees the sky; the coarsest
+    # window reaches the horizon plus sqrt(2 R far_relief) (view_reach) along the view, and
+    # not much further.
+    site = SiteFrame.at_latlon(0.2, 0.3)
+    R, h = MOON.radius_m, 2000.0
+    cam, rays, f = _view(site, h, 80.0)
+    windows, region = frustum_windows(cam[None], rays[None], site.origin_pf, R, 8.0, f, max_cell_px=1.5)
+    reach, hit = view_reach(cam, rays.reshape(-1, 3), site.origin_pf, R)
+    assert not hit.all()
+    i0, i1, j0, j1 = windows[-1]
+    north_m = i1 * 8.0 * 2 ** (len(windows) - 1)
+    cam_north = site.from_pf(cam[None])[0, 1]
+    horizon = R * math.acos(R / (R + h)) + math.sqrt(2 * R * HORIZON_RELIEF_M)
+    assert north_m >= cam_north + 0.999 * horizon
+    assert north_m - cam_north <= horizon + 3 * 8.0 * 2 ** (len(windows) - 1) + 1.0  # pad: 2 cells + rounding
+
+
+def test_windowed_clipmap_mesh_is_conforming_and_has_no_hole_in_its_region():
+    # Off-centre windows, meshed only near a triangular region: every edge is shared by two
+    # triangles except on the boundary, and no boundary edge lies in the region (no crack, no
+    # hole where the views look); the kept vertices are the ones the triangles use.
+    class W:
+        def patch(self, center, extent, res, offset_m=(0.0, 0.0)):
+            ex, ey = np.broadcast_to(np.asarray(extent, dtype=float), (2,))
+            nx, ny = round(ex / res) + 1, round(ey / res) + 1
+            x = offset_m[0] + (np.arange(nx) - (nx - 1) / 2) * res
+            y = offset_m[1] + (np.arange(ny) - (ny - 1) / 2) * res
+            hgt = _surface(x[None, :], y[:, None]) + 0.01 * res
+            return HeightPatch(hgt.astype(np.float32), x, y, res, SiteFrame.at_latlon(0, 0), np.zeros(0, np.int64),
+                               catalog=CraterCatalog.empty(), albedo=np.ones(hgt.shape, np.float32))
+
+    windows = [(-4, 20, -6, 6), (-4, 12, -6, 6), (-4, 8, -4, 4)]
+    region = np.array([[0.0, -6.0], [16.0, 50.0], [-16.0, 50.0]])  # inside the coarsest window
+    clip = build_windowed(W(), (0.0, 0.0), 2.0, windows, region_site=region, region_margin_m=4.0)
+    m = clip.to_mesh()
+    v, f = m.vertices, np.asarray(m.faces, dtype=np.int64)
+    full = Clipmap(clip.levels).to_mesh()
+    assert 0 < len(f) < len(full.faces)
+    assert len(np.unique(np.round(v[:, :2], 6), axis=0)) == len(v) == len(np.unique(f)) == len(clip.albedo)
+    u, c = _edges(f)
+    assert set(np.unique(c)) <= {1, 2}
+    mid = v[u[c == 1]][..., :2].mean(axis=1)
+    assert (clipmap._outside(mid, region) > 4.0).all()
+    e1, e2 = v[f[:, 1], :2] - v[f[:, 0], :2], v[f[:, 2], :2] - v[f[:, 0], :2]
+    assert (0.5 * (e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]) > 0).all()
+    with pytest.raises(InputError, match="windows"):
+        build_windowed(W(), (0.0, 0.0), 2.0, [(-4, 20, -6, 6), (-2, 10, -3, 3)])  # does not hold the finer
