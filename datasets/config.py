@@ -423,13 +423,20 @@ class PatchScheduleConfig(Section):
     """Single patches: rays above the horizon are clipped at this many times the boresight
     range (a clipmap reaches the horizon instead)."""
     lod: Literal["auto", "patch", "clipmap"] = "auto"
-    """Terrain of a frame: one patch; a clipmap (lunarsim.terrain.clipmap: the patch cell at the
-    boresight's ground point as the finest level, ``clipmap_cells`` across, the cell doubling
-    per level out to the farthest ground the image border sees, the horizon included); auto: a
-    clipmap for oblique views (slant ranges across the image border differ by more than
-    ``clipmap_range_ratio``, or part of it sees the sky), else a patch."""
+    """Terrain of a frame: one patch; a clipmap (lunarsim.terrain.clipmap: nested levels, the
+    patch cell at the boresight's ground point doubling per level, each level a window fitted
+    to the ground the frame sees at that cell: terrain.clipmap.frustum_windows, the horizon
+    included); auto: a clipmap for oblique views (slant ranges across the image border differ
+    by more than ``clipmap_range_ratio``, or part of it sees the sky), else a patch."""
     clipmap_cells: int = Field(1024, ge=16, le=8192)
-    """Cells across each clipmap level (a multiple of 4)."""
+    """Widest clipmap level but the coarsest [cells] (a multiple of 4): a finer level's window
+    is cut on its side away from the camera to this (the next level covers the rest)."""
+    clipmap_cell_factor: float = Field(1.5, gt=0.0, le=8.0)
+    """Clipmap levels: wherever the frame sees the terrain its cell is at most this many times
+    ``resolution_factor`` x the pixel footprint there (slant range / focal length: a cell
+    projects to at most resolution_factor x clipmap_cell_factor pixels, unless clipmap_cells
+    cuts a level); the finest level keeps the patch cell (rounded down: at most
+    resolution_factor x the footprint at the boresight)."""
     clipmap_range_ratio: float = Field(2.0, gt=1.0)
     """auto: longest / shortest slant range to the ground across the image border beyond which
     a frame gets a clipmap."""

@@ -15,10 +15,13 @@ image time ``t_k`` (:func:`~lunarsim.datasets.trajectory.image_times`):
    exceed ``max_cells``), reused while it covers the footprint at the same level, else a new
    one is centred on the footprint. An oblique frame (``patches.lod``: slant ranges across
    the image border differ by more than ``clipmap_range_ratio``, or the border sees the sky)
-   gets a clipmap (:mod:`lunarsim.terrain.clipmap`): that cell at the boresight's ground
-   point, ``clipmap_cells`` across, the cell doubling per level out to the farthest ground
-   the border sees (to the horizon and the relief beyond it), reused while the boresight
-   stays in the central half of its finest level and the view within its coarsest;
+   gets a clipmap (:mod:`lunarsim.terrain.clipmap`) centred on the boresight's ground point:
+   that cell doubling per level, each level a window fitted to the ground the frame sees
+   (both poses, a grid of image rays) where its cell is fine enough
+   (:func:`~lunarsim.terrain.clipmap.frustum_windows`: at most ``clipmap_cell_factor`` x
+   ``resolution_factor`` x the pixel footprint), the coarsest out to the farthest ground the
+   image sees (to the horizon and the relief beyond it); reused while its windows hold the
+   windows a frame needs;
 4. the patch (from the deterministic :class:`~lunarsim.terrain.World`) is rendered with the
    Sun fixed in the planet-fixed frame (the illumination section, at the terrain site);
 5. the sensor turns radiance into DN (temporal noise seeded by frame index; auto-exposure
@@ -72,6 +75,11 @@ log = logging.getLogger(__name__)
 
 #: Image border samples used for the footprint (per side, corners included).
 _BORDER_SAMPLES = 9
+#: Image rays (per side of a grid over the image) the clipmap windows are fitted to.
+_GRID_SAMPLES = 17
+#: Ground beyond what a frame sees that its clipmap's coarsest level covers on every side [m]
+#: (terrain that may shade the view: 150 m of relief at 8.5 deg of Sun elevation).
+CLIPMAP_MARGIN_M = 1000.0
 #: Peak memory of a frame: this many bytes per pixel (sensor maps, render and ground-truth
 #: buffers, layers; measured: +312 MiB from 512^2 to 1024^2, all layers) on top of
 #: FRAME_BASE_BYTES (interpreter, renderer, terrain patch).
@@ -118,30 +126,51 @@ def available_memory_bytes() -> int | None:
 
 @dataclass(frozen=True)
 class PatchSpec:
-    """One terrain patch of the schedule: a single patch (``levels`` 1) or a clipmap whose
-    finest level is ``extent_m`` x ``resolution_m`` (``levels`` of ``cells`` cells, the cell
-    doubling per level)."""
+    """One terrain patch of the schedule: a single patch (``levels`` 1, ``extent_m`` x
+    ``resolution_m``) or a clipmap of ``windows`` (one per level, finest first: node ranges of
+    the level's lattice, :data:`lunarsim.terrain.clipmap.Window`; the cell ``resolution_m``
+    doubling per level; ``extent_m``: the finest level's wider side), meshed only within
+    CLIPMAP_MARGIN_M of ``region_site`` (the ground its frames see, site polygon)."""
 
     index: int
     center_pf: tuple[float, float, float]
     extent_m: float
     resolution_m: float
     levels: int = 1
-    cells: int = 0
+    windows: tuple[tuple[int, int, int, int], ...] | None = None
+    region_site: tuple[tuple[float, float], ...] | None = None
 
     @property
     def side_m(self) -> float:
-        """Side of the whole terrain (the coarsest level) [m]."""
-        return self.extent_m * 2 ** (self.levels - 1)
+        """Wider side of the whole terrain (the coarsest level) [m]."""
+        if self.windows is None:
+            return self.extent_m * 2 ** (self.levels - 1)
+        i0, i1, j0, j1 = self.windows[-1]
+        return max(i1 - i0, j1 - j0) * self.resolution_m * 2 ** (len(self.windows) - 1)
+
+    def level_regions(self) -> list[tuple[NDArray[np.float64], float]]:
+        """Per level (finest first): centre (3,) planet-fixed [m] and radius [m] of a circle
+        holding it."""
+        center = np.asarray(self.center_pf, dtype=np.float64)
+        if self.windows is None:
+            return [(center, self.extent_m * 2**k / math.sqrt(2.0)) for k in range(self.levels)]
+        site = SiteFrame.at_pf(center)
+        out = []
+        for k, (i0, i1, j0, j1) in enumerate(self.windows):
+            r = self.resolution_m * 2**k
+            c = site.to_pf(np.array([0.5 * (j0 + j1) * r, 0.5 * (i0 + i1) * r, 0.0]))
+            out.append((_unit(c) * np.linalg.norm(center), 0.5 * math.hypot(j1 - j0, i1 - i0) * r))
+        return out
 
     def build(self, world):
         """The patch (HeightPatch) or clipmap (Clipmap) of this spec."""
         center = np.asarray(self.center_pf)
-        if self.levels == 1:
+        if self.windows is None:
             return world.patch(center, self.extent_m, self.resolution_m)
-        from lunarsim.terrain.clipmap import build_clipmap
+        from lunarsim.terrain.clipmap import build_windowed
 
-        return build_clipmap(world, center, self.resolution_m, self.cells, self.side_m)
+        return build_windowed(world, center, self.resolution_m, list(self.windows), region_site=self.region_site,
+                              region_margin_m=CLIPMAP_MARGIN_M)
 
 
 @dataclass(frozen=True)
@@ -173,6 +202,12 @@ def border_pixels(width: int, height: int, n: int = _BORDER_SAMPLES) -> NDArray[
            np.column_stack([np.full(n, -0.5), v]), np.column_stack([np.full(n, width - 0.5), v]),
            [[(width - 1) / 2, (height - 1) / 2]]]  # fmt: skip
     return np.concatenate([np.asarray(p, dtype=np.float64) for p in pts])
+
+
+def grid_pixels(width: int, height: int, n: int = _GRID_SAMPLES) -> NDArray[np.float64]:
+    """An n x n grid of pixel positions over the image, its outer pixel edges included."""
+    u, v = np.meshgrid(np.linspace(-0.5, width - 0.5, n), np.linspace(-0.5, height - 0.5, n))
+    return np.column_stack([u.ravel(), v.ravel()])
 
 
 def ground_points(
@@ -416,10 +451,9 @@ def _sequence_catalog(scenario, plan):
     parts = []
     for spec in (plan["patches"][i] for i in sorted({f.patch for f in frames})):
         g = min(f.ground_pixel_m for f in frames if f.patch == spec.index)
-        for k in range(spec.levels):  # a clipmap level k is seen with pixels ~2^k coarser
+        for k, (c, radius) in enumerate(spec.level_regions()):  # a level k is seen with pixels ~2^k coarser
             d_min = max(scenario.render.label_min_diameter_px * g * 2**k, scenario.terrain.craters.d_min_m)
-            parts.append(world.catalog(np.asarray(spec.center_pf), spec.extent_m * 2**k / math.sqrt(2.0),
-                                       min_diameter_m=d_min))  # fmt: skip
+            parts.append(world.catalog(c, radius, min_diameter_m=d_min))
     cat = CraterCatalog.concatenate(parts)
     _, first = np.unique(np.asarray(cat.id), return_index=True)
     return cat.subset(first)  # sorted by id
@@ -512,18 +546,21 @@ def _check_above_ground(scenario, traj, times, radius_m: float) -> None:
 
 def _schedule(scenario, traj, times, camera, radius_m: float):
     """Footprints and the greedy, deterministic patch schedule (module docstring, step 3)."""
-    from lunarsim.terrain.clipmap import levels_for, view_reach
+    from lunarsim.terrain.clipmap import frustum_windows
 
     cfg = scenario.output.patches
     expo = scenario.max_exposure_s
     pix = border_pixels(camera.width, camera.height)
     rays_cam = camera.unproject(pix)
+    g_n = _GRID_SAMPLES
+    grid_cam = camera.unproject(grid_pixels(camera.width, camera.height, g_n))
+    focal = max(camera.fx, camera.fy)
     pos, rot = traj.camera_pose(np.concatenate([times, times + expo]))
     n = len(times)
     frames: list[FramePlan] = []
     patches: list[PatchSpec] = []
     finest = 2.0 ** math.ceil(math.log2(cfg.min_resolution_m))
-    for k in range(n):
+    def footprint(k):  # ground through the border (both poses), the frame's cell, oblique?
         pts, ranges, slant, missed = [], [], [], False
         for j in (k, k + n):
             dirs = rot[j].apply(rays_cam)
@@ -543,33 +580,70 @@ def _schedule(scenario, traj, times, camera, radius_m: float):
         g = min(ranges) / max(camera.fx, camera.fy)
         res = max(2.0 ** math.floor(math.log2(max(g * cfg.resolution_factor, 1e-9))), finest)
         oblique = missed or (slant.size > 0 and slant.max() > cfg.clipmap_range_ratio * slant.min())
+        return pts, g, res, cfg.lod == "clipmap" or (cfg.lod == "auto" and oblique), bore_pf
+
+    cells = min(cfg.clipmap_cells, 4 * ((cfg.max_cells - 1) // 4))
+
+    def windows(c, k, res):  # clipmap windows (and region) of frame k around centre c
+        return frustum_windows(pos[[k, k + n]], [rot[j].apply(grid_cam).reshape(g_n, g_n, 3) for j in (k, k + n)],
+                               c, radius_m, res, focal, max_cell_px=cfg.resolution_factor * cfg.clipmap_cell_factor,
+                               margin_m=CLIPMAP_MARGIN_M, max_side_cells=cells)
+
+    feet = [footprint(k) for k in range(n)]
+    for k in range(n):
+        pts, g, res, use_clipmap, bore_pf = feet[k]
         spec = patches[-1] if patches else None
-        if cfg.lod == "clipmap" or (cfg.lod == "auto" and oblique):
+        if use_clipmap:
             # centred on the boresight's ground point (the nearest ground seen when it misses)
             center = bore_pf if bore_pf is not None else pts[int(np.argmin(np.linalg.norm(pts - pos[k], axis=1)))]
             center = _unit(center) * radius_m
             radius = float(np.max(np.linalg.norm(pts - center, axis=1)))
-
-            def reach(c, k=k):
-                return max(view_reach(pos[j], rot[j].apply(rays_cam), c, radius_m)[0] for j in (k, k + n))
-
-            cells = min(cfg.clipmap_cells, 4 * ((cfg.max_cells - 1) // 4))
-            if (spec is None or spec.levels == 1 or spec.resolution_m != res or spec.cells != cells
-                    or not _covers(spec, center[None], half=0.25)
-                    or reach(np.asarray(spec.center_pf)) * cfg.margin > 0.5 * spec.side_m):
-                levels = levels_for(reach(center) * cfg.margin, res, cells)
-                spec = PatchSpec(len(patches), tuple(center.tolist()), cells * res, res, levels, cells)
+            if (spec is None or spec.windows is None or spec.resolution_m != res
+                    or not _holds(spec, *windows(np.asarray(spec.center_pf), k, res))):
+                w, region = _lookahead(k, center, res, feet, windows, cfg.margin**2)
+                i0, i1, j0, j1 = w[0]
+                spec = PatchSpec(len(patches), tuple(center.tolist()), max(i1 - i0, j1 - j0) * res, res, len(w),
+                                 tuple(w), None if region is None else tuple(map(tuple, region.tolist())))
                 patches.append(spec)
         else:
             center = _unit(pts.mean(axis=0)) * radius_m
             radius = float(np.max(np.linalg.norm(pts - center, axis=1)))
             extent = 2.0 * radius * cfg.margin
             level = _level(res, extent, cfg)  # the cell this frame's own patch would have
-            if spec is None or spec.levels != 1 or spec.resolution_m != level or not _covers(spec, pts):
+            if spec is None or spec.windows is not None or spec.resolution_m != level or not _covers(spec, pts):
                 spec = PatchSpec(len(patches), tuple(center.tolist()), extent, level)
                 patches.append(spec)
         frames.append(FramePlan(float(times[k]), expo, center, radius, g, spec.index))
     return frames, patches
+
+
+def _nodes(windows) -> int:
+    return sum((i1 - i0 + 1) * (j1 - j0 + 1) for i0, i1, j0, j1 in windows)
+
+
+def _lookahead(k: int, center, res: float, feet, windows, budget: float):
+    """Windows and region of a new clipmap at frame k: frame k's, grown to hold the next
+    frames' (same cell and levels) while its nodes stay within ``budget`` x frame k's own, so
+    that those frames reuse it."""
+    from lunarsim.terrain.clipmap import _hull
+
+    w, region = windows(center, k, res)
+    limit = budget * _nodes(w)
+    pts = [] if region is None else [region]
+    for j in range(k + 1, len(feet)):
+        if not feet[j][3] or feet[j][2] != res:
+            break
+        wj, rj = windows(center, j, res)
+        if len(wj) != len(w) or rj is None or region is None:
+            break
+        union = [(min(a[0], b[0]), max(a[1], b[1]), min(a[2], b[2]), max(a[3], b[3])) for a, b in zip(w, wj, strict=True)]
+        if _nodes(union) > limit:
+            break
+        w = union
+        pts.append(rj)
+    if len(pts) > 1:
+        region = _hull(np.concatenate(pts))
+    return w, region
 
 
 def _level(res: float, extent: float, cfg) -> float:
@@ -577,6 +651,20 @@ def _level(res: float, extent: float, cfg) -> float:
     while extent / res + 1 > cfg.max_cells:
         res *= 2.0
     return res
+
+
+def _holds(spec: PatchSpec, need, region) -> bool:
+    """Whether a clipmap spec holds the windows ``need`` level by level and the ground
+    ``region`` (site polygon of its centre) a frame sees."""
+    from lunarsim.terrain.clipmap import _outside
+
+    have = spec.windows
+    if len(have) != len(need) or not all(a[0] <= b[0] and b[1] <= a[1] and a[2] <= b[2] and b[3] <= a[3]
+                                         for a, b in zip(have, need, strict=True)):
+        return False
+    if spec.region_site is None:
+        return True
+    return region is not None and bool(np.all(_outside(region, np.asarray(spec.region_site)) <= 0.0))
 
 
 def _covers(spec: PatchSpec, pts: NDArray, half: float = 0.5) -> bool:

@@ -475,7 +475,15 @@ def _mesh_of(levels: list[HeightPatch], region: NDArray | None = None,
         faces.append(_level_faces(idx, None if k == 0 else index_prev, inner, keep))
         index_prev = idx
     v = np.concatenate(verts)
-    f = np.concatenate(faces)
+    # counter-clockwise seen from above (normals up): the grid's own quads are by construction,
+    # the seam triangles whatever their corner order above
+    for plain_seam in faces:
+        sf = plain_seam[1]
+        e1 = v[sf[:, 1], :2] - v[sf[:, 0], :2]
+        e2 = v[sf[:, 2], :2] - v[sf[:, 0], :2]
+        flip = e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0] < 0
+        sf[flip] = sf[flip][:, [0, 2, 1]]
+    f = np.concatenate([part for pair in faces for part in pair])
     alb = [np.concatenate(alb)] if len(alb) == len(levels) else []
     normals = [np.concatenate(normals)]
     if region is not None:  # only the vertices the kept triangles use, in their order
@@ -485,29 +493,28 @@ def _mesh_of(levels: list[HeightPatch], region: NDArray | None = None,
         v, f = v[used], new[f]
         normals = [normals[0][used]]
         alb = [a[used] for a in alb]
-    # counter-clockwise seen from above (normals up), whatever the corner order above
-    e1 = v[f[:, 1], :2] - v[f[:, 0], :2]
-    e2 = v[f[:, 2], :2] - v[f[:, 0], :2]
-    flip = e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0] < 0
-    f[flip] = f[flip][:, [0, 2, 1]]
     f = f.astype(np.int32)
     albedo = alb[0].astype(np.float32) if alb else None
     return Mesh(vertices=v, faces=f, vertex_normals=normals[0]), albedo
 
 
 def _level_faces(idx: NDArray[np.int64], finer: NDArray[np.int64] | None,
-                 inner: tuple[int, int, int, int] | None, keep: NDArray[np.bool_] | None = None) -> NDArray[np.int64]:
+                 inner: tuple[int, int, int, int] | None,
+                 keep: NDArray[np.bool_] | None = None) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
     """Triangles of one level's grid cells outside the finer level (all cells for level 0),
     counter-clockwise seen from above; cells along the seam take in the fine midpoints.
     ``inner``: the finer level's nodes in ours (lo_i, hi_i, lo_j, hi_j), inclusive; ``keep``:
-    (ny - 1, nx - 1) the cells to mesh (default all)."""
+    (ny - 1, nx - 1) the cells to mesh (default all). Returns the grid's own triangles
+    (counter-clockwise) and the seam's (in any corner order)."""
     ny, nx = idx.shape
     a, b, c, d = idx[:-1, :-1], idx[:-1, 1:], idx[1:, 1:], idx[1:, :-1]  # (i,j), (i,j+1), (i+1,j+1), (i+1,j)
+    none = np.zeros((0, 3), dtype=np.int64)
     if finer is None:
         if keep is None:
             return np.concatenate([np.stack([a.ravel(), b.ravel(), d.ravel()], -1),
-                                   np.stack([b.ravel(), c.ravel(), d.ravel()], -1)])
-        return np.concatenate([np.stack([a[keep], b[keep], d[keep]], -1), np.stack([b[keep], c[keep], d[keep]], -1)])
+                                   np.stack([b.ravel(), c.ravel(), d.ravel()], -1)]), none
+        return np.concatenate([np.stack([a[keep], b[keep], d[keep]], -1),
+                               np.stack([b[keep], c[keep], d[keep]], -1)]), none
     lo_i, hi_i, lo_j, hi_j = inner
     plain = np.ones((ny - 1, nx - 1), dtype=bool) if keep is None else keep.copy()
     plain[lo_i:hi_i, lo_j:hi_j] = False  # covered by the finer level
@@ -544,5 +551,5 @@ def _level_faces(idx: NDArray[np.int64], finer: NDArray[np.int64] | None,
         if kept(i, hi_j):
             seam += [(idx[i, hi_j + 1], idx[i + 1, hi_j + 1], m), (fine(i, hi_j), idx[i, hi_j + 1], m),
                      (m, idx[i + 1, hi_j + 1], fine(i + 1, hi_j))]
-    return np.concatenate([np.stack([a[plain], b[plain], d[plain]], -1), np.stack([b[plain], c[plain], d[plain]], -1),
-                           np.asarray(seam, dtype=np.int64).reshape(-1, 3)])
+    return (np.concatenate([np.stack([a[plain], b[plain], d[plain]], -1), np.stack([b[plain], c[plain], d[plain]], -1)]),
+            np.asarray(seam, dtype=np.int64).reshape(-1, 3))

@@ -178,7 +178,8 @@ def test_oblique_frame_gets_a_clipmap_to_the_horizon_at_the_frame_resolution(tmp
     # the finest cell follows the boresight ground pixel, not the far edge of the footprint
     assert cfg.resolution_factor * rec["ground_pixel_m"] / 2 < rec["patch_resolution_m"]
     assert rec["patch_resolution_m"] <= cfg.resolution_factor * rec["ground_pixel_m"]
-    assert rec["patch_extent_m"] == rec["patch_resolution_m"] * 128 * 2 ** (rec["patch_levels"] - 1)
+    # the coarsest level's window reaches past everything the border sees
+    assert rec["patch_extent_m"] > rec["footprint_radius_m"]
     assert np.isfinite(fr.layers["range"]).all()  # terrain in every pixel: no patch edge in view
 
 
