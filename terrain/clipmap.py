@@ -279,7 +279,7 @@ def frustum_windows(positions_pf: ArrayLike, dirs_pf: ArrayLike, center_pf: Arra
         p = np.asarray(points_pf).reshape(-1, 3)
         return site.from_pf(p / np.linalg.norm(p, axis=1, keepdims=True) * R)[:, :2]
 
-    near, coarse, crossings = [], [], []  # per camera: (o, d, t_near, t_far) of its rays; coarsest only
+    near, coarse, crossings, far_t = [], [], [], []  # per camera: (o, d, t_near, t_far) of its rays; coarsest only
     for o, d in zip(pos, dirs, strict=True):
         d = d / np.linalg.norm(d, axis=1, keepdims=True)
         t_hi, hit_hi = _sphere_hit(o, d, R + relief_m)
@@ -291,6 +291,7 @@ def frustum_windows(positions_pf: ArrayLike, dirs_pf: ArrayLike, center_pf: Arra
         coarse.append(xy(o[None]))  # below the camera
         t_c, hit_c = _sphere_hit(o, d, R - far_relief_m)
         coarse.append(xy(o + t_c[hit_c, None] * d[hit_c]))
+        far_t.append(t_c[hit_c])
         if not hit_c.all():  # beyond the horizon: view_reach's far point along the azimuth
             u = o / np.linalg.norm(o)
             dm = d[~hit_c]
@@ -300,43 +301,20 @@ def frustum_windows(positions_pf: ArrayLike, dirs_pf: ArrayLike, center_pf: Arra
             s = R * math.acos(min(R / float(np.linalg.norm(o)), 1.0)) + math.sqrt(2.0 * R * max(far_relief_m, 0.0))
             below = xy(o[None])
             coarse.append(below + s * site.vector_from_pf(dh)[:, :2])
-    t_all = np.concatenate([n[3] for n in near]) if near else np.zeros(0)
+            far_t.append(np.array([math.sqrt(max(float(o @ o) - R * R, 0.0)) + math.sqrt(2.0 * R * max(far_relief_m, 0.0))]))
+    t_all = np.concatenate([n[3] for n in near] + far_t)
     # the coarsest level: the first whose coarser neighbour the farthest ground would allow
+    # (and, with max_side_cells, one at most twice that wide)
     top = 0
     while top < max_levels - 1 and t_all.size and 2 ** (top + 1) * res * f / mcp < t_all.max():
         top += 1
-    boxes = []
-    for k in range(top + 1):
-        t_k = 2 ** (k + 1) * res * f / mcp if k < top else np.inf
-        pts = []
-        for o, d, tn, tf in near:
-            sel = tn < t_k
-            if sel.any():
-                te = np.minimum(tf[sel], t_k)
-                for t in (tn[sel], 0.5 * (tn[sel] + te), te):
-                    pts.append(xy(o + t[:, None] * d[sel]))
-        if k < top:
-            for o, dg, tg in crossings:
-                pts.append(_crossing_points(o, dg, tg, t_k, R + relief_m, xy))
-        if k == top:
-            pts += coarse
-        pts = [q for q in pts if len(q)]
-        if not pts:  # nothing this close: the nearest ground seen
-            o, d, tn, _ = min(near, key=lambda n: n[2].min() if n[2].size else np.inf) if near else (None,) * 4
-            pts = [xy(o + tn.min() * d[np.argmin(tn)][None])] if o is not None and tn.size else coarse
-        p = np.concatenate(pts)
-        lo, hi = p.min(axis=0), p.max(axis=0)
-        if k == top:
-            lo, hi = lo - margin_m, hi + margin_m
-            region = _hull(p)
-        r = res * 2**k
-        j0, i0 = (np.floor(lo / r).astype(int) - pad_cells).tolist()
-        j1, i1 = (np.ceil(hi / r).astype(int) + pad_cells).tolist()
-        if k < top and max_side_cells is not None:  # cut the far side (away from the cameras)
-            cam = np.floor(xy(pos).mean(axis=0) / r).astype(int)
-            j0, j1 = _cut(j0, j1, int(cam[0]), int(max_side_cells))
-            i0, i1 = _cut(i0, i1, int(cam[1]), int(max_side_cells))
-        boxes.append([i0, i1, j0, j1])
+    while True:
+        boxes, region = _boxes(top, near, crossings, coarse, xy, pos, res, f, mcp, R + relief_m, pad_cells,
+                               margin_m, max_side_cells)
+        i0, i1, j0, j1 = boxes[-1]
+        if max_side_cells is None or max(i1 - i0, j1 - j0) <= 2 * max_side_cells or top >= max_levels - 1:
+            break
+        top += 1
     # nest: a window holds the finer one (on its even nodes) with a cell to spare every side
     for k in range(1, len(boxes)):
         fb = boxes[k - 1]
@@ -357,6 +335,43 @@ def _hull(points: NDArray) -> NDArray[np.float64] | None:
     except (QhullError, ValueError):
         return None
     return np.ascontiguousarray(points[h.vertices], dtype=np.float64)
+
+
+def _boxes(top, near, crossings, coarse, xy, pos, res, f, mcp, radius_hi, pad_cells, margin_m, max_side_cells):
+    """Windows (before nesting) of levels 0..top and the region (see frustum_windows)."""
+    boxes, region = [], None
+    for k in range(top + 1):
+        t_k = 2 ** (k + 1) * res * f / mcp if k < top else np.inf
+        pts = []
+        for o, d, tn, tf in near:
+            sel = tn < t_k
+            if sel.any():
+                te = np.minimum(tf[sel], t_k)
+                for t in (tn[sel], 0.5 * (tn[sel] + te), te):
+                    pts.append(xy(o + t[:, None] * d[sel]))
+        if k < top:
+            for o, dg, tg in crossings:
+                pts.append(_crossing_points(o, dg, tg, t_k, radius_hi, xy))
+        if k == top:
+            pts += coarse
+        pts = [q for q in pts if len(q)]
+        if not pts:  # nothing this close: the nearest ground seen
+            o, d, tn, _ = min(near, key=lambda n: n[2].min() if n[2].size else np.inf) if near else (None,) * 4
+            pts = [xy(o + tn.min() * d[np.argmin(tn)][None])] if o is not None and tn.size else coarse
+        p = np.concatenate(pts)
+        lo, hi = p.min(axis=0), p.max(axis=0)
+        if k == top:
+            lo, hi = lo - margin_m, hi + margin_m
+            region = _hull(p)
+        r = res * 2**k
+        j0, i0 = (np.floor(lo / r).astype(int) - pad_cells).tolist()
+        j1, i1 = (np.ceil(hi / r).astype(int) + pad_cells).tolist()
+        if k < top and max_side_cells is not None:  # cut the far side (away from the cameras)
+            cam = np.floor(xy(pos).mean(axis=0) / r).astype(int)
+            j0, j1 = _cut(j0, j1, int(cam[0]), int(max_side_cells))
+            i0, i1 = _cut(i0, i1, int(cam[1]), int(max_side_cells))
+        boxes.append([i0, i1, j0, j1])
+    return boxes, region
 
 
 def _crossing_points(o: NDArray, dg: NDArray, tg: NDArray, t_k: float, radius_m: float, xy) -> NDArray:

@@ -242,3 +242,28 @@ def test_windowed_clipmap_mesh_is_conforming_and_has_no_hole_in_its_region():
     assert (0.5 * (e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]) > 0).all()
     with pytest.raises(InputError, match="windows"):
         build_windowed(W(), (0.0, 0.0), 2.0, [(-4, 20, -6, 6), (-2, 10, -3, 3)])  # does not hold the finer
+
+
+def test_frustum_windows_stay_bounded_from_orbit():
+    # 60 deg off-nadir from 100 km with a 1024-px image: the view reaches ~600 km. With
+    # max_side_cells the finer windows are cut to it and the coarsest gets a coarser cell
+    # instead of growing past twice it; every ground point seen is still in a window.
+    site = SiteFrame.at_latlon(0.2, 0.3)
+    R = MOON.radius_m
+    cam, rays, f = _view(site, 100e3, 60.0, width_px=1024)
+    _, dense, _ = _view(site, 100e3, 60.0, n=61, width_px=1024)
+    windows, _ = frustum_windows(cam[None], rays[None], site.origin_pf, R, 64.0, f, max_cell_px=1.5,
+                                 max_side_cells=1024)
+    check_windows(windows)
+    assert all(max(i1 - i0, j1 - j0) <= 1024 + 2 for i0, i1, j0, j1 in windows[:-1])
+    i0, i1, j0, j1 = windows[-1]
+    assert max(i1 - i0, j1 - j0) <= 2 * 1024
+    d = dense.reshape(-1, 3) / np.linalg.norm(dense.reshape(-1, 3), axis=1, keepdims=True)
+    b = d @ cam
+    disc = b * b - (cam @ cam - R**2)
+    hit = disc > 0  # the top of the image sees the sky
+    t = -b[hit] - np.sqrt(disc[hit])
+    p = cam + t[:, None] * d[hit]
+    xy = site.from_pf(p / np.linalg.norm(p, axis=1, keepdims=True) * R)[:, :2]
+    assert 0.5 * hit.size < hit.sum() < hit.size
+    assert (_finest_level(windows, 64.0, xy) < len(windows)).all()
