@@ -1,17 +1,22 @@
 """Multi-resolution terrain for oblique and near-horizon views: nested patches in one mesh.
 
-A :class:`Clipmap` is a stack of square patches (:meth:`World.patch`) in one site frame:
-level 0 is the finest (cell ``res0``, ``n`` cells across), level k has cells of res0 2^k and
-covers a square twice as wide, out to ``extent_max``. Every level's nodes fall on nodes of the
-level below it where they overlap (odd node counts, centred grids), so the levels join into one
+A :class:`Clipmap` is a stack of patches (:meth:`World.patch`) in one site frame: level 0 is
+the finest (cell ``res0``), level k has cells of res0 2^k on the lattice of its cell (node
+(i, j) at east j r_k, north i r_k) and covers a rectangular *window* of it
+(:data:`Window`) that holds the finer level's with at least one cell to spare. Every level's
+nodes fall on nodes of the level below it where they overlap, so the levels join into one
 conforming triangle mesh without cracks: level k contributes the ring outside level k-1, and
 the coarse cells along the seam are split into three triangles that take in the fine
 midpoints. A shared vertex takes the finer level's height and albedo. The crater catalog is
 the union of the levels' (the finest level's row for a crater several levels stamp).
 
-Seen from the camera, the cell size then grows with distance about as the pixel footprint
-does, so a view to the horizon costs a few levels of ``n`` x ``n`` nodes instead of one
-patch fine enough everywhere.
+:func:`build_clipmap` makes centred squares (``n`` cells, each level twice as wide, out to a
+reach: ``lunarsim render``); :func:`frustum_windows` fits the windows to what a camera sees,
+each level only where its cell is needed (at most ``max_cell_px`` pixels at the slant range
+of the ground), and a convex region of that ground outside which the mesh keeps no
+triangle (``lunarsim generate``'s oblique frames). Seen from the camera, the cell size then
+grows with distance about as the pixel footprint does, so a view to the horizon costs a few
+windows instead of one patch fine enough everywhere.
 """
 
 from __future__ import annotations
