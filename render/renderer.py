@@ -72,9 +72,16 @@ def _bsdf_for(render: RenderConfig, mesh: TerrainMesh, seed: int):
     if phot.albedo_map.enabled:
         from .albedo import vertex_albedo
 
-        values = vertex_albedo(
-            mesh.vertices_site, mesh.site, seed=seed, config=phot.albedo_map, resolution_m=mesh.resolution_m
-        )
+        if mesh.vertex_resolution_m is None:
+            values = vertex_albedo(
+                mesh.vertices_site, mesh.site, seed=seed, config=phot.albedo_map, resolution_m=mesh.resolution_m
+            )
+        else:  # band-limited at each vertex's own cell (a clipmap's levels)
+            values = np.empty(len(mesh.vertices_site), dtype=np.float32)
+            for r in np.unique(mesh.vertex_resolution_m):
+                at = mesh.vertex_resolution_m == r
+                values[at] = vertex_albedo(mesh.vertices_site[at], mesh.site, seed=seed, config=phot.albedo_map,
+                                           resolution_m=float(r))
     if mesh.albedo is not None:  # the terrain's geology (crater maturity)
         values = mesh.albedo if values is None else values * mesh.albedo
     if values is not None:

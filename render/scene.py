@@ -45,6 +45,9 @@ class TerrainMesh:
     albedo : (N,) float32 or None
         Per-vertex albedo multiplier of the terrain's geology (``HeightPatch.albedo``: crater
         maturity); None: none.
+    vertex_resolution_m : (N,) float64 or None
+        Per-vertex cell [m] where it varies (a clipmap's levels: ``vertex_resolution_m``);
+        None: ``resolution_m`` everywhere.
     """
 
     vertices_site: NDArray[np.float64]
@@ -53,6 +56,7 @@ class TerrainMesh:
     site: SiteFrame
     resolution_m: float
     albedo: NDArray[np.float32] | None = None
+    vertex_resolution_m: NDArray[np.float64] | None = None
 
     @classmethod
     def from_patch(cls, patch: Any) -> TerrainMesh:
@@ -75,7 +79,12 @@ class TerrainMesh:
             alb = np.asarray(alb, dtype=np.float32).reshape(-1)
             if alb.size != len(v):
                 raise InputError(f"patch albedo has {alb.size} values: expected one per vertex ({len(v)})")
-        return cls(v, f, None if n is None else np.asarray(n, dtype=np.float32), patch.site, res, alb)
+        vres = getattr(patch, "vertex_resolution_m", None)
+        if vres is not None:
+            vres = np.asarray(vres, dtype=np.float64).reshape(-1)
+            if vres.size != len(v):
+                raise InputError(f"patch vertex_resolution_m has {vres.size} values: expected one per vertex ({len(v)})")
+        return cls(v, f, None if n is None else np.asarray(n, dtype=np.float32), patch.site, res, alb, vres)
 
     def offset(self) -> NDArray[np.float64]:
         """Render-frame origin in the site frame: centre of the bounding box [m]."""

@@ -93,7 +93,13 @@ class Clipmap:
     def to_mesh(self) -> Mesh:
         return self._build()[0]
 
-    def _build(self) -> tuple[Mesh, NDArray[np.float32] | None]:
+    @property
+    def vertex_resolution_m(self) -> NDArray[np.float64]:
+        """(N,) cell [m] of the level each mesh vertex belongs to (band limit of maps sampled
+        at the vertices)."""
+        return self._build()[2]
+
+    def _build(self) -> tuple[Mesh, NDArray[np.float32] | None, NDArray[np.float64]]:
         if self._mesh is None:
             object.__setattr__(self, "_mesh", _mesh_of(self.levels, self.region_site, self.region_margin_m))
         return self._mesh
@@ -455,10 +461,11 @@ def _outside(points: NDArray, polygon: NDArray) -> NDArray[np.float64]:
 
 
 def _mesh_of(levels: list[HeightPatch], region: NDArray | None = None,
-             margin_m: float = 0.0) -> tuple[Mesh, NDArray[np.float32] | None]:
+             margin_m: float = 0.0) -> tuple[Mesh, NDArray[np.float32] | None, NDArray[np.float64]]:
     """One conforming mesh of the nested levels (see the module docstring), the triangles
-    beyond ``margin_m`` (+ their level's cell diagonal) of the convex ``region`` left out."""
-    verts, alb, faces, normals = [], [], [], []
+    beyond ``margin_m`` (+ their level's cell diagonal) of the convex ``region`` left out; with
+    the vertices' albedo and their level's cell."""
+    verts, alb, faces, normals, cell = [], [], [], [], []
     count = 0
     index_prev = None  # node index map of the previous (finer) level: (ny, nx) -> vertex or -1
     for k, lv in enumerate(levels):
@@ -480,6 +487,7 @@ def _mesh_of(levels: list[HeightPatch], region: NDArray | None = None,
         idx[oi, oj] = count + np.arange(oi.size)
         count += oi.size
         verts.append(np.column_stack([lv.x_m[oj], lv.y_m[oi], lv.heights[oi, oj].astype(np.float64)]))
+        cell.append(np.full(oi.size, float(lv.resolution_m)))
         h = lv.heights.astype(np.float64)  # normals of the level's own grid, as HeightPatch.to_mesh
         gy, gx = np.gradient(h, lv.y_m, lv.x_m)
         nrm = np.stack([-gx[oi, oj], -gy[oi, oj], np.ones(oi.size)], axis=-1)
@@ -506,6 +514,7 @@ def _mesh_of(levels: list[HeightPatch], region: NDArray | None = None,
     f = np.concatenate([part for pair in faces for part in pair])
     alb = [np.concatenate(alb)] if len(alb) == len(levels) else []
     normals = [np.concatenate(normals)]
+    cell = np.concatenate(cell)
     if region is not None:  # only the vertices the kept triangles use, in their order
         used = np.zeros(len(v), dtype=bool)
         used[f.ravel()] = True
@@ -513,9 +522,10 @@ def _mesh_of(levels: list[HeightPatch], region: NDArray | None = None,
         v, f = v[used], new[f]
         normals = [normals[0][used]]
         alb = [a[used] for a in alb]
+        cell = cell[used]
     f = f.astype(np.int32)
     albedo = alb[0].astype(np.float32) if alb else None
-    return Mesh(vertices=v, faces=f, vertex_normals=normals[0]), albedo
+    return Mesh(vertices=v, faces=f, vertex_normals=normals[0]), albedo, cell
 
 
 def _level_faces(idx: NDArray[np.int64], finer: NDArray[np.int64] | None,

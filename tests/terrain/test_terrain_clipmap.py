@@ -240,6 +240,8 @@ def test_windowed_clipmap_mesh_is_conforming_and_has_no_hole_in_its_region():
     assert (clipmap._outside(mid, region) > 4.0).all()
     e1, e2 = v[f[:, 1], :2] - v[f[:, 0], :2], v[f[:, 2], :2] - v[f[:, 0], :2]
     assert (0.5 * (e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]) > 0).all()
+    # each vertex carries the cell of the finest level holding it (the albedo map's band limit)
+    np.testing.assert_array_equal(clip.vertex_resolution_m, 2.0 * 2.0 ** _finest_level(windows, 2.0, v[:, :2]))
     with pytest.raises(InputError, match="windows"):
         build_windowed(W(), (0.0, 0.0), 2.0, [(-4, 20, -6, 6), (-2, 10, -3, 3)])  # does not hold the finer
 
