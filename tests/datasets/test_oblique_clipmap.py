@@ -44,3 +44,23 @@ def test_oblique_frame_sees_terrain_in_every_pixel_below_the_horizon(tmp_path, o
     if off_nadir_deg == 80:
         sky = dip < horizon - 1.5
         assert sky.any() and not seen[sky].any()
+
+
+def test_oblique_frames_share_a_clipmap_and_do_not_depend_on_the_order_they_are_made():
+    # Consecutive 60 deg frames reuse one frustum-fitted clipmap (built for the first, grown
+    # to hold the next); frame 2 made after frames 0 and 1 has the bytes of frame 2 made alone.
+    from lunarsim.datasets.cache import TerrainCache
+    from lunarsim.datasets.sequence import SequenceProducer
+
+    sets = [s for s in SETS if not s.startswith("trajectory.images.count")]
+    sc = load_scenario(DEMO_SCENARIO, [*sets, "trajectory.images.count=3", "trajectory.attitude.off_nadir_deg=60",
+                                       "output.layers=[range,normal]"])
+    seq = SequenceProducer(cache=TerrainCache(0))
+    ctx = seq.prepare(sc)
+    made = [seq.produce(ctx, sc, k) for k in range(3)]
+    assert len({m.record["patch"] for m in made}) == 1
+    alone = SequenceProducer(cache=TerrainCache(0))
+    late = alone.produce(alone.prepare(sc), sc, 2)
+    np.testing.assert_array_equal(made[2].image, late.image)
+    for name in ("range", "normal"):
+        np.testing.assert_array_equal(made[2].layers[name], late.layers[name])
