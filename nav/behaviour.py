@@ -440,7 +440,8 @@ def build_scene(scenario, trajectory, *, t_start: float, t_end: float, config: B
 class RunMeasurements:
     """One run's measurements and the IMU truth errors (for NEES of the bias states).
 
-    ``gyro_bias`` / ``accel_bias`` (K, 3): the true biases at ``imu.t`` [rad/s], [m/s^2]."""
+    ``gyro_bias`` / ``accel_bias`` (K, 3): the true biases at ``imu.t`` [rad/s], [m/s^2];
+    ``gyro_matrix`` / ``accel_matrix`` (3, 3): the true ``I + scale + misalignment``."""
 
     imu: ImuBlock
     gyro_bias: NDArray[np.float64]
@@ -450,6 +451,8 @@ class RunMeasurements:
     crater_los: list[CraterLosMeasurement]
     position_fix: list[PositionFixMeasurement]
     features: list[FeatureMeasurement]
+    gyro_matrix: NDArray[np.float64] = field(default_factory=lambda: np.eye(3))
+    accel_matrix: NDArray[np.float64] = field(default_factory=lambda: np.eye(3))
 
     def all(self, kinds: Sequence[str]) -> list:
         """Measurements of the given kinds (``star_tracker``, ``altimeter``, ``crater_los``,
@@ -474,8 +477,9 @@ def _error_matrix(rng, scale_ppm: float, misalign_urad: float) -> NDArray:
     return m
 
 
-def imu_block(scene: Scene, rng: np.random.Generator) -> tuple[ImuBlock, NDArray, NDArray]:
-    """Pre-summed IMU increments with errors (module docstring) and the true biases."""
+def imu_block(scene: Scene, rng: np.random.Generator, *, matrices: bool = False) -> tuple:
+    """Pre-summed IMU increments with errors (module docstring) and the true biases
+    ``(imu, bg, ba)``; with ``matrices`` also the true sensor matrices ``(..., mg, ma)``."""
     c = scene.imu_config
     n, step = len(scene.imu_t), scene.imu_step_s
     bg = rng.standard_normal(3) * c.gyro_bias + _gauss_markov(rng, n, c.gyro_bias_instability, c.gyro_bias_correlation_s, step)
@@ -484,6 +488,8 @@ def imu_block(scene: Scene, rng: np.random.Generator) -> tuple[ImuBlock, NDArray
     ma = _error_matrix(rng, c.accel_scale_factor_ppm, c.accel_misalignment_urad)
     gyro = scene.imu_dtheta @ mg.T + bg * step + rng.standard_normal((n, 3)) * c.gyro_arw * math.sqrt(step)
     accel = scene.imu_dv @ ma.T + ba * step + rng.standard_normal((n, 3)) * c.accel_vrw * math.sqrt(step)
+    if matrices:
+        return ImuBlock(scene.imu_t.copy(), gyro, accel, "increments"), bg, ba, mg, ma
     return ImuBlock(scene.imu_t.copy(), gyro, accel, "increments"), bg, ba
 
 
@@ -667,7 +673,7 @@ def generate(scene: Scene, config: BehaviourConfig, rng: np.random.Generator | i
     """
     rng = np.random.default_rng(rng)
     r_imu, r_st, r_alt, r_cr, r_fix, r_ft = rng.spawn(6)
-    imu, bg, ba = imu_block(scene, r_imu)
+    imu, bg, ba, mg, ma = imu_block(scene, r_imu, matrices=True)
     los, fixes = [], []
     tie = _hash_normals(map_key, scene.crater_ids, 3)
     for img in scene.images:
@@ -680,7 +686,7 @@ def generate(scene: Scene, config: BehaviourConfig, rng: np.random.Generator | i
         if fx is not None:
             fixes.append(fx)
     return RunMeasurements(imu, bg, ba, _star_tracker(scene, r_st), _altimeter(scene, r_alt), los, fixes,
-                           _features(scene, config, r_ft))
+                           _features(scene, config, r_ft), mg, ma)
 
 
 # ----------------------------------------------------------------------------- fitting

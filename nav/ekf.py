@@ -61,6 +61,7 @@ from lunarsim.frames import MOON, Body
 
 from .filter_config import FilterConfig
 from .imu_propagation import (
+    ImuErrorLayout,
     discrete_transition,
     integrate_group,
     matrix_from_quat,
@@ -98,7 +99,10 @@ _MIN_SNOOP = 3
 
 @dataclass
 class InitialState:
-    """Initial estimate at time ``t`` [s]; ``cov`` (15, 15) in the order [dtheta, dp, dv, dbg, dba]."""
+    """Initial estimate at time ``t`` [s]; ``cov`` (15, 15) in the order [dtheta, dp, dv, dbg, dba]
+    (the optional IMU error states, ``FilterConfig.imu_error_states``, then start at
+    ``imu_errors`` (default 0) with the diagonal prior of the IMU spec), or (15 + n, 15 + n)
+    including them (order: :class:`lunarsim.nav.imu_propagation.ImuErrorLayout`)."""
 
     t: float
     q_inertial_from_body: NDArray[np.float64]
@@ -107,6 +111,7 @@ class InitialState:
     gyro_bias: NDArray[np.float64]
     accel_bias: NDArray[np.float64]
     cov: NDArray[np.float64]
+    imu_errors: NDArray[np.float64] | None = None
 
 
 @dataclass
@@ -120,6 +125,10 @@ class FilterResult:
     ``disabled``, ``no_prediction``, ``too_old``, ``initialised``, ``invalid`` (a NaN altimeter
     range: no return)) and, for multi-point
     records, ``n_obs`` / ``n_used``.
+
+    ``imu_errors`` (M, n) and ``imu_error_cov`` (M, n, n): the optional IMU error states
+    (``imu_error_labels`` (n,), column ranges per block in ``imu_error_blocks``: e.g.
+    ``gyro_scale_factor``, ``accel_misalignment``); n = 0 without them.
     """
 
     t: NDArray[np.float64]
@@ -130,6 +139,10 @@ class FilterResult:
     accel_bias: NDArray[np.float64]
     cov: NDArray[np.float64]
     updates: list[dict] = field(default_factory=list)
+    imu_errors: NDArray[np.float64] = field(default_factory=lambda: np.zeros((0, 0)))
+    imu_error_cov: NDArray[np.float64] = field(default_factory=lambda: np.zeros((0, 0, 0)))
+    imu_error_labels: list[str] = field(default_factory=list)
+    imu_error_blocks: dict[str, slice] = field(default_factory=dict)
 
 
 # ----------------------------------------------------------------------------- generic update
@@ -206,29 +219,35 @@ class _State:
     cov: NDArray
     feat_ids: list = field(default_factory=list)  # augmentation: slot order
     feat_x_pf: NDArray = field(default_factory=lambda: np.zeros((0, 3)))
-    clone: dict | None = None  # epipolar: t, q, p, ids, uv (state columns 15:21)
+    clone: dict | None = None  # epipolar: t, q, p, ids, uv (state columns nc:nc+6)
     pseudo: dict = field(default_factory=dict)  # pseudo-absolute (inflate): id -> (x_pf, cov_pf)
     feat_consider: bool = False  # feature points are Schmidt consider states (pseudo-absolute)
+    xi: NDArray = field(default_factory=lambda: np.zeros(0))  # optional IMU error states (columns 15:nc)
+    nc: int = 15  # core size: 15 + len(xi)
 
     def copy(self) -> _State:
         return _State(
             self.t, self.q.copy(), self.p.copy(), self.v.copy(), self.bg.copy(), self.ba.copy(),
             self.cov.copy(), list(self.feat_ids), self.feat_x_pf.copy(),
             None if self.clone is None else dict(self.clone), dict(self.pseudo), self.feat_consider,
+            self.xi.copy(), self.nc,
         )
 
     def inject(self, dx: NDArray) -> None:
+        nc = self.nc
         self.q = quat_retract(self.q, dx[0:3])
         self.p = self.p + dx[3:6]
         self.v = self.v + dx[6:9]
         self.bg = self.bg + dx[9:12]
         self.ba = self.ba + dx[12:15]
-        if self.clone is not None and len(dx) >= 21:
+        if nc > 15:
+            self.xi = self.xi + dx[15:nc]
+        if self.clone is not None and len(dx) >= nc + 6:
             c = self.clone
-            c["q"] = quat_retract(c["q"], dx[15:18])
-            c["p"] = c["p"] + dx[18:21]
+            c["q"] = quat_retract(c["q"], dx[nc:nc + 3])
+            c["p"] = c["p"] + dx[nc + 3:nc + 6]
         if self.feat_ids:
-            self.feat_x_pf = self.feat_x_pf + dx[15:].reshape(-1, 3)
+            self.feat_x_pf = self.feat_x_pf + dx[nc:].reshape(-1, 3)
 
 
 # ----------------------------------------------------------------------------- IMU stream
@@ -260,14 +279,34 @@ class _ImuStream:
         if self.t_start[i0] >= ta - _T_EPS and self.t_end[i1 - 1] <= tb + _T_EPS:  # whole samples
             d = self.dt[i0:i1]
             return dth - bg * d[:, None], dvv - ba * d[:, None], d
-        lo = np.maximum(self.t_start[i0:i1], ta)
+        ts, dts = self.t_start[i0:i1], self.dt[i0:i1]
+        lo = np.maximum(ts, ta)
         hi = np.minimum(self.t_end[i0:i1], tb)
         d = hi - lo
-        w = (d / self.dt[i0:i1])[:, None]
-        return dth * w - bg * d[:, None], dvv * w - ba * d[:, None], d
+        w = (d / dts)[:, None]
+        dv_part = dvv * w
+        done = (lo - ts) / dts  # fraction of a sample before ta (already integrated)
+        for j in np.flatnonzero(done > 1e-12):
+            # a sample's delta-v is in the body axes of the sample's start; the rest of a split
+            # sample starts at ta, rotated by the part already integrated (constant rate): so
+            # that the pieces sum to the sample's increment (else a rotating, thrusting body
+            # gains |dtheta| |dv| w (1 - w) per split sample, a velocity bias)
+            dv_part[j] = _rotate_back(dv_part[j], (dth[j] - bg * dts[j]) * done[j])
+        return dth * w - bg * d[:, None], dv_part - ba * d[:, None], d
 
 
-_EMPTY3, _EMPTY1 = np.zeros((0, 3)), np.zeros(0)
+def _rotate_back(u: NDArray, phi: NDArray) -> NDArray[np.float64]:
+    """``exp(phi)' u``: vector u (3,) in the axes rotated by the rotation vector phi (3,)."""
+    th = math.sqrt(float(phi @ phi))
+    if th < 1e-15:
+        return u.copy()
+    k = phi / th
+    c, s = math.cos(th), math.sin(th)
+    kxu = np.array([k[1] * u[2] - k[2] * u[1], k[2] * u[0] - k[0] * u[2], k[0] * u[1] - k[1] * u[0]])
+    return u * c - kxu * s + k * (float(k @ u) * (1.0 - c))
+
+
+_EMPTY3, _EMPTY1, _I3 = np.zeros((0, 3)), np.zeros(0), np.eye(3)
 
 
 # ----------------------------------------------------------------------------- the filter
@@ -307,14 +346,25 @@ class NavigationFilter:
         gm = config.bias_model == "gauss_markov"
         self.tau_g = imu_config.gyro_bias_correlation_s if gm else None
         self.tau_a = imu_config.accel_bias_correlation_s if gm else None
+        self.layout = lay = ImuErrorLayout(config.imu_error_states)
+        self.nc = nc = 15 + lay.n
         k = config.scale_factor_inflation
-        self.sf_g = k * 1e-6 * math.hypot(imu_config.gyro_scale_factor_ppm, imu_config.gyro_misalignment_urad)
-        self.sf_a = k * 1e-6 * math.hypot(imu_config.accel_scale_factor_ppm, imu_config.accel_misalignment_urad)
+        sf, mis = "scale_factor" in lay.states, "misalignment" in lay.states  # modelled: not inflated
+        self.sf_g = k * 1e-6 * math.hypot(0.0 if sf else imu_config.gyro_scale_factor_ppm,
+                                          0.0 if mis else imu_config.gyro_misalignment_urad)
+        self.sf_a = k * 1e-6 * math.hypot(0.0 if sf else imu_config.accel_scale_factor_ppm,
+                                          0.0 if mis else imu_config.accel_misalignment_urad)
+        cov0 = np.asarray(init.cov, float)
+        if len(cov0) == 15 and nc > 15:
+            cov0 = np.zeros((nc, nc))
+            cov0[:15, :15] = init.cov
+            cov0[15:, 15:] = np.diag(lay.prior_sigma(imu_config) ** 2)
+        xi0 = np.zeros(lay.n) if init.imu_errors is None else np.asarray(init.imu_errors, float).copy()
         self.state = _State(
             float(init.t), np.asarray(init.q_inertial_from_body, float) / np.linalg.norm(init.q_inertial_from_body),
             np.asarray(init.position_i, float).copy(), np.asarray(init.velocity_i, float).copy(),
             np.asarray(init.gyro_bias, float).copy(), np.asarray(init.accel_bias, float).copy(),
-            np.asarray(init.cov, float).copy(),
+            cov0.copy(), xi=xi0, nc=nc,
         )
         dt = config.propagation_dt_s
         n = int(math.floor((self.t_end - init.t) / dt + 1e-9))
@@ -336,6 +386,7 @@ class NavigationFilter:
         self.out = dict(
             t=rec.copy(), q=np.full((m, 4), np.nan), p=np.full((m, 3), np.nan), v=np.full((m, 3), np.nan),
             bg=np.full((m, 3), np.nan), ba=np.full((m, 3), np.nan), cov=np.full((m, 15, 15), np.nan),
+            xi=np.full((m, lay.n), np.nan), cov_xi=np.full((m, lay.n, lay.n), np.nan),
         )
         self.updates: list[dict] = []
         self.replaying = False
@@ -361,6 +412,9 @@ class NavigationFilter:
             s, o = self.state, self.out
             o["q"][j], o["p"][j], o["v"][j], o["bg"][j], o["ba"][j] = s.q, s.p, s.v, s.bg, s.ba
             o["cov"][j] = s.cov[:15, :15]
+            if s.nc > 15:
+                o["xi"][j] = s.xi
+                o["cov_xi"][j] = s.cov[15:s.nc, 15:s.nc]
 
     def advance(self, t_target: float) -> None:
         """Propagate to ``t_target`` in covariance steps ending at the output grid."""
@@ -379,24 +433,31 @@ class NavigationFilter:
         if len(d) == 0:
             s.t = tb
             return
+        nc = s.nc
+        if nc > 15:  # (I + E)^-1 (measured - bias dt)
+            eg, ea = self.layout.matrices(s.xi)
+            dth = dth @ np.linalg.inv(_I3 + eg).T
+            dv = dv @ np.linalg.inv(_I3 + ea).T
         q0 = s.q
         s.q, p1, s.v = integrate_group(s.q, s.p, s.v, dth, dv, d, body=self.body, j2=self.j2)
         qm = q0 + s.q if q0 @ s.q >= 0 else q0 - s.q
         r_mid = matrix_from_quat(qm * (1.0 / math.sqrt(qm @ qm)))
         inv_t = 1.0 / big_t
+        w_b, f_b = dth.sum(0) * inv_t, dv.sum(0) * inv_t
+        u_g, u_a = self.layout.input_jacobians(w_b, f_b) if nc > 15 else (None, None)
         phi, qd = discrete_transition(
-            r_mid, dth.sum(0) * inv_t, dv.sum(0) * inv_t, 0.5 * (s.p + p1), big_t, self.densities,
-            tau_g=self.tau_g, tau_a=self.tau_a, sf_g=self.sf_g, sf_a=self.sf_a, body=self.body,
+            r_mid, w_b, f_b, 0.5 * (s.p + p1), big_t, self.densities,
+            tau_g=self.tau_g, tau_a=self.tau_a, sf_g=self.sf_g, sf_a=self.sf_a, body=self.body, u_g=u_g, u_a=u_a,
         )
         s.p = p1
         c = s.cov
-        if len(c) == 15:
+        if len(c) == nc:
             c = phi @ c @ phi.T + qd
         else:
             c = c.copy()
-            c[:15, :15] = phi @ c[:15, :15] @ phi.T + qd
-            c[:15, 15:] = phi @ c[:15, 15:]
-            c[15:, :15] = c[:15, 15:].T
+            c[:nc, :nc] = phi @ c[:nc, :nc] @ phi.T + qd
+            c[:nc, nc:] = phi @ c[:nc, nc:]
+            c[nc:, :nc] = c[:nc, nc:].T
         s.cov = 0.5 * (c + c.T)
         if self.tau_g is not None:
             s.bg = s.bg * math.exp(-big_t / self.tau_g)
@@ -418,7 +479,7 @@ class NavigationFilter:
 
     def _update(self, r, h, rm) -> tuple[bool, float]:
         gate = self.gates(len(r))
-        consider = 15 if self.state.feat_ids and self.state.feat_consider else None
+        consider = self.nc if self.state.feat_ids and self.state.feat_consider else None
         dx, cov, nis = kalman_update(self.state.cov, r, h, rm, gate, consider_from=consider)
         if dx is None:
             return False, nis
@@ -428,10 +489,10 @@ class NavigationFilter:
 
     def _full_h(self, h_core: NDArray) -> NDArray:
         n = len(self.state.cov)
-        if n == 15:
+        if n == len(h_core[0]):
             return h_core
         h = np.zeros((len(h_core), n))
-        h[:, :15] = h_core
+        h[:, :len(h_core[0])] = h_core
         return h
 
     def process(self, m, seq: int) -> None:
@@ -539,7 +600,7 @@ class NavigationFilter:
         idx_u = idx[use]
         h, rm = self._stack(a[use], idx_u, rn[use], n)
         r_lin = res[use].ravel()
-        consider = 15 if s.feat_ids and s.feat_consider else None
+        consider = self.nc if s.feat_ids and s.feat_consider else None
         dx = None
         for it in range(self.cfg.los_iterations):
             dx_new, p_post, nis = kalman_update(s.cov, r_lin, h, rm, consider_from=consider)
@@ -549,7 +610,7 @@ class NavigationFilter:
             dx = dx_new
             if done or it == self.cfg.los_iterations - 1:
                 break
-            feat = s.feat_x_pf + dx[15:].reshape(-1, 3) if s.feat_ids else s.feat_x_pf
+            feat = s.feat_x_pf + dx[self.nc:].reshape(-1, 3) if s.feat_ids else s.feat_x_pf
             res_i, jth_i, jp_i, rn_i, z_i, jf_i, _ = predict(quat_retract(s.q, dx[0:3]), s.p + dx[3:6], feat)
             if np.any(z_i[use] <= 0):
                 break
@@ -652,14 +713,15 @@ class NavigationFilter:
 
             def predict(q, p, feat):
                 uv_hat, jth, jp, jl, z = los_model(q, p, feat[sl] @ mi.T, cam)
-                return uv_k - uv_hat, jth, jp, rn, z, jl @ mi, 15 + 3 * sl
+                return uv_k - uv_hat, jth, jp, rn, z, jl @ mi, self.nc + 3 * sl
 
             self._los_batch(m, "relative", model, predict)
         # drop lost tracks, then add new ones while there is room
         seen = set(ids)
         keep = [j for j, fid in enumerate(s.feat_ids) if fid in seen]
         if len(keep) < len(s.feat_ids):
-            cols = np.r_[np.arange(15), (15 + 3 * np.asarray(keep, int)[:, None] + np.arange(3)).ravel()].astype(int)
+            nc = self.nc
+            cols = np.r_[np.arange(nc), (nc + 3 * np.asarray(keep, int)[:, None] + np.arange(3)).ravel()].astype(int)
             s.cov = s.cov[np.ix_(cols, cols)]
             s.feat_ids = [s.feat_ids[j] for j in keep]
             s.feat_x_pf = s.feat_x_pf[keep]
@@ -722,7 +784,7 @@ class NavigationFilter:
             n = len(s.cov)
             h = np.zeros((len(y), n))
             h[:, 0:6] = j[:, 0:6]
-            h[:, 15:21] = j[:, 6:12]
+            h[:, self.nc:self.nc + 6] = j[:, 6:12]
             res = -y
             nis1 = res**2 / (np.sum((h @ s.cov) * h, axis=1) + var)
             use = nis1 <= self.gates(1)
@@ -739,12 +801,13 @@ class NavigationFilter:
 
     def _clone(self, ids, uv):
         s = self.state
-        core = s.cov[:15, :15]
-        big = np.zeros((21, 21))
-        big[:15, :15] = core
-        big[15:, :15] = core[:6]
-        big[:15, 15:] = core[:, :6]
-        big[15:, 15:] = core[:6, :6]
+        nc = s.nc
+        core = s.cov[:nc, :nc]
+        big = np.zeros((nc + 6, nc + 6))
+        big[:nc, :nc] = core
+        big[nc:, :nc] = core[:6]
+        big[:nc, nc:] = core[:, :6]
+        big[nc:, nc:] = core[:6, :6]
         s.cov = big
         s.clone = dict(t=s.t, q=s.q.copy(), p=s.p.copy(), ids=np.asarray(ids).copy(), uv=np.asarray(uv, float).copy())
 
@@ -788,7 +851,8 @@ class NavigationFilter:
 
     def result(self) -> FilterResult:
         o = self.out
-        return FilterResult(o["t"], o["q"], o["p"], o["v"], o["bg"], o["ba"], o["cov"], self.updates)
+        return FilterResult(o["t"], o["q"], o["p"], o["v"], o["bg"], o["ba"], o["cov"], self.updates, o["xi"],
+                            o["cov_xi"], list(self.layout.labels), dict(self.layout.blocks))
 
 
 #: former private name (kept: lunarsim.nav.navigate imports it)
@@ -848,16 +912,21 @@ def _check_imu(imu: ImuBlock) -> None:
         raise bad_value(f"imu.t[{k}]", float(t[k]), f"strictly increasing times (> imu.t[{k - 1}] = {t[k - 1]!r} s)")
 
 
-def _check_init(init: InitialState, imu: ImuBlock) -> None:
+def _check_init(init: InitialState, imu: ImuBlock, n_extra: int = 0) -> None:
     t0 = _finite("init.t", init.t, ())
     q = _finite("init.q_inertial_from_body", init.q_inertial_from_body, (4,))
     if not 0.5 < np.linalg.norm(q) < 2.0:
         raise bad_value("init.q_inertial_from_body", q, "a unit quaternion (x, y, z, w)")
     for name in ("position_i", "velocity_i", "gyro_bias", "accel_bias"):
         _finite(f"init.{name}", getattr(init, name), (3,))
-    cov = _finite("init.cov", init.cov, (15, 15))
+    cov = _finite("init.cov", init.cov, (-1, -1))
+    n = 15 + n_extra
+    if cov.shape not in ((15, 15), (n, n)):
+        raise bad_value("init.cov.shape", cov.shape, f"(15, 15) or, with the IMU error states, ({n}, {n})")
     if np.abs(cov - cov.T).max() > 1e-9 * max(1.0, np.abs(cov).max()) or np.linalg.eigvalsh(cov).min() < -1e-12 * np.abs(cov).max():
-        raise bad_value("init.cov", "(15, 15) matrix", "a symmetric positive semi-definite covariance")
+        raise bad_value("init.cov", f"{cov.shape} matrix", "a symmetric positive semi-definite covariance")
+    if init.imu_errors is not None:
+        _finite("init.imu_errors", init.imu_errors, (n_extra,))
     t = np.asarray(imu.t, float)
     ts = t[0] - (t[1] - t[0])
     if not ts - _T_EPS <= t0 < t[-1]:
@@ -953,7 +1022,7 @@ def run_filter(
     if not isinstance(config, FilterConfig):
         raise bad_value("config", type(config).__name__, "a FilterConfig")
     _check_imu(imu)
-    _check_init(init, imu)
+    _check_init(init, imu, ImuErrorLayout(config.imu_error_states).n)
     t_last = float(np.asarray(imu.t)[-1])
     _check_measurements(measurements, float(init.t), t_last, camera)
     f = NavigationFilter(init, imu, config, imu_config, camera, raycast, phase_at, j2, body, record_times)

@@ -44,10 +44,18 @@ class FilterConfig(Section):
     """``random_walk``: biases are constant with a random-walk density 2 sigma^2 / tau from the
     bias instability (suits a turn-on bias plus a slow Gauss-Markov part, conservative for
     t > tau); ``gauss_markov``: first-order Gauss-Markov, the estimate decays to zero."""
+    imu_error_states: list[Literal["scale_factor", "misalignment"]] = Field(
+        default_factory=lambda: ["scale_factor", "misalignment"])
+    """Optional IMU error states after the 15 core ones (the biases are always estimated):
+    ``scale_factor`` 3 gyro + 3 accelerometer scale factors, ``misalignment`` 6 + 6
+    off-diagonal entries of the sensors' error matrices (the truth model ``(I + E) truth +
+    bias``, :class:`lunarsim.nav.imu_propagation.ImuErrorLayout`), random constants with a
+    prior 1-sigma from ImuConfig (ppm, urad). Default both: what the truth IMU has (without
+    them the bias states absorb ``E f`` and the bias NEES is inconsistent)."""
     scale_factor_inflation: float = Field(1.0, ge=0.0)
-    """The unmodelled scale-factor and misalignment errors (ImuConfig ppm / urad) times the
-    measured specific force / rate are added, times this factor, to the bias random-walk
-    density over a 60 s correlation (0: off)."""
+    """The scale-factor and misalignment errors (ImuConfig ppm / urad) that are *not* error
+    states (``imu_error_states``) times the measured specific force / rate are added, times
+    this factor, to the bias random-walk density over a 60 s correlation (0: off)."""
     max_delay_s: float = Field(2.0, ge=0.0)
     """History kept for late measurements (``t_available > t``): one older is skipped."""
     sensors_by_phase: dict[str, list[str]] = Field(default_factory=dict)
@@ -75,6 +83,13 @@ class FilterConfig(Section):
     sighting) is multiplied by this."""
     epipolar_min_baseline_m: float = Field(1.0, ge=0.0)
     """Epipolar mode: no update while the camera moved less than this between the images."""
+
+    @field_validator("imu_error_states")
+    @classmethod
+    def _unique_states(cls, v: list[str]) -> list[str]:
+        if len(set(v)) != len(v):
+            raise ValueError(f"imu_error_states = {v!r}: a name appears twice")
+        return v
 
     @field_validator("sensors_by_phase")
     @classmethod

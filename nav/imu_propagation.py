@@ -37,6 +37,8 @@ __all__ = [
     "integrate_group",
     "discrete_transition",
     "gravity_gradient",
+    "IMU_ERROR_STATES",
+    "ImuErrorLayout",
 ]
 
 #: correlation time of the scale-factor inflation of the bias densities [s]
@@ -45,6 +47,91 @@ _I3, _MINUS_I3, _I15 = np.eye(3), -np.eye(3), np.eye(15)
 _F_TEMPLATE = np.zeros((15, 15))
 _F_TEMPLATE[0:3, 9:12] = _MINUS_I3
 _F_TEMPLATE[3:6, 6:9] = _I3
+#: optional IMU error-state groups, in state order (``FilterConfig.imu_error_states``)
+IMU_ERROR_STATES = ("scale_factor", "misalignment")
+#: off-diagonal entries (row, column) of a misalignment matrix, in state order
+MISALIGNMENT_ENTRIES = ((0, 1), (0, 2), (1, 0), (1, 2), (2, 0), (2, 1))
+_OFF_ROWS = np.array([r for r, _ in MISALIGNMENT_ENTRIES])
+_OFF_COLS = np.array([c for _, c in MISALIGNMENT_ENTRIES])
+
+
+class ImuErrorLayout:
+    """The optional IMU error states after the 15 core ones (state order).
+
+    The sensor model (:mod:`lunarsim.datasets.navsensors`, :mod:`lunarsim.nav.behaviour`) is
+    ``measured = (I + E) truth + bias + noise`` with ``E = diag(scale) + misalignment``
+    (off-diagonal, :data:`MISALIGNMENT_ENTRIES`), constant over a run. With
+    ``scale_factor`` the filter estimates the 3 gyro then the 3 accelerometer scale factors
+    (relative, unitless); with ``misalignment`` the 6 gyro then the 6 accelerometer
+    off-diagonal entries [rad]; both: scale factors first. The increments are corrected as
+    ``(I + E_est)^-1 (measured - bias dt)`` and the error ``dE = E_true - E_est`` enters the
+    rates as ``-dE omega`` (``-U(omega) de``, :meth:`input_jacobians`).
+    """
+
+    def __init__(self, states=()):
+        bad = [s for s in states if s not in IMU_ERROR_STATES]
+        if bad:
+            raise ValueError(f"imu_error_states = {list(states)!r}: expected names among {IMU_ERROR_STATES}")
+        self.states = tuple(s for s in IMU_ERROR_STATES if s in states)
+        self.blocks: dict[str, slice] = {}  # block name -> columns within the extra states
+        self.labels: list[str] = []
+        k = 0
+        for s, n in (("scale_factor", 3), ("misalignment", 6)):
+            if s in self.states:
+                for sensor in ("gyro", "accel"):
+                    self.blocks[f"{sensor}_{s}"] = slice(k, k + n)
+                    axes = "xyz" if n == 3 else [f"{'xyz'[r]}{'xyz'[c]}" for r, c in MISALIGNMENT_ENTRIES]
+                    self.labels += [f"{sensor}_{s}_{a}" for a in axes]
+                    k += n
+        self.n = k
+
+    def matrices(self, x: NDArray) -> tuple[NDArray, NDArray]:
+        """Error matrices (E_gyro, E_accel) (3, 3) of the extra-state values ``x`` (n,)."""
+        eg, ea = np.zeros((3, 3)), np.zeros((3, 3))
+        for e, sensor in ((eg, "gyro"), (ea, "accel")):
+            sl = self.blocks.get(f"{sensor}_scale_factor")
+            if sl is not None:
+                e[[0, 1, 2], [0, 1, 2]] = x[sl]
+            sl = self.blocks.get(f"{sensor}_misalignment")
+            if sl is not None:
+                e[_OFF_ROWS, _OFF_COLS] = x[sl]
+        return eg, ea
+
+    def input_jacobians(self, omega_b: NDArray, f_b: NDArray) -> tuple[NDArray, NDArray]:
+        """(U_g, U_a) (3, n): ``dE omega = U_g de`` and ``dE f = U_a de`` (zero outside each
+        sensor's columns)."""
+        ug, ua = np.zeros((3, self.n)), np.zeros((3, self.n))
+        for u, sensor, w in ((ug, "gyro", omega_b), (ua, "accel", f_b)):
+            sl = self.blocks.get(f"{sensor}_scale_factor")
+            if sl is not None:
+                u[[0, 1, 2], [sl.start, sl.start + 1, sl.start + 2]] = w
+            sl = self.blocks.get(f"{sensor}_misalignment")
+            if sl is not None:
+                u[_OFF_ROWS, sl.start + np.arange(6)] = w[_OFF_COLS]
+        return ug, ua
+
+    def prior_sigma(self, imu_config) -> NDArray[np.float64]:
+        """1-sigma (n,) of the extra states from the IMU spec (ppm, urad)."""
+        c = imu_config
+        spec = {"gyro_scale_factor": c.gyro_scale_factor_ppm, "accel_scale_factor": c.accel_scale_factor_ppm,
+                "gyro_misalignment": c.gyro_misalignment_urad, "accel_misalignment": c.accel_misalignment_urad}
+        out = np.zeros(self.n)
+        for name, sl in self.blocks.items():
+            out[sl] = spec[name] * 1e-6
+        return out
+
+    def truth(self, gyro_matrix: NDArray, accel_matrix: NDArray) -> NDArray[np.float64]:
+        """Extra-state values (n,) of true sensor matrices ``I + E`` (3, 3)."""
+        out = np.zeros(self.n)
+        for sensor, m in (("gyro", gyro_matrix), ("accel", accel_matrix)):
+            e = np.asarray(m, float) - np.eye(3)
+            sl = self.blocks.get(f"{sensor}_scale_factor")
+            if sl is not None:
+                out[sl] = np.diag(e)
+            sl = self.blocks.get(f"{sensor}_misalignment")
+            if sl is not None:
+                out[sl] = e[_OFF_ROWS, _OFF_COLS]
+        return out
 
 
 def skew(v: NDArray) -> NDArray[np.float64]:
@@ -249,9 +336,10 @@ def noise_densities(imu_config) -> NDArray[np.float64]:
 def discrete_transition(
     r_ib: NDArray, omega_b: NDArray, f_b: NDArray, p_i: NDArray, big_t: float,
     densities: NDArray, *, tau_g: float | None, tau_a: float | None,
-    sf_g: float = 0.0, sf_a: float = 0.0, body: Body = MOON,
+    sf_g: float = 0.0, sf_a: float = 0.0, body: Body = MOON, u_g: NDArray | None = None,
+    u_a: NDArray | None = None,
 ) -> tuple[NDArray, NDArray]:
-    """Discrete (Phi, Qd) (15, 15) of the core error state over a group of duration T.
+    """Discrete (Phi, Qd) (15 + n, 15 + n) of the core error state over a group of duration T.
 
     F is continuous-time: the mechanisation rotates each delta-v with the attitude at the
     start of its sample, so its bias-to-velocity coupling is smaller than F's by ~dt / T
@@ -267,8 +355,19 @@ def discrete_transition(
     tau_g, tau_a : Gauss-Markov correlation times [s], or None for random walks.
     sf_g, sf_a : relative scale-factor + misalignment 1-sigma (inflation of the bias
         densities by ``(sf |omega|)^2`` and ``(sf |f|)^2`` over a 60 s correlation).
+    u_g, u_a : (3, n) input Jacobians of the n optional IMU error states
+        (:meth:`ImuErrorLayout.input_jacobians`; random constants: no process noise).
     """
-    f = _F_TEMPLATE.copy()
+    n_x = 0 if u_g is None else u_g.shape[1]
+    if n_x:
+        f = np.zeros((15 + n_x, 15 + n_x))
+        f[:15, :15] = _F_TEMPLATE
+        f[0:3, 15:] = -u_g
+        f[6:9, 15:] = -r_ib @ u_a
+        eye = np.eye(15 + n_x)
+    else:
+        f = _F_TEMPLATE.copy()
+        eye = _I15
     f[0:3, 0:3] = -skew(omega_b)
     f[6:9, 0:3] = -r_ib @ skew(f_b)
     f[6:9, 3:6] = gravity_gradient(p_i, body)
@@ -279,8 +378,8 @@ def discrete_transition(
         f[12:15, 12:15] = _MINUS_I3 / tau_a
     ft = f * big_t
     ft2 = ft @ ft
-    phi = _I15 + ft + 0.5 * ft2 + (ft2 @ ft) * (1.0 / 6.0)
-    qc = densities
+    phi = eye + ft + 0.5 * ft2 + (ft2 @ ft) * (1.0 / 6.0)
+    qc = densities if not n_x else np.r_[densities, np.zeros(n_x)]
     if sf_g or sf_a:
         qc = qc.copy()
         qc[9:12] += 2.0 * (sf_g * float(np.linalg.norm(omega_b))) ** 2 / _SF_CORRELATION_S

@@ -81,6 +81,15 @@ SUITES: dict[str, tuple[str, ...]] = {
 }
 BLOCKS: dict[str, slice] = {"attitude": slice(0, 3), "position": slice(3, 6), "velocity": slice(6, 9),
                             "biases": slice(9, 15)}
+#: NEES blocks of the optional IMU error states (FilterConfig.imu_error_states): block -> dof
+#: (gyro and accelerometer together: scale factors 3 + 3, misalignments 6 + 6)
+EXTRA_BLOCKS: dict[str, int] = {"scale_factor": 6, "misalignment": 12}
+BLOCK_DOF: dict[str, int] = {"attitude": 3, "position": 3, "velocity": 3, "biases": 6, **EXTRA_BLOCKS}
+
+
+def blocks_of(result: dict) -> list[str]:
+    """NEES blocks present in a run result (the core four, then the IMU error blocks)."""
+    return [b for b in BLOCK_DOF if f"nees_{b}" in result]
 COMPARE = ("strategies", "suites")
 
 
@@ -311,6 +320,17 @@ def score_run(ctx: Context, res, meas, *, run: int, gen_s: float = 0.0, filter_s
         p = cov[:, sl, sl]
         x = e[:, sl]
         nees[name] = np.einsum("ni,ni->n", x, np.linalg.solve(p, x[:, :, None])[:, :, 0])
+    blocks = getattr(res, "imu_error_blocks", None) or {}
+    if blocks:  # the optional IMU error states: truth from the run's sensor matrices
+        from .imu_propagation import ImuErrorLayout
+
+        lay = ImuErrorLayout([g for g in EXTRA_BLOCKS if f"gyro_{g}" in blocks])
+        ex = lay.truth(meas.gyro_matrix, meas.accel_matrix)[None, :] - np.asarray(res.imu_errors)
+        cx = np.asarray(res.imu_error_cov)
+        for g in lay.states:
+            cols = np.r_[np.arange(lay.n)[lay.blocks[f"gyro_{g}"]], np.arange(lay.n)[lay.blocks[f"accel_{g}"]]]
+            x, p = ex[:, cols], cx[:, cols[:, None], cols[None, :]]
+            nees[g] = np.einsum("ni,ni->n", x, np.linalg.solve(p, x[:, :, None])[:, :, 0])
     r = ctx.site_from_i
     pos_site = np.einsum("nij,nj->ni", r, e[:, 3:6])
     vel_site = np.einsum("nij,nj->ni", r, e[:, 6:9])
@@ -410,8 +430,8 @@ def aggregate(results: Sequence[dict]) -> tuple[dict, dict[str, NDArray]]:
         env[f"{q}_std"] = e.std(axis=0, ddof=1) if m > 1 else np.zeros_like(e[0])
         env[f"{q}_sigma"] = np.sqrt(np.mean(s**2, axis=0))
     summary: dict[str, Any] = {"runs": m}
-    dofs = {"attitude": 3, "position": 3, "velocity": 3, "biases": 6}
-    for b, n in dofs.items():
+    for b in blocks_of(results[0]):
+        n = BLOCK_DOF[b]
         mean = np.mean(np.stack([r[f"nees_{b}"] for r in results]), axis=0)
         lo, hi = nees_bounds(m, n)
         env[f"nees_{b}_mean"] = mean
@@ -468,7 +488,8 @@ def runs_table(results: Sequence[dict]) -> bytes:
     cols += [f"final_pos_{a}_m" for a in "enu"] + ["final_pos_norm_m"]
     cols += [f"final_vel_{a}_m_s" for a in "enu"] + ["final_vel_norm_m_s"]
     cols += [f"final_att_{a}_deg" for a in "xyz"] + ["final_att_norm_deg"]
-    cols += ["rmse_pos_m", "rmse_vel_m_s", "rmse_att_deg"] + [f"mean_nees_{b}" for b in BLOCKS]
+    blocks = blocks_of(results[0]) if results else list(BLOCKS)
+    cols += ["rmse_pos_m", "rmse_vel_m_s", "rmse_att_deg"] + [f"mean_nees_{b}" for b in blocks]
     rows = []
     for r in sorted(results, key=lambda r: int(r["run"])):
         p, v, a = r["err_pos_site"], r["err_vel_site"], np.degrees(r["err_att_body"])
@@ -476,7 +497,7 @@ def runs_table(results: Sequence[dict]) -> bytes:
         for x in (p, v, a):
             row += [float(c) for c in x[-1]] + [float(np.linalg.norm(x[-1]))]
         row += [float(np.sqrt(np.mean(np.sum(x**2, axis=1)))) for x in (p, v, a)]
-        row += [float(np.mean(r[f"nees_{b}"])) for b in BLOCKS]
+        row += [float(np.mean(r[f"nees_{b}"])) for b in blocks]
         rows.append(row)
     return _csv(cols, rows)
 
@@ -493,7 +514,7 @@ def series_table(results: Sequence[dict], step: int) -> bytes:
                 for j, ax in enumerate(axes):
                     rows.append([int(r["run"]), float(r["t"][i]), q, ax, float(r[f"err_{key}"][i, j] * s),
                                  float(r[f"sig_{key}"][i, j] * s)])
-            for b in BLOCKS:
+            for b in blocks_of(r):
                 rows.append([int(r["run"]), float(r["t"][i]), f"nees_{b}", "", float(r[f"nees_{b}"][i]), ""])
     return _csv(["run", "t_s", "quantity", "axis", "error", "sigma"], rows)
 
@@ -505,7 +526,7 @@ def envelopes_table(env: dict[str, NDArray]) -> bytes:
             for j, ax in enumerate(axes):
                 cols.append(f"{q}_{ax}_{stat}")
                 data.append(env[f"{q}_{stat}"][:, j])
-    for b in BLOCKS:
+    for b in [b for b in BLOCK_DOF if f"nees_{b}_mean" in env]:
         for s in ("mean", "lo", "hi"):
             cols.append(f"nees_{b}_{s}")
             data.append(env[f"nees_{b}_{s}"])

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .montecarlo import BLOCKS
+from .montecarlo import BLOCK_DOF
 
 _QUANT = (("pos_site", "position", "enu", 1.0, "m"), ("vel_site", "velocity", "enu", 1.0, "m/s"),
           ("att_body", "attitude", "xyz", math.degrees(1.0), "deg"))
@@ -72,8 +72,9 @@ def study_figures(env: dict, results: Sequence[dict], out: Path, *, title: str =
         fig.tight_layout()
         written += _save(fig, out / f"errors_{name}")
         plt.close(fig)
-    fig, axs = plt.subplots(len(BLOCKS), 1, figsize=(8, 8), sharex=True)
-    for ax, b in zip(axs, BLOCKS, strict=True):
+    blocks = [b for b in BLOCK_DOF if f"nees_{b}_mean" in env]
+    fig, axs = plt.subplots(len(blocks), 1, figsize=(8, 1.6 * len(blocks) + 1.6), sharex=True)
+    for ax, b in zip(axs, blocks, strict=True):
         ax.plot(t, env[f"nees_{b}_mean"], "k-", lw=0.8, label="mean NEES")
         ax.plot(t, env[f"nees_{b}_lo"], "r--", lw=1.0, label="95 % bounds")
         ax.plot(t, env[f"nees_{b}_hi"], "r--", lw=1.0)

@@ -135,6 +135,10 @@ def test_real_filter_study(study, tmp_path):
     assert s["final_pos_site"]["max_norm_m"] < 0.2 * disp.position_m
     assert np.isfinite(s["final_vel_site"]["max_norm_m_s"])
     assert {"crater", "star_tracker", "altimeter"} <= set(s["nis"])
+    # the default filter estimates scale factors and misalignments: their NEES blocks are scored
+    assert s["nees_scale_factor"]["bounds"] == pytest.approx(MC.nees_bounds(2, 6))
+    assert s["nees_misalignment"]["bounds"] == pytest.approx(MC.nees_bounds(2, 12))
+    assert "mean_nees_misalignment" in (tmp_path / "runs.csv").read_text().splitlines()[0]
     assert (tmp_path / "figures" / "errors_position.png").is_file() and (tmp_path / "figures" / "nees.pdf").is_file()
 
 
