@@ -657,7 +657,7 @@ def _features(scene: Scene, config: BehaviourConfig, rng: np.random.Generator) -
 
 
 def generate(scene: Scene, config: BehaviourConfig, rng: np.random.Generator | int | None = None, *,
-             map_key: int = 0) -> RunMeasurements:
+             map_key: int = 0, fixes: bool = True, features: bool = True) -> RunMeasurements:
     """One run's measurements of every kind (the filter picks the kinds it uses).
 
     Parameters
@@ -670,11 +670,14 @@ def generate(scene: Scene, config: BehaviourConfig, rng: np.random.Generator | i
         kind's model does not change the others' noise).
     map_key : int
         Key of the run's map-tie errors.
+    fixes, features : bool
+        Draw the loose position fixes / the feature tracks (False: empty lists, for a filter
+        that does not use them; the other kinds' values do not change).
     """
     rng = np.random.default_rng(rng)
     r_imu, r_st, r_alt, r_cr, r_fix, r_ft = rng.spawn(6)
     imu, bg, ba, mg, ma = imu_block(scene, r_imu, matrices=True)
-    los, fixes = [], []
+    los, fix_list = [], []
     tie = _hash_normals(map_key, scene.crater_ids, 3)
     for img in scene.images:
         m = crater_measurement(img, config, scene.sun_elevation_deg, r_cr, map_key=map_key,
@@ -682,11 +685,11 @@ def generate(scene: Scene, config: BehaviourConfig, rng: np.random.Generator | i
         if m is None:
             continue
         los.append(m)
-        fx = position_fix(m, img, scene.camera, config, r_fix)
+        fx = position_fix(m, img, scene.camera, config, r_fix) if fixes else None
         if fx is not None:
-            fixes.append(fx)
-    return RunMeasurements(imu, bg, ba, _star_tracker(scene, r_st), _altimeter(scene, r_alt), los, fixes,
-                           _features(scene, config, r_ft), mg, ma)
+            fix_list.append(fx)
+    return RunMeasurements(imu, bg, ba, _star_tracker(scene, r_st), _altimeter(scene, r_alt), los, fix_list,
+                           _features(scene, config, r_ft) if features else [], mg, ma)
 
 
 # ----------------------------------------------------------------------------- fitting

@@ -56,18 +56,23 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
+from lunarsim.datasets.orbits import MOON_ROTATION_RATE
 from lunarsim.errors import bad_value
 from lunarsim.frames import MOON, Body
 
 from .filter_config import FilterConfig
 from .imu_propagation import (
+    _SF_CORRELATION_S,
     ImuErrorLayout,
     discrete_transition,
+    gravity_gradient,
     integrate_group,
     matrix_from_quat,
     noise_densities,
+    quat_mul,
     quat_retract,
 )
+from .kernels import propagate_covariance
 from .measurements import (
     AltimeterMeasurement,
     CraterLosMeasurement,
@@ -187,22 +192,37 @@ def kalman_update(
     p_post : (n, n) posterior covariance (the prior when gated).
     nis : float, ``r' S^-1 r``.
     """
+    g = _gain(p, r, h, rm, consider_from)
+    if g is None:
+        return None, p, math.nan
+    dx, nis, k, ph, s = g
+    if not 0.0 <= nis <= gate:
+        return None, p, nis
+    return dx, _posterior(p, k, ph, s), nis
+
+
+def _gain(p, r, h, rm, consider_from):
+    """(dx, nis, K, P H', S) of one update (None: singular S); consider rows of K zeroed."""
     ph = p @ h.T
     s = h @ ph + rm
     try:
         s_inv = np.linalg.inv(s)
     except np.linalg.LinAlgError:
-        return None, p, math.nan
-    nis = float(r @ s_inv @ r)
-    if not 0.0 <= nis <= gate:
-        return None, p, nis
+        return None
+    w = s_inv @ r
+    nis = float(r @ w)
+    if consider_from is None:
+        return ph @ w, nis, ph @ s_inv, ph, s
     k = ph @ s_inv
-    if consider_from is not None:
-        k[consider_from:] = 0.0
-    # Joseph form (I - KH) P (I - KH)' + K R K', expanded: P - A - A' + K S K' with A = K H P
+    k[consider_from:] = 0.0
+    return k @ r, nis, k, ph, s
+
+
+def _posterior(p, k, ph, s):
+    """Joseph form (I - KH) P (I - KH)' + K R K', expanded: P - A - A' + K S K' with A = K H P."""
     a = k @ ph.T
     p_post = p - a - a.T + k @ s @ k.T
-    return k @ r, 0.5 * (p_post + p_post.T), nis
+    return 0.5 * (p_post + p_post.T)
 
 
 # ----------------------------------------------------------------------------- state
@@ -306,7 +326,7 @@ def _rotate_back(u: NDArray, phi: NDArray) -> NDArray[np.float64]:
     return u * c - kxu * s + k * (float(k @ u) * (1.0 - c))
 
 
-_EMPTY3, _EMPTY1, _I3 = np.zeros((0, 3)), np.zeros(0), np.eye(3)
+_EMPTY3, _EMPTY1, _I3, _NO_U = np.zeros((0, 3)), np.zeros(0), np.eye(3), np.zeros((3, 0))
 
 
 # ----------------------------------------------------------------------------- the filter
@@ -347,6 +367,10 @@ class NavigationFilter:
         self.tau_g = imu_config.gyro_bias_correlation_s if gm else None
         self.tau_a = imu_config.accel_bias_correlation_s if gm else None
         self.layout = lay = ImuErrorLayout(config.imu_error_states)
+        self._corr_key, self._corr = None, None  # (I + E)^-1 of the current xi
+        #: covariance step by the compiled kernel (False: the numpy reference, discrete_transition)
+        self.compiled = True
+        self.qc = np.r_[self.densities, np.zeros(lay.n)]
         self.nc = nc = 15 + lay.n
         k = config.scale_factor_inflation
         sf, mis = "scale_factor" in lay.states, "misalignment" in lay.states  # modelled: not inflated
@@ -434,31 +458,47 @@ class NavigationFilter:
             s.t = tb
             return
         nc = s.nc
-        if nc > 15:  # (I + E)^-1 (measured - bias dt)
-            eg, ea = self.layout.matrices(s.xi)
-            dth = dth @ np.linalg.inv(_I3 + eg).T
-            dv = dv @ np.linalg.inv(_I3 + ea).T
+        if nc > 15:  # (I + E)^-1 (measured - bias dt); xi is replaced (not changed) by updates
+            if self._corr_key is not s.xi:
+                eg, ea = self.layout.matrices(s.xi)
+                # (I + E)^-1 = I - E + E^2 - ...: |E| ~ 1e-4, the E^3 term is ~1e-12 relative
+                self._corr = ((_I3 - eg + eg @ eg).T, (_I3 - ea + ea @ ea).T)
+                self._corr_key = s.xi
+            dth = dth @ self._corr[0]
+            dv = dv @ self._corr[1]
         q0 = s.q
         s.q, p1, s.v = integrate_group(s.q, s.p, s.v, dth, dv, d, body=self.body, j2=self.j2)
         qm = q0 + s.q if q0 @ s.q >= 0 else q0 - s.q
         r_mid = matrix_from_quat(qm * (1.0 / math.sqrt(qm @ qm)))
         inv_t = 1.0 / big_t
         w_b, f_b = dth.sum(0) * inv_t, dv.sum(0) * inv_t
-        u_g, u_a = self.layout.input_jacobians(w_b, f_b) if nc > 15 else (None, None)
-        phi, qd = discrete_transition(
-            r_mid, w_b, f_b, 0.5 * (s.p + p1), big_t, self.densities,
-            tau_g=self.tau_g, tau_a=self.tau_a, sf_g=self.sf_g, sf_a=self.sf_a, body=self.body, u_g=u_g, u_a=u_a,
-        )
+        u_g, u_a = self.layout.input_jacobians(w_b, f_b) if nc > 15 else (_NO_U, _NO_U)
+        p_mid = 0.5 * (s.p + p1)
         s.p = p1
-        c = s.cov
-        if len(c) == nc:
-            c = phi @ c @ phi.T + qd
+        if self.compiled:
+            qc = self.qc
+            if self.sf_g or self.sf_a:  # as discrete_transition
+                qc = qc.copy()
+                qc[9:12] += 2.0 * (self.sf_g * math.sqrt(float(w_b @ w_b))) ** 2 / _SF_CORRELATION_S
+                qc[12:15] += 2.0 * (self.sf_a * math.sqrt(float(f_b @ f_b))) ** 2 / _SF_CORRELATION_S
+            s.cov = propagate_covariance(s.cov, nc, r_mid, w_b, f_b, gravity_gradient(p_mid, self.body), big_t, qc,
+                                         0.0 if self.tau_g is None else 1.0 / self.tau_g,
+                                         0.0 if self.tau_a is None else 1.0 / self.tau_a, u_g, u_a)
         else:
-            c = c.copy()
-            c[:nc, :nc] = phi @ c[:nc, :nc] @ phi.T + qd
-            c[:nc, nc:] = phi @ c[:nc, nc:]
-            c[nc:, :nc] = c[:nc, nc:].T
-        s.cov = 0.5 * (c + c.T)
+            phi, qd = discrete_transition(
+                r_mid, w_b, f_b, p_mid, big_t, self.densities, tau_g=self.tau_g, tau_a=self.tau_a,
+                sf_g=self.sf_g, sf_a=self.sf_a, body=self.body, u_g=u_g if nc > 15 else None,
+                u_a=u_a if nc > 15 else None,
+            )
+            c = s.cov
+            if len(c) == nc:
+                c = phi @ c @ phi.T + qd
+            else:
+                c = c.copy()
+                c[:nc, :nc] = phi @ c[:nc, :nc] @ phi.T + qd
+                c[:nc, nc:] = phi @ c[:nc, nc:]
+                c[nc:, :nc] = c[:nc, nc:].T
+            s.cov = 0.5 * (c + c.T)
         if self.tau_g is not None:
             s.bg = s.bg * math.exp(-big_t / self.tau_g)
             s.ba = s.ba * math.exp(-big_t / self.tau_a)
@@ -478,22 +518,31 @@ class NavigationFilter:
         self.updates.append(entry)
 
     def _update(self, r, h, rm) -> tuple[bool, float]:
+        """:func:`kalman_update` with ``h`` (m, c), c <= n: the first c columns (the others
+        zero); only H's non-zero columns enter ``P H'`` (same result, less work)."""
         gate = self.gates(len(r))
+        p = self.state.cov
         consider = self.nc if self.state.feat_ids and self.state.feat_consider else None
-        dx, cov, nis = kalman_update(self.state.cov, r, h, rm, gate, consider_from=consider)
-        if dx is None:
+        cols = np.flatnonzero(np.any(h != 0.0, axis=0))
+        hc = h[:, cols]
+        ph = p[:, cols] @ hc.T
+        sm = hc @ ph[cols] + rm
+        try:
+            s_inv = np.linalg.inv(sm)
+        except np.linalg.LinAlgError:
+            return False, math.nan
+        nis = float(r @ s_inv @ r)
+        if not 0.0 <= nis <= gate:
             return False, nis
-        self.state.cov = cov
-        self.state.inject(dx)
+        k = ph @ s_inv
+        if consider is not None:
+            k[consider:] = 0.0
+        self.state.cov = _posterior(p, k, ph, sm)
+        self.state.inject(k @ r)
         return True, nis
 
     def _full_h(self, h_core: NDArray) -> NDArray:
-        n = len(self.state.cov)
-        if n == len(h_core[0]):
-            return h_core
-        h = np.zeros((len(h_core), n))
-        h[:, :len(h_core[0])] = h_core
-        return h
+        return h_core  # _update takes the leading columns
 
     def process(self, m, seq: int) -> None:
         """Apply a measurement taken at the current state time (or now, if delayed)."""
@@ -593,20 +642,51 @@ class NavigationFilter:
             self._log(m, kind, model, "gated", 2 * n_obs, math.nan, n_obs=n_obs, n_used=0)
             return
         n = len(s.cov)
-        keep = self._snoop(res[use], a[use], idx[use], rn[use], n)  # drop jointly inconsistent points
+        consider = self.nc if s.feat_ids and s.feat_consider else None
+        sparse = jf is None  # every point on the pose columns 0:6 only: P H' from P[:, :6]
+
+        def linearise(a_u, rn_u, idx_u):
+            if sparse:
+                h = a_u.reshape(-1, 6)
+                rows = np.arange(len(h)).reshape(-1, 2)
+                rm = np.zeros((len(h), len(h)))
+                rm[rows[:, :, None], rows[:, None, :]] = rn_u
+                ph = s.cov[:, :6] @ h.T
+                return h, rm, ph, h @ ph[:6] + rm
+            h, rm = self._stack(a_u, idx_u, rn_u, n)
+            ph = s.cov @ h.T
+            return h, rm, ph, h @ ph + rm
+
+        h, rm, ph, sm = linearise(a[use], rn[use], idx[use])
+        r_lin = res[use].ravel()
+        keep, s_inv = self._snoop(r_lin, rm, sm)  # drop jointly inconsistent points
         n_out = k - int(keep.sum())
-        use[np.flatnonzero(use)[~keep]] = False
+        if n_out:
+            use[np.flatnonzero(use)[~keep]] = False
+            rows = np.flatnonzero(np.repeat(keep, 2))
+            h, rm, ph, sm, r_lin = h[rows], rm[np.ix_(rows, rows)], ph[:, rows], sm[np.ix_(rows, rows)], r_lin[rows]
         k = int(use.sum())
         idx_u = idx[use]
-        h, rm = self._stack(a[use], idx_u, rn[use], n)
-        r_lin = res[use].ravel()
-        consider = self.nc if s.feat_ids and s.feat_consider else None
-        dx = None
+        dx, last, nis = None, None, math.nan
+        sig = np.sqrt(np.maximum(np.diag(s.cov), 1e-300))
+        tol = self.cfg.los_convergence
         for it in range(self.cfg.los_iterations):
-            dx_new, p_post, nis = kalman_update(s.cov, r_lin, h, rm, consider_from=consider)
-            if dx_new is None:
-                break
-            done = dx is not None and np.abs(dx_new - dx).max() <= 1e-9 * (1.0 + np.abs(dx_new).max())
+            if s_inv is None:
+                try:
+                    s_inv = np.linalg.inv(sm)
+                except np.linalg.LinAlgError:
+                    break
+            w = s_inv @ r_lin
+            nis = float(r_lin @ w)
+            gain = ph @ s_inv
+            if consider is not None:
+                gain[consider:] = 0.0
+                dx_new = gain @ r_lin
+            else:
+                dx_new = ph @ w
+            last = (gain, ph, sm)
+            # converged: the iterate moved by less than tol x the prior sigma of every state
+            done = dx is not None and float(np.max(np.abs(dx_new - dx) / sig)) <= tol
             dx = dx_new
             if done or it == self.cfg.los_iterations - 1:
                 break
@@ -615,28 +695,35 @@ class NavigationFilter:
             if np.any(z_i[use] <= 0):
                 break
             a_i = np.concatenate([jth_i, jp_i] + ([jf_i] if jf_i is not None else []), axis=2)
-            h, rm = self._stack(a_i[use], idx_u, rn_i[use], n)
-            r_lin = res_i[use].ravel() + h @ dx
-        ok = dx is not None and nis <= self.gates(2 * k)
+            h, rm, ph, sm = linearise(a_i[use], rn_i[use], idx_u)
+            r_lin = res_i[use].ravel() + h @ (dx[:6] if sparse else dx)
+            s_inv = None
+        ok = dx is not None and 0.0 <= nis <= self.gates(2 * k)
         if ok:
-            s.cov = p_post
+            s.cov = _posterior(s.cov, *last)
             s.inject(dx)
         self._log(m, kind, model, "accepted" if ok else "gated", 2 * k, nis, n_obs=n_obs, n_used=k if ok else 0,
                   n_outliers=n_out)
 
-    def _snoop(self, res, a, idx, rn, n) -> NDArray[np.bool_]:
-        """Points kept (K,) after data snooping: while the batch NIS fails its gate (and more
-        than ``_MIN_SNOOP`` points remain), drop the point with the largest normalised
-        post-fit residual ``e_j' C_jj^-1 e_j`` (e = R S^-1 r, C = R S^-1 R). Catches false
-        matches that pass their own gate under a broad prior but contradict the others."""
-        keep = np.ones(len(res), dtype=bool)
-        h, rm = self._stack(a, idx, rn, n)
-        r = res.ravel()
-        p = self.state.cov
+    def _snoop(self, r, rm, sm) -> tuple[NDArray[np.bool_], NDArray | None]:
+        """Points kept (K,) after data snooping, and ``S^-1`` of the kept batch (None when not
+        computed): while the batch NIS fails its gate (and more than ``_MIN_SNOOP`` points
+        remain), drop the point with the largest normalised post-fit residual
+        ``e_j' C_jj^-1 e_j`` (e = R S^-1 r, C = R S^-1 R). Catches false matches that pass
+        their own gate under a broad prior but contradict the others. ``r`` (2K,) residuals,
+        ``rm`` / ``sm`` (2K, 2K) noise and innovation covariances of the batch (the
+        sub-batch's are their sub-blocks)."""
+        keep = np.ones(len(r) // 2, dtype=bool)
+        s_inv = None
         while keep.sum() > _MIN_SNOOP:
             rows = np.flatnonzero(np.repeat(keep, 2))
-            hh, rr, rmm = h[rows], r[rows], rm[np.ix_(rows, rows)]
-            s_inv = np.linalg.inv(hh @ p @ hh.T + rmm)
+            all_rows = len(rows) == len(r)
+            rr = r if all_rows else r[rows]
+            rmm = rm if all_rows else rm[np.ix_(rows, rows)]
+            try:
+                s_inv = np.linalg.inv(sm if all_rows else sm[np.ix_(rows, rows)])
+            except np.linalg.LinAlgError:
+                return keep, None
             w_r = s_inv @ rr
             if rr @ w_r <= self.gates(len(rr)):
                 break
@@ -645,7 +732,8 @@ class NavigationFilter:
             cj = c[np.arange(len(e)), :, np.arange(len(e)), :]  # (K', 2, 2) diagonal blocks
             w = np.einsum("ki,kij,kj->k", e, np.linalg.inv(cj), e)
             keep[np.flatnonzero(keep)[int(np.argmax(w))]] = False
-        return keep
+            s_inv = None
+        return keep, s_inv
 
     # -- relative optical ------------------------------------------------------------------
 
@@ -776,8 +864,7 @@ class NavigationFilter:
             # per track at 1 s between images); dtheta is a body-frame perturbation, so only the
             # position columns change (d p_pf = M d p_i).
             m1, m2 = inertial_from_pf(cl["t"]).T, inertial_from_pf(s.t).T
-            y, j, var = epipolar_model(_quat_of(m1 @ matrix_from_quat(cl["q"])), m1 @ cl["p"],
-                                       _quat_of(m2 @ matrix_from_quat(s.q)), m2 @ s.p,
+            y, j, var = epipolar_model(_pf_quat(cl["t"], cl["q"]), m1 @ cl["p"], _pf_quat(s.t, s.q), m2 @ s.p,
                                        cl["uv"][i1], uv[i2], self.camera, m.sigma_px)
             j[:, 3:6] = j[:, 3:6] @ m2
             j[:, 9:12] = j[:, 9:12] @ m1
@@ -859,11 +946,11 @@ class NavigationFilter:
 _Filter = NavigationFilter
 
 
-def _quat_of(matrix: NDArray) -> NDArray[np.float64]:
-    """xyzw quaternion of a rotation matrix."""
-    from scipy.spatial.transform import Rotation
-
-    return Rotation.from_matrix(matrix).as_quat()
+def _pf_quat(t: float, q_i_from_body: NDArray) -> NDArray[np.float64]:
+    """``q_pf_from_body`` (4,) xyzw at time t: the z rotation of :func:`inertial_from_pf`
+    (angle ``MOON_ROTATION_RATE t``) undone, as a quaternion product."""
+    h = -0.5 * MOON_ROTATION_RATE * float(t)
+    return quat_mul(np.array([0.0, 0.0, math.sin(h), math.cos(h)]), q_i_from_body)
 
 
 def _kind_of(m, cfg: FilterConfig) -> tuple[str, str]:

@@ -37,6 +37,9 @@ class FilterConfig(Section):
     """Crater and feature line-of-sight batches are iterated EKF updates: relinearisation
     rounds (1: plain EKF). Needed when the prior position error is a sizeable fraction of the
     range (km errors at a few km): the plain linearisation then fails the batch gate."""
+    los_convergence: float = Field(1e-3, ge=0.0)
+    """The iterations stop once the iterate moved by less than this fraction of the prior
+    1-sigma of every state since the previous round (0: always ``los_iterations`` rounds)."""
     propagation_dt_s: float = Field(0.1, gt=0.0, le=10.0)
     """Covariance propagation step [s]; the IMU samples in between are integrated one by one
     (nominal state) and grouped for the covariance. Also the output step."""

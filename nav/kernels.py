@@ -333,3 +333,81 @@ def greedy_one_to_one(order, i, j, ni, nj):  # pragma: no cover - compiled
             sel[n] = k
             n += 1
     return sel[:n]
+
+
+# ----------------------------------------------------------------------------- navigation filter
+
+
+@numba.njit(**_JIT)
+def propagate_covariance(cov, nc, r_ib, omega_b, f_b, grad, big_t, qc, inv_tau_g, inv_tau_a, u_g, u_a):  # pragma: no cover
+    """One covariance step of the EKF (:func:`lunarsim.nav.imu_propagation.discrete_transition`
+    and ``Phi P Phi' + Qd`` on the core block, ``Phi P_cx`` on the cross-covariances of the
+    clone / feature states), in one compiled call instead of ~40 small numpy operations.
+
+    Parameters
+    ----------
+    cov : (n, n) covariance, core first (nc states: 15 + len(u_g[0])).
+    r_ib : (3, 3) inertial_from_body at mid-group; omega_b, f_b : (3,) mean rate, specific force.
+    grad : (3, 3) gravity gradient; big_t : group duration [s].
+    qc : (nc,) continuous noise densities (zero for the IMU error states).
+    inv_tau_g, inv_tau_a : 1 / Gauss-Markov correlation times (0: random walks).
+    u_g, u_a : (3, nc - 15) input Jacobians of the IMU error states.
+
+    Returns the new (n, n) covariance (symmetrised).
+    """
+    n = cov.shape[0]
+    nx = nc - 15
+    f = np.zeros((nc, nc))
+    # f[0:3, 0:3] = -[omega x]
+    f[0, 1], f[0, 2] = omega_b[2], -omega_b[1]
+    f[1, 0], f[1, 2] = -omega_b[2], omega_b[0]
+    f[2, 0], f[2, 1] = omega_b[1], -omega_b[0]
+    for i in range(3):
+        f[i, 9 + i] = -1.0
+        f[3 + i, 6 + i] = 1.0
+        f[9 + i, 9 + i] = -inv_tau_g
+        f[12 + i, 12 + i] = -inv_tau_a
+    # f[6:9, 0:3] = -R [f x]
+    sk = np.zeros((3, 3))
+    sk[0, 1], sk[0, 2] = -f_b[2], f_b[1]
+    sk[1, 0], sk[1, 2] = f_b[2], -f_b[0]
+    sk[2, 0], sk[2, 1] = -f_b[1], f_b[0]
+    for i in range(3):
+        for j in range(3):
+            a = 0.0
+            for k in range(3):
+                a += r_ib[i, k] * sk[k, j]
+            f[6 + i, j] = -a
+            f[6 + i, 3 + j] = grad[i, j]
+            f[6 + i, 12 + j] = -r_ib[i, j]
+        for j in range(nx):
+            f[i, 15 + j] = -u_g[i, j]
+            a = 0.0
+            for k in range(3):
+                a += r_ib[i, k] * u_a[k, j]
+            f[6 + i, 15 + j] = -a
+    ft = f * big_t
+    ft2 = ft @ ft
+    phi = ft + 0.5 * ft2 + (ft2 @ ft) * (1.0 / 6.0)
+    for i in range(nc):
+        phi[i, i] += 1.0
+    fq = f * qc.reshape(1, nc)
+    qd = (fq + fq.T) * (0.5 * big_t * big_t) + (fq @ f.T) * (big_t ** 3 / 3.0)
+    for i in range(nc):
+        qd[i, i] += qc[i] * big_t
+    out = np.empty((n, n))
+    core = np.ascontiguousarray(cov[:nc, :nc])
+    pc = phi @ core @ phi.T + 0.5 * (qd + qd.T)
+    for i in range(nc):
+        for j in range(nc):
+            out[i, j] = 0.5 * (pc[i, j] + pc[j, i])
+    if n > nc:
+        cross = phi @ np.ascontiguousarray(cov[:nc, nc:])
+        for i in range(nc):
+            for j in range(n - nc):
+                out[i, nc + j] = cross[i, j]
+                out[nc + j, i] = cross[i, j]
+        for i in range(nc, n):
+            for j in range(nc, n):
+                out[i, j] = 0.5 * (cov[i, j] + cov[j, i])
+    return out

@@ -265,7 +265,10 @@ def run_one(ctx: Context, run: int) -> dict[str, NDArray]:
     """One Monte Carlo run: measurements, dispersed start, filter, errors at the record times."""
     r_disp, r_meas = run_rngs(ctx.seed, run)
     t_gen, c_gen = time.perf_counter(), time.process_time()
-    meas = generate(ctx.scene, ctx.behaviour, r_meas, map_key=(ctx.seed << 20) ^ run)
+    fc = ctx.filter_config  # draw only what the filter uses (each kind has its own stream)
+    meas = generate(ctx.scene, ctx.behaviour, r_meas, map_key=(ctx.seed << 20) ^ run,
+                    fixes="crater" in ctx.kinds and fc.crater_mode == "loose",
+                    features="relative" in ctx.kinds and fc.relative_mode != "off")
     t_gen, c_gen = time.perf_counter() - t_gen, time.process_time() - c_gen
     imu_cfg = ctx.scene.imu_config
     cov0 = initial_covariance(ctx.dispersion, imu_cfg)

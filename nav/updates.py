@@ -154,7 +154,7 @@ def altimeter_model(
 def pixel_rays_body(uv: NDArray, camera) -> NDArray[np.float64]:
     """Body-axes rays (N, 3) (camera z = 1 scaling, not unit) of pixels (N, 2)."""
     uv = np.asarray(uv, float).reshape(-1, 2)
-    x_cam = np.c_[(uv[:, 0] - camera.cx) / camera.fx, (uv[:, 1] - camera.cy) / camera.fy, np.ones(len(uv))]
+    x_cam = np.stack([(uv[:, 0] - camera.cx) / camera.fx, (uv[:, 1] - camera.cy) / camera.fy, np.ones(len(uv))], axis=1)
     return x_cam @ camera.body_from_cam.as_matrix().T
 
 
@@ -173,7 +173,7 @@ def los_model(q_est: NDArray, p_est: NDArray, landmarks_i: NDArray, camera):
     x_c = x_b @ c_cb.T
     x, y, z = x_c[:, 0], x_c[:, 1], x_c[:, 2]
     zs = np.where(np.abs(z) < 1e-9, 1e-9, z)
-    uv = np.c_[camera.fx * x / zs + camera.cx, camera.fy * y / zs + camera.cy]
+    uv = np.stack([camera.fx * x / zs + camera.cx, camera.fy * y / zs + camera.cy], axis=1)
     jp = np.zeros((len(z), 2, 3))
     jp[:, 0, 0] = camera.fx / zs
     jp[:, 0, 2] = -camera.fx * x / zs**2
@@ -257,8 +257,9 @@ def epipolar_model(
     y = np.sum(b * dxa, axis=1)
     bxd = _cross(b, d)
     j = np.zeros((len(y), 12))
-    j[:, 0:3] = -np.einsum("ni,ij,njk->nk", dxa, r2, _skew_n(c2))
-    j[:, 6:9] = -np.einsum("ni,ij,njk->nk", bxd, r1, _skew_n(c1))
+    # -w' [c x] (w = R' (d x a), one row per track) = (c x w)'
+    j[:, 0:3] = _cross(c2, dxa @ r2)
+    j[:, 6:9] = _cross(c1, bxd @ r1)
     axb = _cross(a, b)
     dd = (axb - (axb @ d)[:, None] * d[None]) / nb
     j[:, 9:12] = dd

@@ -135,7 +135,7 @@ def test_scale_factor_states_remove_the_increment_error(traj):
     icfg = ImuConfig(rate_hz=200, **QUIET)
     blk = imu_block(traj, icfg, 0.0, 20.0 + 1e-6, seed=1, truth=True)
     lay = ImuErrorLayout(BOTH)
-    x = np.random.default_rng(3).standard_normal(18) * 1e-3
+    x = np.random.default_rng(3).standard_normal(18) * 2e-4  # the filter inverts I + E to O(E^3)
     eg, ea = lay.matrices(x)
     meas = ImuBlock(blk.t, blk.gyro @ (np.eye(3) + eg).T, blk.accel @ (np.eye(3) + ea).T, blk.output)
     cfg = FilterConfig(imu_error_states=BOTH, propagation_dt_s=1.0)
@@ -146,7 +146,7 @@ def test_scale_factor_states_remove_the_increment_error(traj):
     good = run_filter(at_truth, meas, [], config=cfg, imu_config=icfg)
     off = run_filter(i0, meas, [], config=cfg, imu_config=icfg)
     assert np.abs(good.velocity_i[-1] - ref.velocity_i[-1]).max() < 1e-9
-    assert np.abs(off.velocity_i[-1] - ref.velocity_i[-1]).max() > 1e-3
+    assert np.abs(off.velocity_i[-1] - ref.velocity_i[-1]).max() > 1e-4
 
 
 def test_split_sample_sums_to_the_whole_increment():
