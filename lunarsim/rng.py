@@ -40,6 +40,7 @@ STAGES: dict[str, int] = {
     "nav.filter": 32,
     "sweep.design": 40,
     "sweep.frame": 41,
+    "nav.montecarlo": 50,  # behavioural Monte Carlo runs (nav.montecarlo used 50 before it was listed)
 }
 
 _MAX_SEED = 2**63 - 1

@@ -5,8 +5,9 @@ truth trajectory (the scenario's), each run with its own dispersed initial estim
 from the initial covariance, the descent-orbit-insertion knowledge) and its own measurement
 errors (:mod:`lunarsim.nav.behaviour`), and scores the estimates.
 
-Seeding (DESIGN.md): run k draws from ``np.random.SeedSequence(seed, spawn_key=(STAGE, k))``
-(:data:`STAGE` = 50, "montecarlo"; children: dispersion, measurements), so its numbers do
+Seeding (DESIGN.md): run k draws from ``lunarsim.rng.seed_sequence(seed, "nav.montecarlo", k)``
+= ``np.random.SeedSequence(seed, spawn_key=(50, k))`` (:data:`STAGE`; children: dispersion,
+measurements), so its numbers do
 not depend on the worker count, the order or the other runs; the same run index gets the
 same draws in every strategy / suite of a comparison (common random numbers).
 
@@ -54,14 +55,15 @@ from pydantic import Field
 from scipy.spatial.transform import Rotation
 
 from lunarsim.errors import ConfigError, InputError, OutputError
+from lunarsim.rng import STAGES, seed_sequence
 from lunarsim.schema import Section
 
 from .behaviour import BehaviourConfig, Scene, build_scene, generate
 
 log = logging.getLogger(__name__)
 
-#: SeedSequence stage of Monte Carlo runs (``spawn_key=(STAGE, run)``).
-STAGE = 50
+#: SeedSequence stage of Monte Carlo runs (``spawn_key=(STAGE, run)``), lunarsim.rng.STAGES["nav.montecarlo"]
+STAGE = STAGES["nav.montecarlo"]
 #: Strategies (thesis §10.4-10.6): name -> (crater_mode, relative_mode) of FilterConfig.
 STRATEGIES: dict[str, tuple[str, str]] = {
     "tight": ("tight", "epipolar"),
@@ -244,7 +246,7 @@ def initial_covariance(dispersion: DispersionConfig, imu_config) -> NDArray[np.f
 
 def run_rngs(seed: int, run: int) -> tuple[np.random.Generator, np.random.Generator]:
     """(dispersion, measurement) generators of run ``run``."""
-    ss = np.random.SeedSequence(int(seed), spawn_key=(STAGE, int(run)))
+    ss = seed_sequence(int(seed), "nav.montecarlo", int(run))
     a, b = ss.spawn(2)
     return np.random.default_rng(a), np.random.default_rng(b)
 
@@ -383,11 +385,17 @@ def _worker_run(run: int) -> dict[str, NDArray]:
 
 
 def run_many(ctx: Context, runs: Sequence[int], *, workers: int = 1,
-             on_result: Callable[[int, dict], None] | None = None) -> dict[int, dict]:
-    """Run the given run indices in this process (workers == 1) or on a spawn process pool;
-    ``on_result(run, result)`` as each finishes (in completion order). A script calling this
-    with workers > 1 needs the ``if __name__ == "__main__":`` guard (spawn re-imports it)."""
+             on_result: Callable[[int, dict], None] | None = None, scheduler: str | None = None) -> dict[int, dict]:
+    """Run the given run indices in this process (workers == 1), on a spawn process pool or,
+    with ``scheduler``, on Dask (``"local"``: a LocalCluster of ``workers`` processes, one
+    thread each; ``tcp://host:port``: an existing cluster); ``on_result(run, result)`` as
+    each finishes (in completion order). A run's numbers depend only on (seed, run): the
+    same for every scheduler and worker count. A script calling this with workers > 1 needs
+    the ``if __name__ == "__main__":`` guard (spawn re-imports it)."""
     out: dict[int, dict] = {}
+    if scheduler is not None:
+        _run_dask(ctx, runs, scheduler, workers, out, on_result)
+        return out
     if workers <= 1 or len(runs) <= 1:
         for k in runs:
             out[k] = run_one(ctx, k)
@@ -403,6 +411,31 @@ def run_many(ctx: Context, runs: Sequence[int], *, workers: int = 1,
             if on_result:
                 on_result(k, out[k])
     return out
+
+
+def _run_dask(ctx: Context, runs: Sequence[int], scheduler: str, workers: int, out: dict,
+              on_result: Callable[[int, dict], None] | None) -> None:
+    """:func:`run_many` on Dask (the context scattered once to every worker)."""
+    if not runs:
+        return
+    from distributed import as_completed
+
+    from lunarsim.datasets.parallel import _Dask
+
+    dask = _Dask(scheduler, workers)
+    try:
+        shared = dask.client.scatter(ctx, broadcast=True)
+        futs = {dask.client.submit(run_one, shared, int(k), pure=False): int(k) for k in runs}
+        try:
+            for f in as_completed(list(futs)):
+                k = futs[f]
+                out[k] = f.result()
+                if on_result:
+                    on_result(k, out[k])
+        finally:
+            dask.client.cancel(list(futs))
+    finally:
+        dask.close()
 
 
 # ----------------------------------------------------------------------------- aggregation
@@ -608,8 +641,9 @@ def _load_run(out: Path, k: int) -> dict | None:
 
 def run_study(scenario, config: MonteCarloConfig, out: str | Path, *, workers: int = 1, fit_report: dict | None = None,
               scene: Scene | None = None, trajectory=None, filter_fn: Callable | None = None,
-              figures: bool = True) -> dict:
-    """Run (or resume) a Monte Carlo study and write its folder (module docstring).
+              figures: bool = True, scheduler: str | None = None) -> dict:
+    """Run (or resume) a Monte Carlo study and write its folder (module docstring);
+    ``scheduler``: Dask (:func:`run_many`), else a process pool of ``workers``.
 
     Returns the summary (also ``summary.json``)."""
     out = Path(out)
@@ -633,14 +667,16 @@ def run_study(scenario, config: MonteCarloConfig, out: str | Path, *, workers: i
     if len(results):
         log.info("%s: resuming, %d of %d runs done", out, len(results), config.runs)
     t_runs = time.perf_counter()
-    results.update(run_many(ctx, todo, workers=workers, on_result=lambda k, r: _save_run(out, k, r)))
+    results.update(run_many(ctx, todo, workers=workers, on_result=lambda k, r: _save_run(out, k, r),
+                            scheduler=scheduler))
     t_runs = time.perf_counter() - t_runs
     ordered = [results[k] for k in range(config.runs)]
     summary, env = aggregate(ordered)
     summary.update({"strategy": config.strategy, "suite": config.suite, "kinds": list(SUITES[config.suite]),
                     "crater_mode": ctx.filter_config.crater_mode, "relative_mode": ctx.filter_config.relative_mode,
                     "t_start_s": ctx.meta["t_start"], "t_end_s": ctx.meta["t_end"], "study_key": key})
-    summary["time_s"].update({"context": t_ctx, "runs_wall": t_runs, "runs_done_now": len(todo), "workers": workers})
+    summary["time_s"].update({"context": t_ctx, "runs_wall": t_runs, "runs_done_now": len(todo), "workers": workers,
+                              "scheduler": scheduler or "process_pool"})
     step = max(1, int(round(config.series_step_s / config.record_step_s)))
     _write(out / "runs.csv", runs_table(ordered))
     _write(out / "series.csv", series_table(ordered, step))
@@ -679,7 +715,7 @@ def comparison_row(name: str, s: dict) -> list:
 
 def run_comparison(scenario, config: MonteCarloConfig, out: str | Path, compare: str, *, workers: int = 1,
                    fit_report: dict | None = None, filter_fn: Callable | None = None, figures: bool = True,
-                   study_figures: bool | None = None) -> list[dict]:
+                   study_figures: bool | None = None, scheduler: str | None = None) -> list[dict]:
     """Every strategy (``compare="strategies"``, the configured suite) or every suite
     (``"suites"``, the configured strategy) as sub-studies ``DIR/<name>``, then
     ``comparison.csv`` / ``comparison.json`` and the comparison figure (``study_figures``:
@@ -699,7 +735,8 @@ def run_comparison(scenario, config: MonteCarloConfig, out: str | Path, compare:
             ctx = build_context(scenario, cfg, trajectory=traj, filter_fn=filter_fn)
             scene = ctx.scene
         s = run_study(scenario, cfg, out / name, workers=workers, fit_report=fit_report, scene=scene, trajectory=traj,
-                      filter_fn=filter_fn, figures=figures if study_figures is None else study_figures)
+                      filter_fn=filter_fn, figures=figures if study_figures is None else study_figures,
+                      scheduler=scheduler)
         summaries.append(s)
         rows.append(comparison_row(name, s))
     _write(out / "comparison.csv", _csv(COMPARISON_COLUMNS, rows))

@@ -42,12 +42,13 @@ def _montecarlo(args: argparse.Namespace) -> int:
         if args.compare not in COMPARE:
             raise InputError(f"--compare = {args.compare!r}: expected one of {COMPARE}")
         out = run_comparison(sc, cfg, args.output, args.compare, workers=workers, fit_report=fit_report,
-                             figures=not args.no_figures)
+                             figures=not args.no_figures, scheduler=args.scheduler)
         for s in out:
             _report(s)
         print(f"comparison: {args.output}/comparison.csv")
         return 0
-    _report(run_study(sc, cfg, args.output, workers=workers, fit_report=fit_report, figures=not args.no_figures))
+    _report(run_study(sc, cfg, args.output, workers=workers, fit_report=fit_report, figures=not args.no_figures,
+                      scheduler=args.scheduler))
     print(f"results: {args.output}")
     return 0
 
@@ -73,6 +74,9 @@ def add_parsers(sub) -> None:
     p.add_argument("-o", "--output", required=True, metavar="DIR", help="results directory")
     p.add_argument("--runs", type=int, default=None, metavar="N", help="number of runs (default nav.montecarlo.runs)")
     p.add_argument("--workers", type=int, default=None, metavar="W", help="processes (default 1)")
+    p.add_argument("--scheduler", metavar="ADDR", default=None,
+                   help="Dask: 'local' starts a LocalCluster of --workers processes; tcp://host:port uses an "
+                   "existing cluster. Default: a local process pool. Results do not depend on it")
     p.add_argument("--strategy", choices=list(STRATEGIES), default=None,
                    help="fusion strategy: crater tight / loose / none, relative mode (default nav.montecarlo.strategy)")
     p.add_argument("--suite", default=None, metavar="|".join(SUITES),

@@ -150,3 +150,26 @@ def test_comparison_table_and_figure(study, tmp_path):
     assert lines[0].split(",") == MC.COMPARISON_COLUMNS and [ln.split(",")[0] for ln in lines[1:]] == list(MC.SUITES)
     assert (tmp_path / "comparison.png").is_file() and (tmp_path / "comparison.pdf").is_file()
     assert json.loads((tmp_path / "full" / "summary.json").read_text())["kinds"] == list(MC.SUITES["full"])
+
+
+def test_dask_scheduler_matches_the_process_pool(study, tmp_path):
+    """The real filter on 3 tiny runs: a Dask LocalCluster writes the bytes of the process pool."""
+    pytest.importorskip("distributed")
+    sc, cfg, traj, scene = study
+    cfg3 = cfg.model_copy(update={"runs": 3})
+    kw = dict(scene=scene, trajectory=traj, figures=False, workers=2)
+    MC.run_study(sc, cfg3, tmp_path / "pool", **kw)
+    s = MC.run_study(sc, cfg3, tmp_path / "dask", scheduler="local", **kw)
+    assert s["time_s"]["scheduler"] == "local" and s["time_s"]["runs_done_now"] == 3
+    for name in ("runs.csv", "series.csv", "envelopes.csv"):
+        assert (tmp_path / "pool" / name).read_bytes() == (tmp_path / "dask" / name).read_bytes(), name
+
+
+def test_run_streams_are_the_registered_rng_stage():
+    from lunarsim.rng import STAGES, seed_sequence
+
+    assert MC.STAGE == STAGES["nav.montecarlo"] == 50  # the code the studies on disk used
+    a, b = MC.run_rngs(7, 3)
+    ref = seed_sequence(7, "nav.montecarlo", 3).spawn(2)
+    assert np.array_equal(a.random(4), np.random.default_rng(ref[0]).random(4))
+    assert np.array_equal(b.random(4), np.random.default_rng(ref[1]).random(4))
