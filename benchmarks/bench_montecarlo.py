@@ -36,6 +36,8 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
+
 REPO = Path(__file__).resolve().parents[1]
 
 
@@ -47,6 +49,7 @@ def main() -> None:
     ap.add_argument("--out", default=None)
     ap.add_argument("--compare", default=None)
     ap.add_argument("--set", dest="sets", action="append", default=[])
+    ap.add_argument("--scheduler", default=None, help="Dask scheduler ('local' or tcp://...), default a process pool")
     a = ap.parse_args()
     from lunarsim.config import load_scenario
     from lunarsim.nav import montecarlo as MC
@@ -59,10 +62,12 @@ def main() -> None:
         MC.run_comparison(sc, cfg, out, a.compare, workers=a.workers)
         print((out / "comparison.csv").read_text())
         return
-    s = MC.run_study(sc, cfg, out, workers=a.workers)
+    s = MC.run_study(sc, cfg, out, workers=a.workers, scheduler=a.scheduler)
     wall = time.perf_counter() - t0
     p, v = s["final_pos_site"], s["final_vel_site"]
     load = os.getloadavg()
+    times = np.array([np.load(f)["times"] for f in sorted((out / "runs").glob("run_*.npz"))])
+    blocks = [b for b in MC.BLOCK_DOF if f"nees_{b}" in s]
     print(json.dumps({
         "config": a.config, "runs": a.runs, "workers": a.workers, "out": str(out),
         "scene_and_context_s": s["time_s"]["context"], "runs_wall_s": s["time_s"]["runs_wall"], "total_wall_s": wall,
@@ -71,11 +76,14 @@ def main() -> None:
         "cpu_bound_wall_s_runs_on_workers": a.runs * (s["time_s"].get("generate_cpu_mean", 0) + s["time_s"].get("filter_cpu_mean", 0)) / a.workers,
         "touchdown_position_3sigma_3d_m": p["three_sigma_3d_m"], "touchdown_position_3sigma_axis_m": p["three_sigma_axis_m"],
         "touchdown_velocity_3sigma_3d_m_s": v["three_sigma_3d_m_s"], "touchdown_velocity_3sigma_axis_m_s": v["three_sigma_axis_m_s"],
-        "nees_inside_fraction": {b: s[f"nees_{b}"]["inside_fraction"] for b in ("position", "velocity", "attitude", "biases")},
-        "nees_mean": {b: s[f"nees_{b}"]["mean"] for b in ("position", "velocity", "attitude", "biases")},
+        "median_cpu_s_per_run": {"generate": float(np.median(times[:, 2])), "filter": float(np.median(times[:, 3]))},
+        "nees_inside_fraction": {b: s[f"nees_{b}"]["inside_fraction"] for b in blocks},
+        "nees_mean": {b: s[f"nees_{b}"]["mean"] for b in blocks},
+        "nees_bounds": {b: s[f"nees_{b}"]["bounds"] for b in blocks},
         "targets": {"position_m": 100.0, "velocity_m_s": 0.1, "nees_inside": 0.9, "wall_s_100_runs_2_cores": 60.0},
         "loadavg": load,
     }, indent=1))
+    print("uptime:", os.popen("uptime").read().strip())
 
 
 if __name__ == "__main__":
