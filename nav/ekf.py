@@ -363,14 +363,22 @@ class NavigationFilter:
         self.t_end = float(self.imu.t_end[-1])
         self.gates = _Gates(config.gate_probability)
         self.densities = noise_densities(imu_config)
-        gm = config.bias_model == "gauss_markov"
+        self.layout = lay = ImuErrorLayout(config.imu_error_states)
+        #: Gauss-Markov bias states: the core biases are the turn-on constants
+        self.split_bias = "bias_gauss_markov" in lay.states
+        gm = config.bias_model == "gauss_markov" and not self.split_bias
         self.tau_g = imu_config.gyro_bias_correlation_s if gm else None
         self.tau_a = imu_config.accel_bias_correlation_s if gm else None
-        self.layout = lay = ImuErrorLayout(config.imu_error_states)
+        if self.split_bias:
+            self.densities[9:15] = 0.0
+            self.gm_tau = (imu_config.gyro_bias_correlation_s, imu_config.accel_bias_correlation_s)
+            self.gm_sl = (lay.blocks["gyro_bias_gauss_markov"], lay.blocks["accel_bias_gauss_markov"])
+        self.decay, q_x = lay.gauss_markov(imu_config)
         self._corr_key, self._corr = None, None  # (I + E)^-1 of the current xi
         #: covariance step by the compiled kernel (False: the numpy reference, discrete_transition)
         self.compiled = True
-        self.qc = np.r_[self.densities, np.zeros(lay.n)]
+        self.qc = np.r_[self.densities, q_x]
+        self.q_x = q_x
         self.nc = nc = 15 + lay.n
         k = config.scale_factor_inflation
         sf, mis = "scale_factor" in lay.states, "misalignment" in lay.states  # modelled: not inflated
@@ -383,6 +391,10 @@ class NavigationFilter:
             cov0 = np.zeros((nc, nc))
             cov0[:15, :15] = init.cov
             cov0[15:, 15:] = np.diag(lay.prior_sigma(imu_config) ** 2)
+            if self.split_bias:  # the given bias variance is the total: the turn-on part is the rest
+                for i, sig in enumerate((imu_config.gyro_bias_instability, imu_config.accel_bias_instability)):
+                    j = np.arange(9 + 3 * i, 12 + 3 * i)
+                    cov0[j, j] = np.maximum(cov0[j, j] - sig**2, 0.0)
         xi0 = np.zeros(lay.n) if init.imu_errors is None else np.asarray(init.imu_errors, float).copy()
         self.state = _State(
             float(init.t), np.asarray(init.q_inertial_from_body, float) / np.linalg.norm(init.q_inertial_from_body),
@@ -436,6 +448,15 @@ class NavigationFilter:
             s, o = self.state, self.out
             o["q"][j], o["p"][j], o["v"][j], o["bg"][j], o["ba"][j] = s.q, s.p, s.v, s.bg, s.ba
             o["cov"][j] = s.cov[:15, :15]
+            if self.split_bias:  # the total bias (turn-on + Gauss-Markov) and its covariance
+                gg, ga = self.layout.bias_parts(s.xi)
+                o["bg"][j], o["ba"][j] = s.bg + gg, s.ba + ga
+                jm = np.zeros((15, s.nc))
+                jm[:, :15] = np.eye(15)
+                for r0, sl in ((9, self.gm_sl[0]), (12, self.gm_sl[1])):
+                    jm[r0 + np.arange(3), 15 + sl.start + np.arange(3)] = 1.0
+                c = s.cov[:s.nc, :s.nc]
+                o["cov"][j] = jm @ c @ jm.T
             if s.nc > 15:
                 o["xi"][j] = s.xi
                 o["cov_xi"][j] = s.cov[15:s.nc, 15:s.nc]
@@ -452,7 +473,11 @@ class NavigationFilter:
 
     def _step(self, tb: float) -> None:
         s = self.state
-        dth, dv, d = self.imu.slice(s.t, tb, s.bg, s.ba)
+        if self.split_bias:
+            gg, ga = self.layout.bias_parts(s.xi)
+            dth, dv, d = self.imu.slice(s.t, tb, s.bg + gg, s.ba + ga)
+        else:
+            dth, dv, d = self.imu.slice(s.t, tb, s.bg, s.ba)
         big_t = tb - s.t
         if len(d) == 0:
             s.t = tb
@@ -483,12 +508,12 @@ class NavigationFilter:
                 qc[12:15] += 2.0 * (self.sf_a * math.sqrt(float(f_b @ f_b))) ** 2 / _SF_CORRELATION_S
             s.cov = propagate_covariance(s.cov, nc, r_mid, w_b, f_b, gravity_gradient(p_mid, self.body), big_t, qc,
                                          0.0 if self.tau_g is None else 1.0 / self.tau_g,
-                                         0.0 if self.tau_a is None else 1.0 / self.tau_a, u_g, u_a)
+                                         0.0 if self.tau_a is None else 1.0 / self.tau_a, u_g, u_a, self.decay)
         else:
             phi, qd = discrete_transition(
                 r_mid, w_b, f_b, p_mid, big_t, self.densities, tau_g=self.tau_g, tau_a=self.tau_a,
                 sf_g=self.sf_g, sf_a=self.sf_a, body=self.body, u_g=u_g if nc > 15 else None,
-                u_a=u_a if nc > 15 else None,
+                u_a=u_a if nc > 15 else None, decay=self.decay, q_extra=self.q_x,
             )
             c = s.cov
             if len(c) == nc:
@@ -502,6 +527,11 @@ class NavigationFilter:
         if self.tau_g is not None:
             s.bg = s.bg * math.exp(-big_t / self.tau_g)
             s.ba = s.ba * math.exp(-big_t / self.tau_a)
+        if self.split_bias:  # the Gauss-Markov estimates decay (a new array: the correction cache key)
+            xi = s.xi.copy()
+            for sl, tau in zip(self.gm_sl, self.gm_tau, strict=True):
+                xi[sl] *= math.exp(-big_t / tau)
+            s.xi = xi
         s.t = tb
 
     # -- measurements ----------------------------------------------------------------------

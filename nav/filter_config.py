@@ -47,14 +47,19 @@ class FilterConfig(Section):
     """``random_walk``: biases are constant with a random-walk density 2 sigma^2 / tau from the
     bias instability (suits a turn-on bias plus a slow Gauss-Markov part, conservative for
     t > tau); ``gauss_markov``: first-order Gauss-Markov, the estimate decays to zero."""
-    imu_error_states: list[Literal["scale_factor", "misalignment"]] = Field(
-        default_factory=lambda: ["scale_factor", "misalignment"])
+    imu_error_states: list[Literal["scale_factor", "misalignment", "bias_gauss_markov"]] = Field(
+        default_factory=lambda: ["scale_factor", "misalignment", "bias_gauss_markov"])
     """Optional IMU error states after the 15 core ones (the biases are always estimated):
     ``scale_factor`` 3 gyro + 3 accelerometer scale factors, ``misalignment`` 6 + 6
     off-diagonal entries of the sensors' error matrices (the truth model ``(I + E) truth +
     bias``, :class:`lunarsim.nav.imu_propagation.ImuErrorLayout`), random constants with a
-    prior 1-sigma from ImuConfig (ppm, urad). Default both: what the truth IMU has (without
-    them the bias states absorb ``E f`` and the bias NEES is inconsistent)."""
+    prior 1-sigma from ImuConfig (ppm, urad); ``bias_gauss_markov`` splits each bias as the
+    truth has it: turn-on constant (the core states, then without random walk and
+    ``bias_model`` unused) + 3 + 3 first-order Gauss-Markov states (bias instability,
+    correlation time). Outputs and NEES use the total bias. Default all three: what the
+    truth IMU has (without the matrices the bias states absorb ``E f`` and the bias NEES is
+    inconsistent; a random walk standing for the Gauss-Markov part is conservative after a
+    correlation time)."""
     scale_factor_inflation: float = Field(1.0, ge=0.0)
     """The scale-factor and misalignment errors (ImuConfig ppm / urad) that are *not* error
     states (``imu_error_states``) times the measured specific force / rate are added, times

@@ -48,7 +48,7 @@ _F_TEMPLATE = np.zeros((15, 15))
 _F_TEMPLATE[0:3, 9:12] = _MINUS_I3
 _F_TEMPLATE[3:6, 6:9] = _I3
 #: optional IMU error-state groups, in state order (``FilterConfig.imu_error_states``)
-IMU_ERROR_STATES = ("scale_factor", "misalignment")
+IMU_ERROR_STATES = ("scale_factor", "misalignment", "bias_gauss_markov")
 #: off-diagonal entries (row, column) of a misalignment matrix, in state order
 MISALIGNMENT_ENTRIES = ((0, 1), (0, 2), (1, 0), (1, 2), (2, 0), (2, 1))
 _OFF_ROWS = np.array([r for r, _ in MISALIGNMENT_ENTRIES])
@@ -65,7 +65,11 @@ class ImuErrorLayout:
     (relative, unitless); with ``misalignment`` the 6 gyro then the 6 accelerometer
     off-diagonal entries [rad]; both: scale factors first. The increments are corrected as
     ``(I + E_est)^-1 (measured - bias dt)`` and the error ``dE = E_true - E_est`` enters the
-    rates as ``-dE omega`` (``-U(omega) de``, :meth:`input_jacobians`).
+    rates as ``-dE omega`` (``-U(omega) de``, :meth:`input_jacobians`). With
+    ``bias_gauss_markov`` the bias is split as the truth has it: the core bias states become
+    random constants (the turn-on bias) and 3 gyro + 3 accelerometer first-order Gauss-Markov
+    states (last; sigma = bias instability, correlation time from ImuConfig) add to them;
+    the bias of the increments is their sum.
     """
 
     def __init__(self, states=()):
@@ -76,11 +80,11 @@ class ImuErrorLayout:
         self.blocks: dict[str, slice] = {}  # block name -> columns within the extra states
         self.labels: list[str] = []
         k = 0
-        for s, n in (("scale_factor", 3), ("misalignment", 6)):
+        for s, n in (("scale_factor", 3), ("misalignment", 6), ("bias_gauss_markov", 3)):
             if s in self.states:
                 for sensor in ("gyro", "accel"):
                     self.blocks[f"{sensor}_{s}"] = slice(k, k + n)
-                    axes = "xyz" if n == 3 else [f"{'xyz'[r]}{'xyz'[c]}" for r, c in MISALIGNMENT_ENTRIES]
+                    axes = [f"{'xyz'[r]}{'xyz'[c]}" for r, c in MISALIGNMENT_ENTRIES] if n == 6 else "xyz"
                     self.labels += [f"{sensor}_{s}_{a}" for a in axes]
                     k += n
         self.n = k
@@ -108,16 +112,37 @@ class ImuErrorLayout:
             sl = self.blocks.get(f"{sensor}_misalignment")
             if sl is not None:
                 u[_OFF_ROWS, sl.start + np.arange(6)] = w[_OFF_COLS]
+            sl = self.blocks.get(f"{sensor}_bias_gauss_markov")
+            if sl is not None:  # enters as the bias does
+                u[[0, 1, 2], [sl.start, sl.start + 1, sl.start + 2]] = 1.0
         return ug, ua
+
+    def gauss_markov(self, imu_config) -> tuple[NDArray, NDArray]:
+        """(decay, density) (n,): the extra states' F diagonal ``-1 / tau`` and white-noise
+        density ``2 sigma^2 / tau`` (zero but for the Gauss-Markov bias states)."""
+        c = imu_config
+        decay, q = np.zeros(self.n), np.zeros(self.n)
+        for sensor, sig, tau in (("gyro", c.gyro_bias_instability, c.gyro_bias_correlation_s),
+                                 ("accel", c.accel_bias_instability, c.accel_bias_correlation_s)):
+            sl = self.blocks.get(f"{sensor}_bias_gauss_markov")
+            if sl is not None:
+                decay[sl], q[sl] = -1.0 / tau, 2.0 * sig**2 / tau
+        return decay, q
+
+    def bias_parts(self, x: NDArray) -> tuple[NDArray, NDArray]:
+        """The Gauss-Markov bias estimates (gyro, accel) (3,) in ``x`` (zeros without them)."""
+        sg, sa = self.blocks.get("gyro_bias_gauss_markov"), self.blocks.get("accel_bias_gauss_markov")
+        return (x[sg] if sg is not None else np.zeros(3)), (x[sa] if sa is not None else np.zeros(3))
 
     def prior_sigma(self, imu_config) -> NDArray[np.float64]:
         """1-sigma (n,) of the extra states from the IMU spec (ppm, urad)."""
         c = imu_config
-        spec = {"gyro_scale_factor": c.gyro_scale_factor_ppm, "accel_scale_factor": c.accel_scale_factor_ppm,
-                "gyro_misalignment": c.gyro_misalignment_urad, "accel_misalignment": c.accel_misalignment_urad}
+        spec = {"gyro_scale_factor": c.gyro_scale_factor_ppm * 1e-6, "accel_scale_factor": c.accel_scale_factor_ppm * 1e-6,
+                "gyro_misalignment": c.gyro_misalignment_urad * 1e-6, "accel_misalignment": c.accel_misalignment_urad * 1e-6,
+                "gyro_bias_gauss_markov": c.gyro_bias_instability, "accel_bias_gauss_markov": c.accel_bias_instability}
         out = np.zeros(self.n)
         for name, sl in self.blocks.items():
-            out[sl] = spec[name] * 1e-6
+            out[sl] = spec[name]
         return out
 
     def truth(self, gyro_matrix: NDArray, accel_matrix: NDArray) -> NDArray[np.float64]:
@@ -337,7 +362,7 @@ def discrete_transition(
     r_ib: NDArray, omega_b: NDArray, f_b: NDArray, p_i: NDArray, big_t: float,
     densities: NDArray, *, tau_g: float | None, tau_a: float | None,
     sf_g: float = 0.0, sf_a: float = 0.0, body: Body = MOON, u_g: NDArray | None = None,
-    u_a: NDArray | None = None,
+    u_a: NDArray | None = None, decay: NDArray | None = None, q_extra: NDArray | None = None,
 ) -> tuple[NDArray, NDArray]:
     """Discrete (Phi, Qd) (15 + n, 15 + n) of the core error state over a group of duration T.
 
@@ -356,7 +381,9 @@ def discrete_transition(
     sf_g, sf_a : relative scale-factor + misalignment 1-sigma (inflation of the bias
         densities by ``(sf |omega|)^2`` and ``(sf |f|)^2`` over a 60 s correlation).
     u_g, u_a : (3, n) input Jacobians of the n optional IMU error states
-        (:meth:`ImuErrorLayout.input_jacobians`; random constants: no process noise).
+        (:meth:`ImuErrorLayout.input_jacobians`).
+    decay, q_extra : (n,) their F diagonal and noise densities (:meth:`ImuErrorLayout.gauss_markov`;
+        default 0: random constants).
     """
     n_x = 0 if u_g is None else u_g.shape[1]
     if n_x:
@@ -364,6 +391,8 @@ def discrete_transition(
         f[:15, :15] = _F_TEMPLATE
         f[0:3, 15:] = -u_g
         f[6:9, 15:] = -r_ib @ u_a
+        if decay is not None:
+            f[15:, 15:] = np.diag(decay)
         eye = np.eye(15 + n_x)
     else:
         f = _F_TEMPLATE.copy()
@@ -379,7 +408,7 @@ def discrete_transition(
     ft = f * big_t
     ft2 = ft @ ft
     phi = eye + ft + 0.5 * ft2 + (ft2 @ ft) * (1.0 / 6.0)
-    qc = densities if not n_x else np.r_[densities, np.zeros(n_x)]
+    qc = densities if not n_x else np.r_[densities, np.zeros(n_x) if q_extra is None else q_extra]
     if sf_g or sf_a:
         qc = qc.copy()
         qc[9:12] += 2.0 * (sf_g * float(np.linalg.norm(omega_b))) ** 2 / _SF_CORRELATION_S

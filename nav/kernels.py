@@ -339,7 +339,7 @@ def greedy_one_to_one(order, i, j, ni, nj):  # pragma: no cover - compiled
 
 
 @numba.njit(**_JIT)
-def propagate_covariance(cov, nc, r_ib, omega_b, f_b, grad, big_t, qc, inv_tau_g, inv_tau_a, u_g, u_a):  # pragma: no cover
+def propagate_covariance(cov, nc, r_ib, omega_b, f_b, grad, big_t, qc, inv_tau_g, inv_tau_a, u_g, u_a, decay):  # pragma: no cover
     """One covariance step of the EKF (:func:`lunarsim.nav.imu_propagation.discrete_transition`
     and ``Phi P Phi' + Qd`` on the core block, ``Phi P_cx`` on the cross-covariances of the
     clone / feature states), in one compiled call instead of ~40 small numpy operations.
@@ -351,7 +351,8 @@ def propagate_covariance(cov, nc, r_ib, omega_b, f_b, grad, big_t, qc, inv_tau_g
     grad : (3, 3) gravity gradient; big_t : group duration [s].
     qc : (nc,) continuous noise densities (zero for the IMU error states).
     inv_tau_g, inv_tau_a : 1 / Gauss-Markov correlation times (0: random walks).
-    u_g, u_a : (3, nc - 15) input Jacobians of the IMU error states.
+    u_g, u_a : (3, nc - 15) input Jacobians of the IMU error states; decay : (nc - 15,) their
+        F diagonal (-1 / tau of Gauss-Markov states, else 0).
 
     Returns the new (n, n) covariance (symmetrised).
     """
@@ -381,6 +382,7 @@ def propagate_covariance(cov, nc, r_ib, omega_b, f_b, grad, big_t, qc, inv_tau_g
             f[6 + i, 3 + j] = grad[i, j]
             f[6 + i, 12 + j] = -r_ib[i, j]
         for j in range(nx):
+            f[15 + j, 15 + j] = decay[j]
             f[i, 15 + j] = -u_g[i, j]
             a = 0.0
             for k in range(3):

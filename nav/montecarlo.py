@@ -329,12 +329,14 @@ def score_run(ctx: Context, res, meas, *, run: int, gen_s: float = 0.0, filter_s
     if blocks:  # the optional IMU error states: truth from the run's sensor matrices
         from .imu_propagation import ImuErrorLayout
 
-        lay = ImuErrorLayout([g for g in EXTRA_BLOCKS if f"gyro_{g}" in blocks])
-        ex = lay.truth(meas.gyro_matrix, meas.accel_matrix)[None, :] - np.asarray(res.imu_errors)
-        cx = np.asarray(res.imu_error_cov)
-        for g in lay.states:
-            cols = np.r_[np.arange(lay.n)[lay.blocks[f"gyro_{g}"]], np.arange(lay.n)[lay.blocks[f"accel_{g}"]]]
-            x, p = ex[:, cols], cx[:, cols[:, None], cols[None, :]]
+        xs, cx = np.asarray(res.imu_errors), np.asarray(res.imu_error_cov)
+        for g in EXTRA_BLOCKS:  # (the Gauss-Markov bias states are scored in the total bias)
+            if f"gyro_{g}" not in blocks:
+                continue
+            n_x = xs.shape[1]
+            cols = np.r_[np.arange(n_x)[blocks[f"gyro_{g}"]], np.arange(n_x)[blocks[f"accel_{g}"]]]
+            x = ImuErrorLayout([g]).truth(meas.gyro_matrix, meas.accel_matrix)[None, :] - xs[:, cols]
+            p = cx[:, cols[:, None], cols[None, :]]
             nees[g] = np.einsum("ni,ni->n", x, np.linalg.solve(p, x[:, :, None])[:, :, 0])
     r = ctx.site_from_i
     pos_site = np.einsum("nij,nj->ni", r, e[:, 3:6])

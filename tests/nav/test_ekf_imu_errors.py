@@ -43,6 +43,13 @@ def test_layout_algebra():
     only = ImuErrorLayout(["scale_factor"])
     e, _ = only.matrices(np.arange(1.0, 7.0))
     assert np.allclose(e, np.diag([1.0, 2.0, 3.0]))
+    # the Gauss-Markov bias states enter the rates as the biases do
+    full = ImuErrorLayout(["scale_factor", "misalignment", "bias_gauss_markov"])
+    x3 = np.r_[x, rng.standard_normal(6)]
+    ug3, ua3 = full.input_jacobians(w, f)
+    assert full.n == 24 and np.allclose(ug3 @ x3, eg @ w + x3[18:21]) and np.allclose(ua3 @ x3, ea @ f + x3[21:24])
+    decay, q = full.gauss_markov(ImuConfig(gyro_bias_correlation_s=100.0, accel_bias_correlation_s=50.0))
+    assert np.allclose(decay, np.r_[np.zeros(18), [-0.01] * 3, [-0.02] * 3]) and np.all(q[:18] == 0) and np.all(q[18:] > 0)
     with pytest.raises(ValueError, match="imu_error_states"):
         ImuErrorLayout(["bogus"])
 
@@ -170,3 +177,27 @@ def test_split_sample_sums_to_the_whole_increment():
         dq = quat_mul(np.asarray(whole.q_inertial_from_body[k_w]) * [-1, -1, -1, 1], split.q_inertial_from_body[k_s])
         assert np.linalg.norm(rotvec_from_quat(dq)) < 1e-12
     assert math.isfinite(float(split.position_i[-1, 0]))
+
+
+def test_gauss_markov_bias_states_keep_the_stationary_total_variance():
+    """With ``bias_gauss_markov`` the output bias is turn-on + Gauss-Markov: with no
+    measurements its variance stays turn-on^2 + instability^2 (a stationary Gauss-Markov
+    process) at every time, where a random walk of density 2 sigma^2 / tau grows linearly."""
+    icfg = ImuConfig(rate_hz=200, gyro_bias_correlation_s=100.0, accel_bias_correlation_s=50.0)
+    n = 400
+    t = np.arange(1.0, n + 1.0)
+    blk = ImuBlock(t, np.zeros((n, 3)), np.zeros((n, 3)), "increments")
+    var_g = icfg.gyro_bias**2 + icfg.gyro_bias_instability**2
+    var_a = icfg.accel_bias**2 + icfg.accel_bias_instability**2
+    cov = np.diag(np.r_[[1e-8] * 9, [var_g] * 3, [var_a] * 3])
+    init = InitialState(0.0, np.array([0.0, 0.0, 0.0, 1.0]), np.array([1e9, 0.0, 0.0]), np.zeros(3), np.zeros(3),
+                        np.zeros(3), cov)
+    run = dict(imu_config=icfg, record_times=[0.0, 100.0, 400.0])
+    res = run_filter(init, blk, [], config=FilterConfig(imu_error_states=["bias_gauss_markov"], propagation_dt_s=1.0), **run)
+    assert res.imu_error_labels[0] == "gyro_bias_gauss_markov_x" and res.imu_errors.shape == (3, 6)
+    for k in range(3):
+        assert np.allclose(np.diag(res.cov[k])[9:12], var_g, rtol=1e-9), k
+        assert np.allclose(np.diag(res.cov[k])[12:15], var_a, rtol=1e-9), k
+    rw = run_filter(init, blk, [], config=FilterConfig(imu_error_states=[], propagation_dt_s=1.0), **run)
+    q_g = 2 * icfg.gyro_bias_instability**2 / icfg.gyro_bias_correlation_s
+    assert np.allclose(np.diag(rw.cov[2])[9:12], var_g + q_g * 400.0, rtol=1e-9)
