@@ -380,6 +380,8 @@ class NavigationFilter:
         self.qc = np.r_[self.densities, q_x]
         self.q_x = q_x
         self.nc = nc = 15 + lay.n
+        #: the scale-factor / misalignment states (first in xi)
+        self.n_matrix = 6 * ("scale_factor" in lay.states) + 12 * ("misalignment" in lay.states)
         k = config.scale_factor_inflation
         sf, mis = "scale_factor" in lay.states, "misalignment" in lay.states  # modelled: not inflated
         self.sf_g = k * 1e-6 * math.hypot(0.0 if sf else imu_config.gyro_scale_factor_ppm,
@@ -483,12 +485,13 @@ class NavigationFilter:
             s.t = tb
             return
         nc = s.nc
-        if nc > 15:  # (I + E)^-1 (measured - bias dt); xi is replaced (not changed) by updates
-            if self._corr_key is not s.xi:
+        if self.n_matrix:  # (I + E)^-1 (measured - bias dt), cached while the matrix states are unchanged
+            xm = s.xi[:self.n_matrix]
+            if self._corr_key is None or not np.array_equal(xm, self._corr_key):
                 eg, ea = self.layout.matrices(s.xi)
                 # (I + E)^-1 = I - E + E^2 - ...: |E| ~ 1e-4, the E^3 term is ~1e-12 relative
                 self._corr = ((_I3 - eg + eg @ eg).T, (_I3 - ea + ea @ ea).T)
-                self._corr_key = s.xi
+                self._corr_key = xm.copy()
             dth = dth @ self._corr[0]
             dv = dv @ self._corr[1]
         q0 = s.q
@@ -547,14 +550,18 @@ class NavigationFilter:
         entry.update(extra)
         self.updates.append(entry)
 
-    def _update(self, r, h, rm) -> tuple[bool, float]:
+    def _update(self, r, h, rm, cols=None) -> tuple[bool, float]:
         """:func:`kalman_update` with ``h`` (m, c), c <= n: the first c columns (the others
-        zero); only H's non-zero columns enter ``P H'`` (same result, less work)."""
+        zero), or with ``cols`` the columns of ``h``'s; only H's non-zero columns enter
+        ``P H'`` (same result, less work)."""
         gate = self.gates(len(r))
         p = self.state.cov
         consider = self.nc if self.state.feat_ids and self.state.feat_consider else None
-        cols = np.flatnonzero(np.any(h != 0.0, axis=0))
-        hc = h[:, cols]
+        if cols is None:
+            cols = np.flatnonzero(np.any(h != 0.0, axis=0))
+            hc = h[:, cols]
+        else:
+            hc = h
         ph = p[:, cols] @ hc.T
         sm = hc @ ph[cols] + rm
         try:
@@ -898,16 +905,13 @@ class NavigationFilter:
                                        cl["uv"][i1], uv[i2], self.camera, m.sigma_px)
             j[:, 3:6] = j[:, 3:6] @ m2
             j[:, 9:12] = j[:, 9:12] @ m1
-            n = len(s.cov)
-            h = np.zeros((len(y), n))
-            h[:, 0:6] = j[:, 0:6]
-            h[:, self.nc:self.nc + 6] = j[:, 6:12]
+            cols = np.r_[0:6, self.nc:self.nc + 6]  # H's non-zero columns: the pose now, the clone
             res = -y
-            nis1 = res**2 / (np.sum((h @ s.cov) * h, axis=1) + var)
+            nis1 = res**2 / (np.sum((j @ s.cov[np.ix_(cols, cols)]) * j, axis=1) + var)
             use = nis1 <= self.gates(1)
             k = int(use.sum())
             if k:
-                ok, nis = self._update(res[use], h[use], np.diag(var[use]))
+                ok, nis = self._update(res[use], j[use], np.diag(var[use]), cols)
                 self._log(m, "relative", "epipolar", "accepted" if ok else "gated", k, nis,
                           n_obs=len(common), n_used=k if ok else 0)
             else:

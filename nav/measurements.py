@@ -20,6 +20,7 @@ measurement at ``t`` by back-propagating its state (:class:`~lunarsim.nav.ekf` d
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 from numpy.typing import NDArray
@@ -57,6 +58,11 @@ class CameraModel:
     width_px: int
     height_px: int
     body_from_cam: Rotation
+
+    @cached_property
+    def body_from_cam_matrix(self) -> NDArray[np.float64]:
+        """``body_from_cam`` as a 3 x 3 matrix (computed once)."""
+        return self.body_from_cam.as_matrix()
 
     @property
     def k(self) -> NDArray[np.float64]:

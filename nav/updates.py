@@ -155,7 +155,7 @@ def pixel_rays_body(uv: NDArray, camera) -> NDArray[np.float64]:
     """Body-axes rays (N, 3) (camera z = 1 scaling, not unit) of pixels (N, 2)."""
     uv = np.asarray(uv, float).reshape(-1, 2)
     x_cam = np.stack([(uv[:, 0] - camera.cx) / camera.fx, (uv[:, 1] - camera.cy) / camera.fy, np.ones(len(uv))], axis=1)
-    return x_cam @ camera.body_from_cam.as_matrix().T
+    return x_cam @ camera.body_from_cam_matrix.T
 
 
 def los_model(q_est: NDArray, p_est: NDArray, landmarks_i: NDArray, camera):
@@ -168,7 +168,7 @@ def los_model(q_est: NDArray, p_est: NDArray, landmarks_i: NDArray, camera):
     z : (N,) depth along the boresight [m] (points with z <= 0 are behind the camera).
     """
     r_ib = matrix_from_quat(q_est)
-    c_cb = camera.body_from_cam.as_matrix().T
+    c_cb = camera.body_from_cam_matrix.T
     x_b = (landmarks_i - p_est) @ r_ib  # R' (L - p)
     x_c = x_b @ c_cb.T
     x, y, z = x_c[:, 0], x_c[:, 1], x_c[:, 2]
@@ -221,7 +221,7 @@ def feature_point_model(
     du_dth = -np.einsum("ij,njk->nik", r_ib, _skew_n(c_b))
     j_theta = j_p @ du_dth * rho[:, None, None]
     # d u / d (u_px, v_px): derivative of the normalised ray
-    bfc = camera.body_from_cam.as_matrix()
+    bfc = camera.body_from_cam_matrix
     dcb = np.stack([bfc[:, 0] / camera.fx, bfc[:, 1] / camera.fy], axis=1)  # (3, 2) unnormalised
     cperp = np.eye(3)[None] - c_b[:, :, None] * c_b[:, None, :]
     dc = cperp @ dcb / cn[:, :, None]
@@ -264,7 +264,7 @@ def epipolar_model(
     dd = (axb - (axb @ d)[:, None] * d[None]) / nb
     j[:, 9:12] = dd
     j[:, 3:6] = -dd
-    bfc = camera.body_from_cam.as_matrix()
+    bfc = camera.body_from_cam_matrix
     dc = np.stack([bfc[:, 0] / camera.fx, bfc[:, 1] / camera.fy], axis=1)  # d c / d (u, v)
     g1 = bxd @ r1 @ dc  # dy/da = b x d
     g2 = dxa @ r2 @ dc
