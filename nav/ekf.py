@@ -373,6 +373,11 @@ class NavigationFilter:
             self.densities[9:15] = 0.0
             self.gm_tau = (imu_config.gyro_bias_correlation_s, imu_config.accel_bias_correlation_s)
             self.gm_sl = (lay.blocks["gyro_bias_gauss_markov"], lay.blocks["accel_bias_gauss_markov"])
+            jm = np.zeros((15, 15 + lay.n))  # core error -> core error with the total bias
+            jm[:, :15] = np.eye(15)
+            for r0, sl in ((9, self.gm_sl[0]), (12, self.gm_sl[1])):
+                jm[r0 + np.arange(3), 15 + sl.start + np.arange(3)] = 1.0
+            self._total_bias = jm
         self.decay, q_x = lay.gauss_markov(imu_config)
         self._corr_key, self._corr = None, None  # (I + E)^-1 of the current xi
         #: covariance step by the compiled kernel (False: the numpy reference, discrete_transition)
@@ -453,12 +458,8 @@ class NavigationFilter:
             if self.split_bias:  # the total bias (turn-on + Gauss-Markov) and its covariance
                 gg, ga = self.layout.bias_parts(s.xi)
                 o["bg"][j], o["ba"][j] = s.bg + gg, s.ba + ga
-                jm = np.zeros((15, s.nc))
-                jm[:, :15] = np.eye(15)
-                for r0, sl in ((9, self.gm_sl[0]), (12, self.gm_sl[1])):
-                    jm[r0 + np.arange(3), 15 + sl.start + np.arange(3)] = 1.0
                 c = s.cov[:s.nc, :s.nc]
-                o["cov"][j] = jm @ c @ jm.T
+                o["cov"][j] = self._total_bias @ c @ self._total_bias.T
             if s.nc > 15:
                 o["xi"][j] = s.xi
                 o["cov_xi"][j] = s.cov[15:s.nc, 15:s.nc]

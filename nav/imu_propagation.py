@@ -88,6 +88,26 @@ class ImuErrorLayout:
                     self.labels += [f"{sensor}_{s}_{a}" for a in axes]
                     k += n
         self.n = k
+        # input_jacobians as one scatter per sensor: u[rows, cols] = [w, 1][src]
+        self._scatter = {}
+        for sensor in ("gyro", "accel"):
+            rows, cols, src = [], [], []
+            sl = self.blocks.get(f"{sensor}_scale_factor")
+            if sl is not None:
+                rows += [0, 1, 2]
+                cols += [sl.start, sl.start + 1, sl.start + 2]
+                src += [0, 1, 2]
+            sl = self.blocks.get(f"{sensor}_misalignment")
+            if sl is not None:
+                rows += _OFF_ROWS.tolist()
+                cols += (sl.start + np.arange(6)).tolist()
+                src += _OFF_COLS.tolist()
+            sl = self.blocks.get(f"{sensor}_bias_gauss_markov")
+            if sl is not None:  # enters as the bias does
+                rows += [0, 1, 2]
+                cols += [sl.start, sl.start + 1, sl.start + 2]
+                src += [3, 3, 3]
+            self._scatter[sensor] = (np.array(rows, int), np.array(cols, int), np.array(src, int))
 
     def matrices(self, x: NDArray) -> tuple[NDArray, NDArray]:
         """Error matrices (E_gyro, E_accel) (3, 3) of the extra-state values ``x`` (n,)."""
@@ -106,15 +126,8 @@ class ImuErrorLayout:
         sensor's columns)."""
         ug, ua = np.zeros((3, self.n)), np.zeros((3, self.n))
         for u, sensor, w in ((ug, "gyro", omega_b), (ua, "accel", f_b)):
-            sl = self.blocks.get(f"{sensor}_scale_factor")
-            if sl is not None:
-                u[[0, 1, 2], [sl.start, sl.start + 1, sl.start + 2]] = w
-            sl = self.blocks.get(f"{sensor}_misalignment")
-            if sl is not None:
-                u[_OFF_ROWS, sl.start + np.arange(6)] = w[_OFF_COLS]
-            sl = self.blocks.get(f"{sensor}_bias_gauss_markov")
-            if sl is not None:  # enters as the bias does
-                u[[0, 1, 2], [sl.start, sl.start + 1, sl.start + 2]] = 1.0
+            rows, cols, src = self._scatter[sensor]
+            u[rows, cols] = np.append(w, 1.0)[src]
         return ug, ua
 
     def gauss_markov(self, imu_config) -> tuple[NDArray, NDArray]:
