@@ -5,6 +5,18 @@ State and propagation: :mod:`lunarsim.nav.imu_propagation` (nominal ``q_inertial
 attitude perturbation ``q_true = q_est * exp(dtheta)``). Measurement models:
 :mod:`lunarsim.nav.updates`. Records: :mod:`lunarsim.nav.measurements`.
 
+IMU error states (``FilterConfig.imu_error_states``, default all)
+    After the 15 core states (columns 15:nc): ``scale_factor`` (3 gyro + 3 accelerometer),
+    ``misalignment`` (6 + 6 off-diagonal entries), ``bias_gauss_markov`` (3 + 3 first-order
+    Gauss-Markov bias parts; the core biases are then the turn-on constants), in the order of
+    :class:`lunarsim.nav.imu_propagation.ImuErrorLayout`, prior 1-sigma from the IMU spec. The
+    increments are corrected as ``(I + E)^-1 (measured - (b + b_gm) dt)``.
+    :attr:`FilterResult.cov` and the bias outputs hold the *total* bias (turn-on + Gauss-Markov)
+    and its covariance; the extra states' values and covariance are ``imu_errors`` /
+    ``imu_error_cov``. Clone and feature states follow at columns nc:. On the reference landing
+    (fast preset) the mean NEES of every block stays inside its 95 % bounds only with all
+    three (benchmarks/bench_montecarlo.py).
+
 Updates
     Joseph form, chi-square gating at ``gate_probability``; star tracker (3 dof), altimeter
     (1), crater tight (2 per crater, each crater gated alone then one batch; the catalog sigma
@@ -27,7 +39,7 @@ Updates
       (re-cloned once the baseline exceeds ``epipolar_min_baseline_m``); one scalar residual
       ``x2' [t x] R21 x1`` (unit t) per track seen in both images.
 
-    :attr:`FilterResult.cov` keeps the core 15 x 15 block.
+    :attr:`FilterResult.cov` keeps the core 15 x 15 block (clone at columns nc:nc+6).
 Delays
     A measurement with ``t_available > t`` is applied at ``t``: the filter restores the last
     history snapshot (taken at every output step while any measurement is late) at or before
@@ -38,10 +50,17 @@ Delays
 Phases
     ``sensors_by_phase`` with ``phase_at(t)``: a disabled measurement is logged
     (``status = "disabled"``) and not used.
+Split samples
+    Measurements taken between grid times split the step; a split IMU sample is taken pro
+    rata, the rest of its delta-v rotated into the body axes at the split (a sample's delta-v
+    is expressed in the axes of its start), so that the pieces sum to the sample's increment.
 Speed
     Per covariance step the IMU samples are integrated in one float loop and the covariance
-    takes one 15 x 15 step; measurements taken between grid times split the step. See
-    ``benchmarks/bench_filter.py`` for the timings (step, each update, a full descent).
+    takes one compiled step (:func:`lunarsim.nav.kernels.propagate_covariance`; the numpy
+    reference :func:`~lunarsim.nav.imu_propagation.discrete_transition` with ``compiled =
+    False``); updates use only the Jacobian's non-zero columns; line-of-sight batches stop
+    iterating once converged (``los_convergence``). See ``benchmarks/bench_filter.py`` for the
+    timings (step, each update, a full descent).
 Entry points
     :func:`run_filter` (batch) and :class:`NavigationFilter` (stepping, closed loop).
 """

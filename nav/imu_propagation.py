@@ -16,7 +16,8 @@ Everything is vectorised over the group except the attitude product (plain float
 
 Covariance: one discrete step per group, ``Phi = I + F T + (F T)^2 / 2 + (F T)^3 / 6`` with F at the
 group's mean rate, specific force and attitude, ``Qd = Qc T + (F Qc + Qc F') T^2/2 +
-F Qc F' T^3/3``.
+F Qc F' T^3/3``. Optional IMU error states (:class:`ImuErrorLayout`: scale factors,
+misalignments, Gauss-Markov bias parts) extend F after the 15 core columns.
 """
 
 from __future__ import annotations
