@@ -4,6 +4,7 @@ drawn from the truth (star tracker 5 Hz, altimeter 10 Hz, 12 tight craters and 1
 features at 1 Hz). Medians after a warm-up; prints ``uptime`` for the load.
 
 Usage: python benchmarks/bench_filter.py [--relative MODE] [--repeat N] [--duration S] [--dt S] [--alt-hz HZ]
+    [--imu-error-states scale_factor,misalignment,bias_gauss_markov | none]
 """
 
 from __future__ import annotations
@@ -88,13 +89,19 @@ def main() -> None:
     ap.add_argument("--duration", type=float, default=None, help="seconds from PDI (default: to touchdown)")
     ap.add_argument("--dt", type=float, default=0.1, help="propagation_dt_s")
     ap.add_argument("--alt-hz", type=float, default=10.0, help="altimeter rate")
+    ap.add_argument("--imu-error-states", default="scale_factor,misalignment,bias_gauss_markov",
+                    help="FilterConfig.imu_error_states, comma-separated ('none': the 15-state filter)")
     args = ap.parse_args()
     traj = descent()
     cam = camera(traj)
     icfg = ImuConfig(rate_hz=200, **MODELLED)
     j2 = any(s.j2 for s in traj.segments)
     t1 = traj.t_end if args.duration is None else args.duration
-    cfg = FilterConfig(relative_mode=args.relative, altimeter_normal="sphere", propagation_dt_s=args.dt)
+    states = [] if args.imu_error_states == "none" else [x for x in args.imu_error_states.split(",") if x]
+    cfg = FilterConfig(relative_mode=args.relative, altimeter_normal="sphere", propagation_dt_s=args.dt,
+                       imu_error_states=states)
+    print(f"filter: {15 + 6 * ('scale_factor' in states) + 12 * ('misalignment' in states) + 6 * ('bias_gauss_markov' in states)}"
+          f" core states (imu_error_states={states}), relative {args.relative}, dt {args.dt} s")
     t0 = time.perf_counter()
     blk = imu_block(traj, icfg, 0.0, t1, seed=1)
     rng = np.random.default_rng(0)
