@@ -11,20 +11,24 @@ Default config: configs/montecarlo/reference_landing_fast.yaml (1 s filter step,
 tracker / altimeter, 0.5 Hz images). Report `uptime` with the numbers: the machine's load
 changes the timings.
 
-Measured 2026-12-22 on the 2-core box shared with other jobs (load average 6-8), filter at
-7a54fe9 (iterated crater updates), tight + epipolar, full suite:
+Measured 2026-12-22 on the 2-core box shared with other jobs, tight + epipolar, full suite,
+fast preset, 100 runs, --workers 2:
 
-=========================  ===========  ===========  ======  ======  ======  ======  ========
-preset                     pos 3s [m]   vel 3s [m/s] NEES in: pos   vel     att     runs wall
-=========================  ===========  ===========  ======  ======  ======  ======  ========
-fast, 100 runs             0.38         0.014                0.89    0.21    0.94    266 s
-full rate (0.1 s), 20 runs 0.37         0.0072               0.93    0.62    0.97    72 s
-=========================  ===========  ===========  ======  ======  ======  ======  ========
+=====================================  ==========  ============  =====  =====  =====  =====  ========
+filter                                 pos 3s [m]  vel 3s [m/s]  NEES in: pos  vel    att    bias   runs wall
+=====================================  ==========  ============  =====  =====  =====  =====  ========
+7a54fe9 (15 states, inflation 1)       0.38        0.014         0.89   0.21   0.94   0.05   266 s (load 6-8)
+imu_error_states all (24 extra), now   0.32        0.013         0.87   0.91   0.94   0.90   192 s (load 4-5)
+=====================================  ==========  ============  =====  =====  =====  =====  ========
 
-3s = 3 x RMS over runs of the 3-D touchdown error. CPU per run: fast 0.33 s generation +
-1.36 s filter (100 runs on 2 free cores ~85 s + scene); full rate 0.37 + 3.0 s. Velocity and
-bias NEES fall below the lower bound (conservative filter); the fast preset's 1 s step adds an
-over-confident spike at 770-840 s (approach to low gate) that the 0.1 s step does not show.
+(scale_factor and misalignment blocks: 1.00 inside.) 3s = 3 x RMS over runs of the 3-D
+touchdown error. Median CPU per run now: generation 0.21 s + filter 1.08 s (was 0.33 + 1.36 s
+with 15 states; ~0.97 s filter at low load), so 100 runs on 2 free cores ~ 60-65 s CPU-bound
+(+ 17-19 s scene and context, + pool start); the wall above is 2.7 x that from the other jobs.
+20/40-run studies (same preset): all blocks 0.91-0.96 inside; without the IMU error states
+(split fix in): velocity 0.95 but biases 0.18 (inflation 0) / velocity 0.47, biases 0.05
+(inflation 1); scale factors only: velocity 0.67, biases 0.40. The over-confident approach
+spike of 7a54fe9 was the split IMU sample (star tracker / altimeter between 1 s samples), fixed.
 """
 
 from __future__ import annotations
