@@ -440,7 +440,8 @@ def build_scene(scenario, trajectory, *, t_start: float, t_end: float, config: B
 class RunMeasurements:
     """One run's measurements and the IMU truth errors (for NEES of the bias states).
 
-    ``gyro_bias`` / ``accel_bias`` (K, 3): the true biases at ``imu.t`` [rad/s], [m/s^2]."""
+    ``gyro_bias`` / ``accel_bias`` (K, 3): the true biases at ``imu.t`` [rad/s], [m/s^2];
+    ``gyro_matrix`` / ``accel_matrix`` (3, 3): the true ``I + scale + misalignment``."""
 
     imu: ImuBlock
     gyro_bias: NDArray[np.float64]
@@ -450,6 +451,8 @@ class RunMeasurements:
     crater_los: list[CraterLosMeasurement]
     position_fix: list[PositionFixMeasurement]
     features: list[FeatureMeasurement]
+    gyro_matrix: NDArray[np.float64] = field(default_factory=lambda: np.eye(3))
+    accel_matrix: NDArray[np.float64] = field(default_factory=lambda: np.eye(3))
 
     def all(self, kinds: Sequence[str]) -> list:
         """Measurements of the given kinds (``star_tracker``, ``altimeter``, ``crater_los``,
@@ -474,8 +477,9 @@ def _error_matrix(rng, scale_ppm: float, misalign_urad: float) -> NDArray:
     return m
 
 
-def imu_block(scene: Scene, rng: np.random.Generator) -> tuple[ImuBlock, NDArray, NDArray]:
-    """Pre-summed IMU increments with errors (module docstring) and the true biases."""
+def imu_block(scene: Scene, rng: np.random.Generator, *, matrices: bool = False) -> tuple:
+    """Pre-summed IMU increments with errors (module docstring) and the true biases
+    ``(imu, bg, ba)``; with ``matrices`` also the true sensor matrices ``(..., mg, ma)``."""
     c = scene.imu_config
     n, step = len(scene.imu_t), scene.imu_step_s
     bg = rng.standard_normal(3) * c.gyro_bias + _gauss_markov(rng, n, c.gyro_bias_instability, c.gyro_bias_correlation_s, step)
@@ -484,6 +488,8 @@ def imu_block(scene: Scene, rng: np.random.Generator) -> tuple[ImuBlock, NDArray
     ma = _error_matrix(rng, c.accel_scale_factor_ppm, c.accel_misalignment_urad)
     gyro = scene.imu_dtheta @ mg.T + bg * step + rng.standard_normal((n, 3)) * c.gyro_arw * math.sqrt(step)
     accel = scene.imu_dv @ ma.T + ba * step + rng.standard_normal((n, 3)) * c.accel_vrw * math.sqrt(step)
+    if matrices:
+        return ImuBlock(scene.imu_t.copy(), gyro, accel, "increments"), bg, ba, mg, ma
     return ImuBlock(scene.imu_t.copy(), gyro, accel, "increments"), bg, ba
 
 
@@ -651,7 +657,7 @@ def _features(scene: Scene, config: BehaviourConfig, rng: np.random.Generator) -
 
 
 def generate(scene: Scene, config: BehaviourConfig, rng: np.random.Generator | int | None = None, *,
-             map_key: int = 0) -> RunMeasurements:
+             map_key: int = 0, fixes: bool = True, features: bool = True) -> RunMeasurements:
     """One run's measurements of every kind (the filter picks the kinds it uses).
 
     Parameters
@@ -664,11 +670,14 @@ def generate(scene: Scene, config: BehaviourConfig, rng: np.random.Generator | i
         kind's model does not change the others' noise).
     map_key : int
         Key of the run's map-tie errors.
+    fixes, features : bool
+        Draw the loose position fixes / the feature tracks (False: empty lists, for a filter
+        that does not use them; the other kinds' values do not change).
     """
     rng = np.random.default_rng(rng)
     r_imu, r_st, r_alt, r_cr, r_fix, r_ft = rng.spawn(6)
-    imu, bg, ba = imu_block(scene, r_imu)
-    los, fixes = [], []
+    imu, bg, ba, mg, ma = imu_block(scene, r_imu, matrices=True)
+    los, fix_list = [], []
     tie = _hash_normals(map_key, scene.crater_ids, 3)
     for img in scene.images:
         m = crater_measurement(img, config, scene.sun_elevation_deg, r_cr, map_key=map_key,
@@ -676,11 +685,11 @@ def generate(scene: Scene, config: BehaviourConfig, rng: np.random.Generator | i
         if m is None:
             continue
         los.append(m)
-        fx = position_fix(m, img, scene.camera, config, r_fix)
+        fx = position_fix(m, img, scene.camera, config, r_fix) if fixes else None
         if fx is not None:
-            fixes.append(fx)
-    return RunMeasurements(imu, bg, ba, _star_tracker(scene, r_st), _altimeter(scene, r_alt), los, fixes,
-                           _features(scene, config, r_ft))
+            fix_list.append(fx)
+    return RunMeasurements(imu, bg, ba, _star_tracker(scene, r_st), _altimeter(scene, r_alt), los, fix_list,
+                           _features(scene, config, r_ft) if features else [], mg, ma)
 
 
 # ----------------------------------------------------------------------------- fitting

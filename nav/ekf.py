@@ -5,6 +5,18 @@ State and propagation: :mod:`lunarsim.nav.imu_propagation` (nominal ``q_inertial
 attitude perturbation ``q_true = q_est * exp(dtheta)``). Measurement models:
 :mod:`lunarsim.nav.updates`. Records: :mod:`lunarsim.nav.measurements`.
 
+IMU error states (``FilterConfig.imu_error_states``, default all)
+    After the 15 core states (columns 15:nc): ``scale_factor`` (3 gyro + 3 accelerometer),
+    ``misalignment`` (6 + 6 off-diagonal entries), ``bias_gauss_markov`` (3 + 3 first-order
+    Gauss-Markov bias parts; the core biases are then the turn-on constants), in the order of
+    :class:`lunarsim.nav.imu_propagation.ImuErrorLayout`, prior 1-sigma from the IMU spec. The
+    increments are corrected as ``(I + E)^-1 (measured - (b + b_gm) dt)``.
+    :attr:`FilterResult.cov` and the bias outputs hold the *total* bias (turn-on + Gauss-Markov)
+    and its covariance; the extra states' values and covariance are ``imu_errors`` /
+    ``imu_error_cov``. Clone and feature states follow at columns nc:. On the reference landing
+    (fast preset) the mean NEES of every block stays inside its 95 % bounds only with all
+    three (benchmarks/bench_montecarlo.py).
+
 Updates
     Joseph form, chi-square gating at ``gate_probability``; star tracker (3 dof), altimeter
     (1), crater tight (2 per crater, each crater gated alone then one batch; the catalog sigma
@@ -27,7 +39,7 @@ Updates
       (re-cloned once the baseline exceeds ``epipolar_min_baseline_m``); one scalar residual
       ``x2' [t x] R21 x1`` (unit t) per track seen in both images.
 
-    :attr:`FilterResult.cov` keeps the core 15 x 15 block.
+    :attr:`FilterResult.cov` keeps the core 15 x 15 block (clone at columns nc:nc+6).
 Delays
     A measurement with ``t_available > t`` is applied at ``t``: the filter restores the last
     history snapshot (taken at every output step while any measurement is late) at or before
@@ -38,10 +50,17 @@ Delays
 Phases
     ``sensors_by_phase`` with ``phase_at(t)``: a disabled measurement is logged
     (``status = "disabled"``) and not used.
+Split samples
+    Measurements taken between grid times split the step; a split IMU sample is taken pro
+    rata, the rest of its delta-v rotated into the body axes at the split (a sample's delta-v
+    is expressed in the axes of its start), so that the pieces sum to the sample's increment.
 Speed
     Per covariance step the IMU samples are integrated in one float loop and the covariance
-    takes one 15 x 15 step; measurements taken between grid times split the step. See
-    ``benchmarks/bench_filter.py`` for the timings (step, each update, a full descent).
+    takes one compiled step (:func:`lunarsim.nav.kernels.propagate_covariance`; the numpy
+    reference :func:`~lunarsim.nav.imu_propagation.discrete_transition` with ``compiled =
+    False``); updates use only the Jacobian's non-zero columns; line-of-sight batches stop
+    iterating once converged (``los_convergence``). See ``benchmarks/bench_filter.py`` for the
+    timings (step, each update, a full descent).
 Entry points
     :func:`run_filter` (batch) and :class:`NavigationFilter` (stepping, closed loop).
 """
@@ -56,17 +75,23 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
+from lunarsim.datasets.orbits import MOON_ROTATION_RATE
 from lunarsim.errors import bad_value
 from lunarsim.frames import MOON, Body
 
 from .filter_config import FilterConfig
 from .imu_propagation import (
+    _SF_CORRELATION_S,
+    ImuErrorLayout,
     discrete_transition,
+    gravity_gradient,
     integrate_group,
     matrix_from_quat,
     noise_densities,
+    quat_mul,
     quat_retract,
 )
+from .kernels import propagate_covariance
 from .measurements import (
     AltimeterMeasurement,
     CraterLosMeasurement,
@@ -98,7 +123,10 @@ _MIN_SNOOP = 3
 
 @dataclass
 class InitialState:
-    """Initial estimate at time ``t`` [s]; ``cov`` (15, 15) in the order [dtheta, dp, dv, dbg, dba]."""
+    """Initial estimate at time ``t`` [s]; ``cov`` (15, 15) in the order [dtheta, dp, dv, dbg, dba]
+    (the optional IMU error states, ``FilterConfig.imu_error_states``, then start at
+    ``imu_errors`` (default 0) with the diagonal prior of the IMU spec), or (15 + n, 15 + n)
+    including them (order: :class:`lunarsim.nav.imu_propagation.ImuErrorLayout`)."""
 
     t: float
     q_inertial_from_body: NDArray[np.float64]
@@ -107,6 +135,7 @@ class InitialState:
     gyro_bias: NDArray[np.float64]
     accel_bias: NDArray[np.float64]
     cov: NDArray[np.float64]
+    imu_errors: NDArray[np.float64] | None = None
 
 
 @dataclass
@@ -120,6 +149,10 @@ class FilterResult:
     ``disabled``, ``no_prediction``, ``too_old``, ``initialised``, ``invalid`` (a NaN altimeter
     range: no return)) and, for multi-point
     records, ``n_obs`` / ``n_used``.
+
+    ``imu_errors`` (M, n) and ``imu_error_cov`` (M, n, n): the optional IMU error states
+    (``imu_error_labels`` (n,), column ranges per block in ``imu_error_blocks``: e.g.
+    ``gyro_scale_factor``, ``accel_misalignment``); n = 0 without them.
     """
 
     t: NDArray[np.float64]
@@ -130,6 +163,10 @@ class FilterResult:
     accel_bias: NDArray[np.float64]
     cov: NDArray[np.float64]
     updates: list[dict] = field(default_factory=list)
+    imu_errors: NDArray[np.float64] = field(default_factory=lambda: np.zeros((0, 0)))
+    imu_error_cov: NDArray[np.float64] = field(default_factory=lambda: np.zeros((0, 0, 0)))
+    imu_error_labels: list[str] = field(default_factory=list)
+    imu_error_blocks: dict[str, slice] = field(default_factory=dict)
 
 
 # ----------------------------------------------------------------------------- generic update
@@ -174,22 +211,37 @@ def kalman_update(
     p_post : (n, n) posterior covariance (the prior when gated).
     nis : float, ``r' S^-1 r``.
     """
+    g = _gain(p, r, h, rm, consider_from)
+    if g is None:
+        return None, p, math.nan
+    dx, nis, k, ph, s = g
+    if not 0.0 <= nis <= gate:
+        return None, p, nis
+    return dx, _posterior(p, k, ph, s), nis
+
+
+def _gain(p, r, h, rm, consider_from):
+    """(dx, nis, K, P H', S) of one update (None: singular S); consider rows of K zeroed."""
     ph = p @ h.T
     s = h @ ph + rm
     try:
         s_inv = np.linalg.inv(s)
     except np.linalg.LinAlgError:
-        return None, p, math.nan
-    nis = float(r @ s_inv @ r)
-    if not 0.0 <= nis <= gate:
-        return None, p, nis
+        return None
+    w = s_inv @ r
+    nis = float(r @ w)
+    if consider_from is None:
+        return ph @ w, nis, ph @ s_inv, ph, s
     k = ph @ s_inv
-    if consider_from is not None:
-        k[consider_from:] = 0.0
-    # Joseph form (I - KH) P (I - KH)' + K R K', expanded: P - A - A' + K S K' with A = K H P
+    k[consider_from:] = 0.0
+    return k @ r, nis, k, ph, s
+
+
+def _posterior(p, k, ph, s):
+    """Joseph form (I - KH) P (I - KH)' + K R K', expanded: P - A - A' + K S K' with A = K H P."""
     a = k @ ph.T
     p_post = p - a - a.T + k @ s @ k.T
-    return k @ r, 0.5 * (p_post + p_post.T), nis
+    return 0.5 * (p_post + p_post.T)
 
 
 # ----------------------------------------------------------------------------- state
@@ -206,29 +258,35 @@ class _State:
     cov: NDArray
     feat_ids: list = field(default_factory=list)  # augmentation: slot order
     feat_x_pf: NDArray = field(default_factory=lambda: np.zeros((0, 3)))
-    clone: dict | None = None  # epipolar: t, q, p, ids, uv (state columns 15:21)
+    clone: dict | None = None  # epipolar: t, q, p, ids, uv (state columns nc:nc+6)
     pseudo: dict = field(default_factory=dict)  # pseudo-absolute (inflate): id -> (x_pf, cov_pf)
     feat_consider: bool = False  # feature points are Schmidt consider states (pseudo-absolute)
+    xi: NDArray = field(default_factory=lambda: np.zeros(0))  # optional IMU error states (columns 15:nc)
+    nc: int = 15  # core size: 15 + len(xi)
 
     def copy(self) -> _State:
         return _State(
             self.t, self.q.copy(), self.p.copy(), self.v.copy(), self.bg.copy(), self.ba.copy(),
             self.cov.copy(), list(self.feat_ids), self.feat_x_pf.copy(),
             None if self.clone is None else dict(self.clone), dict(self.pseudo), self.feat_consider,
+            self.xi.copy(), self.nc,
         )
 
     def inject(self, dx: NDArray) -> None:
+        nc = self.nc
         self.q = quat_retract(self.q, dx[0:3])
         self.p = self.p + dx[3:6]
         self.v = self.v + dx[6:9]
         self.bg = self.bg + dx[9:12]
         self.ba = self.ba + dx[12:15]
-        if self.clone is not None and len(dx) >= 21:
+        if nc > 15:
+            self.xi = self.xi + dx[15:nc]
+        if self.clone is not None and len(dx) >= nc + 6:
             c = self.clone
-            c["q"] = quat_retract(c["q"], dx[15:18])
-            c["p"] = c["p"] + dx[18:21]
+            c["q"] = quat_retract(c["q"], dx[nc:nc + 3])
+            c["p"] = c["p"] + dx[nc + 3:nc + 6]
         if self.feat_ids:
-            self.feat_x_pf = self.feat_x_pf + dx[15:].reshape(-1, 3)
+            self.feat_x_pf = self.feat_x_pf + dx[nc:].reshape(-1, 3)
 
 
 # ----------------------------------------------------------------------------- IMU stream
@@ -260,14 +318,34 @@ class _ImuStream:
         if self.t_start[i0] >= ta - _T_EPS and self.t_end[i1 - 1] <= tb + _T_EPS:  # whole samples
             d = self.dt[i0:i1]
             return dth - bg * d[:, None], dvv - ba * d[:, None], d
-        lo = np.maximum(self.t_start[i0:i1], ta)
+        ts, dts = self.t_start[i0:i1], self.dt[i0:i1]
+        lo = np.maximum(ts, ta)
         hi = np.minimum(self.t_end[i0:i1], tb)
         d = hi - lo
-        w = (d / self.dt[i0:i1])[:, None]
-        return dth * w - bg * d[:, None], dvv * w - ba * d[:, None], d
+        w = (d / dts)[:, None]
+        dv_part = dvv * w
+        done = (lo - ts) / dts  # fraction of a sample before ta (already integrated)
+        for j in np.flatnonzero(done > 1e-12):
+            # a sample's delta-v is in the body axes of the sample's start; the rest of a split
+            # sample starts at ta, rotated by the part already integrated (constant rate): so
+            # that the pieces sum to the sample's increment (else a rotating, thrusting body
+            # gains |dtheta| |dv| w (1 - w) per split sample, a velocity bias)
+            dv_part[j] = _rotate_back(dv_part[j], (dth[j] - bg * dts[j]) * done[j])
+        return dth * w - bg * d[:, None], dv_part - ba * d[:, None], d
 
 
-_EMPTY3, _EMPTY1 = np.zeros((0, 3)), np.zeros(0)
+def _rotate_back(u: NDArray, phi: NDArray) -> NDArray[np.float64]:
+    """``exp(phi)' u``: vector u (3,) in the axes rotated by the rotation vector phi (3,)."""
+    th = math.sqrt(float(phi @ phi))
+    if th < 1e-15:
+        return u.copy()
+    k = phi / th
+    c, s = math.cos(th), math.sin(th)
+    kxu = np.array([k[1] * u[2] - k[2] * u[1], k[2] * u[0] - k[0] * u[2], k[0] * u[1] - k[1] * u[0]])
+    return u * c - kxu * s + k * (float(k @ u) * (1.0 - c))
+
+
+_EMPTY3, _EMPTY1, _I3, _NO_U = np.zeros((0, 3)), np.zeros(0), np.eye(3), np.zeros((3, 0))
 
 
 # ----------------------------------------------------------------------------- the filter
@@ -304,17 +382,51 @@ class NavigationFilter:
         self.t_end = float(self.imu.t_end[-1])
         self.gates = _Gates(config.gate_probability)
         self.densities = noise_densities(imu_config)
-        gm = config.bias_model == "gauss_markov"
+        self.layout = lay = ImuErrorLayout(config.imu_error_states)
+        #: Gauss-Markov bias states: the core biases are the turn-on constants
+        self.split_bias = "bias_gauss_markov" in lay.states
+        gm = config.bias_model == "gauss_markov" and not self.split_bias
         self.tau_g = imu_config.gyro_bias_correlation_s if gm else None
         self.tau_a = imu_config.accel_bias_correlation_s if gm else None
+        if self.split_bias:
+            self.densities[9:15] = 0.0
+            self.gm_tau = (imu_config.gyro_bias_correlation_s, imu_config.accel_bias_correlation_s)
+            self.gm_sl = (lay.blocks["gyro_bias_gauss_markov"], lay.blocks["accel_bias_gauss_markov"])
+            jm = np.zeros((15, 15 + lay.n))  # core error -> core error with the total bias
+            jm[:, :15] = np.eye(15)
+            for r0, sl in ((9, self.gm_sl[0]), (12, self.gm_sl[1])):
+                jm[r0 + np.arange(3), 15 + sl.start + np.arange(3)] = 1.0
+            self._total_bias = jm
+        self.decay, q_x = lay.gauss_markov(imu_config)
+        self._corr_key, self._corr = None, None  # (I + E)^-1 of the current xi
+        #: covariance step by the compiled kernel (False: the numpy reference, discrete_transition)
+        self.compiled = True
+        self.qc = np.r_[self.densities, q_x]
+        self.q_x = q_x
+        self.nc = nc = 15 + lay.n
+        #: the scale-factor / misalignment states (first in xi)
+        self.n_matrix = 6 * ("scale_factor" in lay.states) + 12 * ("misalignment" in lay.states)
         k = config.scale_factor_inflation
-        self.sf_g = k * 1e-6 * math.hypot(imu_config.gyro_scale_factor_ppm, imu_config.gyro_misalignment_urad)
-        self.sf_a = k * 1e-6 * math.hypot(imu_config.accel_scale_factor_ppm, imu_config.accel_misalignment_urad)
+        sf, mis = "scale_factor" in lay.states, "misalignment" in lay.states  # modelled: not inflated
+        self.sf_g = k * 1e-6 * math.hypot(0.0 if sf else imu_config.gyro_scale_factor_ppm,
+                                          0.0 if mis else imu_config.gyro_misalignment_urad)
+        self.sf_a = k * 1e-6 * math.hypot(0.0 if sf else imu_config.accel_scale_factor_ppm,
+                                          0.0 if mis else imu_config.accel_misalignment_urad)
+        cov0 = np.asarray(init.cov, float)
+        if len(cov0) == 15 and nc > 15:
+            cov0 = np.zeros((nc, nc))
+            cov0[:15, :15] = init.cov
+            cov0[15:, 15:] = np.diag(lay.prior_sigma(imu_config) ** 2)
+            if self.split_bias:  # the given bias variance is the total: the turn-on part is the rest
+                for i, sig in enumerate((imu_config.gyro_bias_instability, imu_config.accel_bias_instability)):
+                    j = np.arange(9 + 3 * i, 12 + 3 * i)
+                    cov0[j, j] = np.maximum(cov0[j, j] - sig**2, 0.0)
+        xi0 = np.zeros(lay.n) if init.imu_errors is None else np.asarray(init.imu_errors, float).copy()
         self.state = _State(
             float(init.t), np.asarray(init.q_inertial_from_body, float) / np.linalg.norm(init.q_inertial_from_body),
             np.asarray(init.position_i, float).copy(), np.asarray(init.velocity_i, float).copy(),
             np.asarray(init.gyro_bias, float).copy(), np.asarray(init.accel_bias, float).copy(),
-            np.asarray(init.cov, float).copy(),
+            cov0.copy(), xi=xi0, nc=nc,
         )
         dt = config.propagation_dt_s
         n = int(math.floor((self.t_end - init.t) / dt + 1e-9))
@@ -336,6 +448,7 @@ class NavigationFilter:
         self.out = dict(
             t=rec.copy(), q=np.full((m, 4), np.nan), p=np.full((m, 3), np.nan), v=np.full((m, 3), np.nan),
             bg=np.full((m, 3), np.nan), ba=np.full((m, 3), np.nan), cov=np.full((m, 15, 15), np.nan),
+            xi=np.full((m, lay.n), np.nan), cov_xi=np.full((m, lay.n, lay.n), np.nan),
         )
         self.updates: list[dict] = []
         self.replaying = False
@@ -361,6 +474,14 @@ class NavigationFilter:
             s, o = self.state, self.out
             o["q"][j], o["p"][j], o["v"][j], o["bg"][j], o["ba"][j] = s.q, s.p, s.v, s.bg, s.ba
             o["cov"][j] = s.cov[:15, :15]
+            if self.split_bias:  # the total bias (turn-on + Gauss-Markov) and its covariance
+                gg, ga = self.layout.bias_parts(s.xi)
+                o["bg"][j], o["ba"][j] = s.bg + gg, s.ba + ga
+                c = s.cov[:s.nc, :s.nc]
+                o["cov"][j] = self._total_bias @ c @ self._total_bias.T
+            if s.nc > 15:
+                o["xi"][j] = s.xi
+                o["cov_xi"][j] = s.cov[15:s.nc, 15:s.nc]
 
     def advance(self, t_target: float) -> None:
         """Propagate to ``t_target`` in covariance steps ending at the output grid."""
@@ -374,33 +495,66 @@ class NavigationFilter:
 
     def _step(self, tb: float) -> None:
         s = self.state
-        dth, dv, d = self.imu.slice(s.t, tb, s.bg, s.ba)
+        if self.split_bias:
+            gg, ga = self.layout.bias_parts(s.xi)
+            dth, dv, d = self.imu.slice(s.t, tb, s.bg + gg, s.ba + ga)
+        else:
+            dth, dv, d = self.imu.slice(s.t, tb, s.bg, s.ba)
         big_t = tb - s.t
         if len(d) == 0:
             s.t = tb
             return
+        nc = s.nc
+        if self.n_matrix:  # (I + E)^-1 (measured - bias dt), cached while the matrix states are unchanged
+            xm = s.xi[:self.n_matrix]
+            if self._corr_key is None or not np.array_equal(xm, self._corr_key):
+                eg, ea = self.layout.matrices(s.xi)
+                # (I + E)^-1 = I - E + E^2 - ...: |E| ~ 1e-4, the E^3 term is ~1e-12 relative
+                self._corr = ((_I3 - eg + eg @ eg).T, (_I3 - ea + ea @ ea).T)
+                self._corr_key = xm.copy()
+            dth = dth @ self._corr[0]
+            dv = dv @ self._corr[1]
         q0 = s.q
         s.q, p1, s.v = integrate_group(s.q, s.p, s.v, dth, dv, d, body=self.body, j2=self.j2)
         qm = q0 + s.q if q0 @ s.q >= 0 else q0 - s.q
         r_mid = matrix_from_quat(qm * (1.0 / math.sqrt(qm @ qm)))
         inv_t = 1.0 / big_t
-        phi, qd = discrete_transition(
-            r_mid, dth.sum(0) * inv_t, dv.sum(0) * inv_t, 0.5 * (s.p + p1), big_t, self.densities,
-            tau_g=self.tau_g, tau_a=self.tau_a, sf_g=self.sf_g, sf_a=self.sf_a, body=self.body,
-        )
+        w_b, f_b = dth.sum(0) * inv_t, dv.sum(0) * inv_t
+        u_g, u_a = self.layout.input_jacobians(w_b, f_b) if nc > 15 else (_NO_U, _NO_U)
+        p_mid = 0.5 * (s.p + p1)
         s.p = p1
-        c = s.cov
-        if len(c) == 15:
-            c = phi @ c @ phi.T + qd
+        if self.compiled:
+            qc = self.qc
+            if self.sf_g or self.sf_a:  # as discrete_transition
+                qc = qc.copy()
+                qc[9:12] += 2.0 * (self.sf_g * math.sqrt(float(w_b @ w_b))) ** 2 / _SF_CORRELATION_S
+                qc[12:15] += 2.0 * (self.sf_a * math.sqrt(float(f_b @ f_b))) ** 2 / _SF_CORRELATION_S
+            s.cov = propagate_covariance(s.cov, nc, r_mid, w_b, f_b, gravity_gradient(p_mid, self.body), big_t, qc,
+                                         0.0 if self.tau_g is None else 1.0 / self.tau_g,
+                                         0.0 if self.tau_a is None else 1.0 / self.tau_a, u_g, u_a, self.decay)
         else:
-            c = c.copy()
-            c[:15, :15] = phi @ c[:15, :15] @ phi.T + qd
-            c[:15, 15:] = phi @ c[:15, 15:]
-            c[15:, :15] = c[:15, 15:].T
-        s.cov = 0.5 * (c + c.T)
+            phi, qd = discrete_transition(
+                r_mid, w_b, f_b, p_mid, big_t, self.densities, tau_g=self.tau_g, tau_a=self.tau_a,
+                sf_g=self.sf_g, sf_a=self.sf_a, body=self.body, u_g=u_g if nc > 15 else None,
+                u_a=u_a if nc > 15 else None, decay=self.decay, q_extra=self.q_x,
+            )
+            c = s.cov
+            if len(c) == nc:
+                c = phi @ c @ phi.T + qd
+            else:
+                c = c.copy()
+                c[:nc, :nc] = phi @ c[:nc, :nc] @ phi.T + qd
+                c[:nc, nc:] = phi @ c[:nc, nc:]
+                c[nc:, :nc] = c[:nc, nc:].T
+            s.cov = 0.5 * (c + c.T)
         if self.tau_g is not None:
             s.bg = s.bg * math.exp(-big_t / self.tau_g)
             s.ba = s.ba * math.exp(-big_t / self.tau_a)
+        if self.split_bias:  # the Gauss-Markov estimates decay (a new array: the correction cache key)
+            xi = s.xi.copy()
+            for sl, tau in zip(self.gm_sl, self.gm_tau, strict=True):
+                xi[sl] *= math.exp(-big_t / tau)
+            s.xi = xi
         s.t = tb
 
     # -- measurements ----------------------------------------------------------------------
@@ -416,23 +570,36 @@ class NavigationFilter:
         entry.update(extra)
         self.updates.append(entry)
 
-    def _update(self, r, h, rm) -> tuple[bool, float]:
+    def _update(self, r, h, rm, cols=None) -> tuple[bool, float]:
+        """:func:`kalman_update` with ``h`` (m, c), c <= n: the first c columns (the others
+        zero), or with ``cols`` the columns of ``h``'s; only H's non-zero columns enter
+        ``P H'`` (same result, less work)."""
         gate = self.gates(len(r))
-        consider = 15 if self.state.feat_ids and self.state.feat_consider else None
-        dx, cov, nis = kalman_update(self.state.cov, r, h, rm, gate, consider_from=consider)
-        if dx is None:
+        p = self.state.cov
+        consider = self.nc if self.state.feat_ids and self.state.feat_consider else None
+        if cols is None:
+            cols = np.flatnonzero(np.any(h != 0.0, axis=0))
+            hc = h[:, cols]
+        else:
+            hc = h
+        ph = p[:, cols] @ hc.T
+        sm = hc @ ph[cols] + rm
+        try:
+            s_inv = np.linalg.inv(sm)
+        except np.linalg.LinAlgError:
+            return False, math.nan
+        nis = float(r @ s_inv @ r)
+        if not 0.0 <= nis <= gate:
             return False, nis
-        self.state.cov = cov
-        self.state.inject(dx)
+        k = ph @ s_inv
+        if consider is not None:
+            k[consider:] = 0.0
+        self.state.cov = _posterior(p, k, ph, sm)
+        self.state.inject(k @ r)
         return True, nis
 
     def _full_h(self, h_core: NDArray) -> NDArray:
-        n = len(self.state.cov)
-        if n == 15:
-            return h_core
-        h = np.zeros((len(h_core), n))
-        h[:, :15] = h_core
-        return h
+        return h_core  # _update takes the leading columns
 
     def process(self, m, seq: int) -> None:
         """Apply a measurement taken at the current state time (or now, if delayed)."""
@@ -532,50 +699,88 @@ class NavigationFilter:
             self._log(m, kind, model, "gated", 2 * n_obs, math.nan, n_obs=n_obs, n_used=0)
             return
         n = len(s.cov)
-        keep = self._snoop(res[use], a[use], idx[use], rn[use], n)  # drop jointly inconsistent points
+        consider = self.nc if s.feat_ids and s.feat_consider else None
+        sparse = jf is None  # every point on the pose columns 0:6 only: P H' from P[:, :6]
+
+        def linearise(a_u, rn_u, idx_u):
+            if sparse:
+                h = a_u.reshape(-1, 6)
+                rows = np.arange(len(h)).reshape(-1, 2)
+                rm = np.zeros((len(h), len(h)))
+                rm[rows[:, :, None], rows[:, None, :]] = rn_u
+                ph = s.cov[:, :6] @ h.T
+                return h, rm, ph, h @ ph[:6] + rm
+            h, rm = self._stack(a_u, idx_u, rn_u, n)
+            ph = s.cov @ h.T
+            return h, rm, ph, h @ ph + rm
+
+        h, rm, ph, sm = linearise(a[use], rn[use], idx[use])
+        r_lin = res[use].ravel()
+        keep, s_inv = self._snoop(r_lin, rm, sm)  # drop jointly inconsistent points
         n_out = k - int(keep.sum())
-        use[np.flatnonzero(use)[~keep]] = False
+        if n_out:
+            use[np.flatnonzero(use)[~keep]] = False
+            rows = np.flatnonzero(np.repeat(keep, 2))
+            h, rm, ph, sm, r_lin = h[rows], rm[np.ix_(rows, rows)], ph[:, rows], sm[np.ix_(rows, rows)], r_lin[rows]
         k = int(use.sum())
         idx_u = idx[use]
-        h, rm = self._stack(a[use], idx_u, rn[use], n)
-        r_lin = res[use].ravel()
-        consider = 15 if s.feat_ids and s.feat_consider else None
-        dx = None
+        dx, last, nis = None, None, math.nan
+        sig = np.sqrt(np.maximum(np.diag(s.cov), 1e-300))
+        tol = self.cfg.los_convergence
         for it in range(self.cfg.los_iterations):
-            dx_new, p_post, nis = kalman_update(s.cov, r_lin, h, rm, consider_from=consider)
-            if dx_new is None:
-                break
-            done = dx is not None and np.abs(dx_new - dx).max() <= 1e-9 * (1.0 + np.abs(dx_new).max())
+            if s_inv is None:
+                try:
+                    s_inv = np.linalg.inv(sm)
+                except np.linalg.LinAlgError:
+                    break
+            w = s_inv @ r_lin
+            nis = float(r_lin @ w)
+            gain = ph @ s_inv
+            if consider is not None:
+                gain[consider:] = 0.0
+                dx_new = gain @ r_lin
+            else:
+                dx_new = ph @ w
+            last = (gain, ph, sm)
+            # converged: the iterate moved by less than tol x the prior sigma of every state
+            done = dx is not None and float(np.max(np.abs(dx_new - dx) / sig)) <= tol
             dx = dx_new
             if done or it == self.cfg.los_iterations - 1:
                 break
-            feat = s.feat_x_pf + dx[15:].reshape(-1, 3) if s.feat_ids else s.feat_x_pf
+            feat = s.feat_x_pf + dx[self.nc:].reshape(-1, 3) if s.feat_ids else s.feat_x_pf
             res_i, jth_i, jp_i, rn_i, z_i, jf_i, _ = predict(quat_retract(s.q, dx[0:3]), s.p + dx[3:6], feat)
             if np.any(z_i[use] <= 0):
                 break
             a_i = np.concatenate([jth_i, jp_i] + ([jf_i] if jf_i is not None else []), axis=2)
-            h, rm = self._stack(a_i[use], idx_u, rn_i[use], n)
-            r_lin = res_i[use].ravel() + h @ dx
-        ok = dx is not None and nis <= self.gates(2 * k)
+            h, rm, ph, sm = linearise(a_i[use], rn_i[use], idx_u)
+            r_lin = res_i[use].ravel() + h @ (dx[:6] if sparse else dx)
+            s_inv = None
+        ok = dx is not None and 0.0 <= nis <= self.gates(2 * k)
         if ok:
-            s.cov = p_post
+            s.cov = _posterior(s.cov, *last)
             s.inject(dx)
         self._log(m, kind, model, "accepted" if ok else "gated", 2 * k, nis, n_obs=n_obs, n_used=k if ok else 0,
                   n_outliers=n_out)
 
-    def _snoop(self, res, a, idx, rn, n) -> NDArray[np.bool_]:
-        """Points kept (K,) after data snooping: while the batch NIS fails its gate (and more
-        than ``_MIN_SNOOP`` points remain), drop the point with the largest normalised
-        post-fit residual ``e_j' C_jj^-1 e_j`` (e = R S^-1 r, C = R S^-1 R). Catches false
-        matches that pass their own gate under a broad prior but contradict the others."""
-        keep = np.ones(len(res), dtype=bool)
-        h, rm = self._stack(a, idx, rn, n)
-        r = res.ravel()
-        p = self.state.cov
+    def _snoop(self, r, rm, sm) -> tuple[NDArray[np.bool_], NDArray | None]:
+        """Points kept (K,) after data snooping, and ``S^-1`` of the kept batch (None when not
+        computed): while the batch NIS fails its gate (and more than ``_MIN_SNOOP`` points
+        remain), drop the point with the largest normalised post-fit residual
+        ``e_j' C_jj^-1 e_j`` (e = R S^-1 r, C = R S^-1 R). Catches false matches that pass
+        their own gate under a broad prior but contradict the others. ``r`` (2K,) residuals,
+        ``rm`` / ``sm`` (2K, 2K) noise and innovation covariances of the batch (the
+        sub-batch's are their sub-blocks)."""
+        keep = np.ones(len(r) // 2, dtype=bool)
+        s_inv = None
         while keep.sum() > _MIN_SNOOP:
             rows = np.flatnonzero(np.repeat(keep, 2))
-            hh, rr, rmm = h[rows], r[rows], rm[np.ix_(rows, rows)]
-            s_inv = np.linalg.inv(hh @ p @ hh.T + rmm)
+            all_rows = len(rows) == len(r)
+            rr = r if all_rows else r[rows]
+            rmm = rm if all_rows else rm[np.ix_(rows, rows)]
+            try:
+                s_inv = np.linalg.inv(sm if all_rows else sm[np.ix_(rows, rows)])
+            except np.linalg.LinAlgError:
+                return keep, None
             w_r = s_inv @ rr
             if rr @ w_r <= self.gates(len(rr)):
                 break
@@ -584,7 +789,8 @@ class NavigationFilter:
             cj = c[np.arange(len(e)), :, np.arange(len(e)), :]  # (K', 2, 2) diagonal blocks
             w = np.einsum("ki,kij,kj->k", e, np.linalg.inv(cj), e)
             keep[np.flatnonzero(keep)[int(np.argmax(w))]] = False
-        return keep
+            s_inv = None
+        return keep, s_inv
 
     # -- relative optical ------------------------------------------------------------------
 
@@ -652,14 +858,15 @@ class NavigationFilter:
 
             def predict(q, p, feat):
                 uv_hat, jth, jp, jl, z = los_model(q, p, feat[sl] @ mi.T, cam)
-                return uv_k - uv_hat, jth, jp, rn, z, jl @ mi, 15 + 3 * sl
+                return uv_k - uv_hat, jth, jp, rn, z, jl @ mi, self.nc + 3 * sl
 
             self._los_batch(m, "relative", model, predict)
         # drop lost tracks, then add new ones while there is room
         seen = set(ids)
         keep = [j for j, fid in enumerate(s.feat_ids) if fid in seen]
         if len(keep) < len(s.feat_ids):
-            cols = np.r_[np.arange(15), (15 + 3 * np.asarray(keep, int)[:, None] + np.arange(3)).ravel()].astype(int)
+            nc = self.nc
+            cols = np.r_[np.arange(nc), (nc + 3 * np.asarray(keep, int)[:, None] + np.arange(3)).ravel()].astype(int)
             s.cov = s.cov[np.ix_(cols, cols)]
             s.feat_ids = [s.feat_ids[j] for j in keep]
             s.feat_x_pf = s.feat_x_pf[keep]
@@ -714,21 +921,17 @@ class NavigationFilter:
             # per track at 1 s between images); dtheta is a body-frame perturbation, so only the
             # position columns change (d p_pf = M d p_i).
             m1, m2 = inertial_from_pf(cl["t"]).T, inertial_from_pf(s.t).T
-            y, j, var = epipolar_model(_quat_of(m1 @ matrix_from_quat(cl["q"])), m1 @ cl["p"],
-                                       _quat_of(m2 @ matrix_from_quat(s.q)), m2 @ s.p,
+            y, j, var = epipolar_model(_pf_quat(cl["t"], cl["q"]), m1 @ cl["p"], _pf_quat(s.t, s.q), m2 @ s.p,
                                        cl["uv"][i1], uv[i2], self.camera, m.sigma_px)
             j[:, 3:6] = j[:, 3:6] @ m2
             j[:, 9:12] = j[:, 9:12] @ m1
-            n = len(s.cov)
-            h = np.zeros((len(y), n))
-            h[:, 0:6] = j[:, 0:6]
-            h[:, 15:21] = j[:, 6:12]
+            cols = np.r_[0:6, self.nc:self.nc + 6]  # H's non-zero columns: the pose now, the clone
             res = -y
-            nis1 = res**2 / (np.sum((h @ s.cov) * h, axis=1) + var)
+            nis1 = res**2 / (np.sum((j @ s.cov[np.ix_(cols, cols)]) * j, axis=1) + var)
             use = nis1 <= self.gates(1)
             k = int(use.sum())
             if k:
-                ok, nis = self._update(res[use], h[use], np.diag(var[use]))
+                ok, nis = self._update(res[use], j[use], np.diag(var[use]), cols)
                 self._log(m, "relative", "epipolar", "accepted" if ok else "gated", k, nis,
                           n_obs=len(common), n_used=k if ok else 0)
             else:
@@ -739,12 +942,13 @@ class NavigationFilter:
 
     def _clone(self, ids, uv):
         s = self.state
-        core = s.cov[:15, :15]
-        big = np.zeros((21, 21))
-        big[:15, :15] = core
-        big[15:, :15] = core[:6]
-        big[:15, 15:] = core[:, :6]
-        big[15:, 15:] = core[:6, :6]
+        nc = s.nc
+        core = s.cov[:nc, :nc]
+        big = np.zeros((nc + 6, nc + 6))
+        big[:nc, :nc] = core
+        big[nc:, :nc] = core[:6]
+        big[:nc, nc:] = core[:, :6]
+        big[nc:, nc:] = core[:6, :6]
         s.cov = big
         s.clone = dict(t=s.t, q=s.q.copy(), p=s.p.copy(), ids=np.asarray(ids).copy(), uv=np.asarray(uv, float).copy())
 
@@ -788,18 +992,19 @@ class NavigationFilter:
 
     def result(self) -> FilterResult:
         o = self.out
-        return FilterResult(o["t"], o["q"], o["p"], o["v"], o["bg"], o["ba"], o["cov"], self.updates)
+        return FilterResult(o["t"], o["q"], o["p"], o["v"], o["bg"], o["ba"], o["cov"], self.updates, o["xi"],
+                            o["cov_xi"], list(self.layout.labels), dict(self.layout.blocks))
 
 
 #: former private name (kept: lunarsim.nav.navigate imports it)
 _Filter = NavigationFilter
 
 
-def _quat_of(matrix: NDArray) -> NDArray[np.float64]:
-    """xyzw quaternion of a rotation matrix."""
-    from scipy.spatial.transform import Rotation
-
-    return Rotation.from_matrix(matrix).as_quat()
+def _pf_quat(t: float, q_i_from_body: NDArray) -> NDArray[np.float64]:
+    """``q_pf_from_body`` (4,) xyzw at time t: the z rotation of :func:`inertial_from_pf`
+    (angle ``MOON_ROTATION_RATE t``) undone, as a quaternion product."""
+    h = -0.5 * MOON_ROTATION_RATE * float(t)
+    return quat_mul(np.array([0.0, 0.0, math.sin(h), math.cos(h)]), q_i_from_body)
 
 
 def _kind_of(m, cfg: FilterConfig) -> tuple[str, str]:
@@ -848,16 +1053,21 @@ def _check_imu(imu: ImuBlock) -> None:
         raise bad_value(f"imu.t[{k}]", float(t[k]), f"strictly increasing times (> imu.t[{k - 1}] = {t[k - 1]!r} s)")
 
 
-def _check_init(init: InitialState, imu: ImuBlock) -> None:
+def _check_init(init: InitialState, imu: ImuBlock, n_extra: int = 0) -> None:
     t0 = _finite("init.t", init.t, ())
     q = _finite("init.q_inertial_from_body", init.q_inertial_from_body, (4,))
     if not 0.5 < np.linalg.norm(q) < 2.0:
         raise bad_value("init.q_inertial_from_body", q, "a unit quaternion (x, y, z, w)")
     for name in ("position_i", "velocity_i", "gyro_bias", "accel_bias"):
         _finite(f"init.{name}", getattr(init, name), (3,))
-    cov = _finite("init.cov", init.cov, (15, 15))
+    cov = _finite("init.cov", init.cov, (-1, -1))
+    n = 15 + n_extra
+    if cov.shape not in ((15, 15), (n, n)):
+        raise bad_value("init.cov.shape", cov.shape, f"(15, 15) or, with the IMU error states, ({n}, {n})")
     if np.abs(cov - cov.T).max() > 1e-9 * max(1.0, np.abs(cov).max()) or np.linalg.eigvalsh(cov).min() < -1e-12 * np.abs(cov).max():
-        raise bad_value("init.cov", "(15, 15) matrix", "a symmetric positive semi-definite covariance")
+        raise bad_value("init.cov", f"{cov.shape} matrix", "a symmetric positive semi-definite covariance")
+    if init.imu_errors is not None:
+        _finite("init.imu_errors", init.imu_errors, (n_extra,))
     t = np.asarray(imu.t, float)
     ts = t[0] - (t[1] - t[0])
     if not ts - _T_EPS <= t0 < t[-1]:
@@ -953,7 +1163,7 @@ def run_filter(
     if not isinstance(config, FilterConfig):
         raise bad_value("config", type(config).__name__, "a FilterConfig")
     _check_imu(imu)
-    _check_init(init, imu)
+    _check_init(init, imu, ImuErrorLayout(config.imu_error_states).n)
     t_last = float(np.asarray(imu.t)[-1])
     _check_measurements(measurements, float(init.t), t_last, camera)
     f = NavigationFilter(init, imu, config, imu_config, camera, raycast, phase_at, j2, body, record_times)

@@ -16,7 +16,8 @@ Everything is vectorised over the group except the attitude product (plain float
 
 Covariance: one discrete step per group, ``Phi = I + F T + (F T)^2 / 2 + (F T)^3 / 6`` with F at the
 group's mean rate, specific force and attitude, ``Qd = Qc T + (F Qc + Qc F') T^2/2 +
-F Qc F' T^3/3``.
+F Qc F' T^3/3``. Optional IMU error states (:class:`ImuErrorLayout`: scale factors,
+misalignments, Gauss-Markov bias parts) extend F after the 15 core columns.
 """
 
 from __future__ import annotations
@@ -37,6 +38,8 @@ __all__ = [
     "integrate_group",
     "discrete_transition",
     "gravity_gradient",
+    "IMU_ERROR_STATES",
+    "ImuErrorLayout",
 ]
 
 #: correlation time of the scale-factor inflation of the bias densities [s]
@@ -45,6 +48,129 @@ _I3, _MINUS_I3, _I15 = np.eye(3), -np.eye(3), np.eye(15)
 _F_TEMPLATE = np.zeros((15, 15))
 _F_TEMPLATE[0:3, 9:12] = _MINUS_I3
 _F_TEMPLATE[3:6, 6:9] = _I3
+#: optional IMU error-state groups, in state order (``FilterConfig.imu_error_states``)
+IMU_ERROR_STATES = ("scale_factor", "misalignment", "bias_gauss_markov")
+#: off-diagonal entries (row, column) of a misalignment matrix, in state order
+MISALIGNMENT_ENTRIES = ((0, 1), (0, 2), (1, 0), (1, 2), (2, 0), (2, 1))
+_OFF_ROWS = np.array([r for r, _ in MISALIGNMENT_ENTRIES])
+_OFF_COLS = np.array([c for _, c in MISALIGNMENT_ENTRIES])
+
+
+class ImuErrorLayout:
+    """The optional IMU error states after the 15 core ones (state order).
+
+    The sensor model (:mod:`lunarsim.datasets.navsensors`, :mod:`lunarsim.nav.behaviour`) is
+    ``measured = (I + E) truth + bias + noise`` with ``E = diag(scale) + misalignment``
+    (off-diagonal, :data:`MISALIGNMENT_ENTRIES`), constant over a run. With
+    ``scale_factor`` the filter estimates the 3 gyro then the 3 accelerometer scale factors
+    (relative, unitless); with ``misalignment`` the 6 gyro then the 6 accelerometer
+    off-diagonal entries [rad]; both: scale factors first. The increments are corrected as
+    ``(I + E_est)^-1 (measured - bias dt)`` and the error ``dE = E_true - E_est`` enters the
+    rates as ``-dE omega`` (``-U(omega) de``, :meth:`input_jacobians`). With
+    ``bias_gauss_markov`` the bias is split as the truth has it: the core bias states become
+    random constants (the turn-on bias) and 3 gyro + 3 accelerometer first-order Gauss-Markov
+    states (last; sigma = bias instability, correlation time from ImuConfig) add to them;
+    the bias of the increments is their sum.
+    """
+
+    def __init__(self, states=()):
+        bad = [s for s in states if s not in IMU_ERROR_STATES]
+        if bad:
+            raise ValueError(f"imu_error_states = {list(states)!r}: expected names among {IMU_ERROR_STATES}")
+        self.states = tuple(s for s in IMU_ERROR_STATES if s in states)
+        self.blocks: dict[str, slice] = {}  # block name -> columns within the extra states
+        self.labels: list[str] = []
+        k = 0
+        for s, n in (("scale_factor", 3), ("misalignment", 6), ("bias_gauss_markov", 3)):
+            if s in self.states:
+                for sensor in ("gyro", "accel"):
+                    self.blocks[f"{sensor}_{s}"] = slice(k, k + n)
+                    axes = [f"{'xyz'[r]}{'xyz'[c]}" for r, c in MISALIGNMENT_ENTRIES] if n == 6 else "xyz"
+                    self.labels += [f"{sensor}_{s}_{a}" for a in axes]
+                    k += n
+        self.n = k
+        # input_jacobians as one scatter per sensor: u[rows, cols] = [w, 1][src]
+        self._scatter = {}
+        for sensor in ("gyro", "accel"):
+            rows, cols, src = [], [], []
+            sl = self.blocks.get(f"{sensor}_scale_factor")
+            if sl is not None:
+                rows += [0, 1, 2]
+                cols += [sl.start, sl.start + 1, sl.start + 2]
+                src += [0, 1, 2]
+            sl = self.blocks.get(f"{sensor}_misalignment")
+            if sl is not None:
+                rows += _OFF_ROWS.tolist()
+                cols += (sl.start + np.arange(6)).tolist()
+                src += _OFF_COLS.tolist()
+            sl = self.blocks.get(f"{sensor}_bias_gauss_markov")
+            if sl is not None:  # enters as the bias does
+                rows += [0, 1, 2]
+                cols += [sl.start, sl.start + 1, sl.start + 2]
+                src += [3, 3, 3]
+            self._scatter[sensor] = (np.array(rows, int), np.array(cols, int), np.array(src, int))
+
+    def matrices(self, x: NDArray) -> tuple[NDArray, NDArray]:
+        """Error matrices (E_gyro, E_accel) (3, 3) of the extra-state values ``x`` (n,)."""
+        eg, ea = np.zeros((3, 3)), np.zeros((3, 3))
+        for e, sensor in ((eg, "gyro"), (ea, "accel")):
+            sl = self.blocks.get(f"{sensor}_scale_factor")
+            if sl is not None:
+                e[[0, 1, 2], [0, 1, 2]] = x[sl]
+            sl = self.blocks.get(f"{sensor}_misalignment")
+            if sl is not None:
+                e[_OFF_ROWS, _OFF_COLS] = x[sl]
+        return eg, ea
+
+    def input_jacobians(self, omega_b: NDArray, f_b: NDArray) -> tuple[NDArray, NDArray]:
+        """(U_g, U_a) (3, n): ``dE omega = U_g de`` and ``dE f = U_a de`` (zero outside each
+        sensor's columns)."""
+        ug, ua = np.zeros((3, self.n)), np.zeros((3, self.n))
+        for u, sensor, w in ((ug, "gyro", omega_b), (ua, "accel", f_b)):
+            rows, cols, src = self._scatter[sensor]
+            u[rows, cols] = np.append(w, 1.0)[src]
+        return ug, ua
+
+    def gauss_markov(self, imu_config) -> tuple[NDArray, NDArray]:
+        """(decay, density) (n,): the extra states' F diagonal ``-1 / tau`` and white-noise
+        density ``2 sigma^2 / tau`` (zero but for the Gauss-Markov bias states)."""
+        c = imu_config
+        decay, q = np.zeros(self.n), np.zeros(self.n)
+        for sensor, sig, tau in (("gyro", c.gyro_bias_instability, c.gyro_bias_correlation_s),
+                                 ("accel", c.accel_bias_instability, c.accel_bias_correlation_s)):
+            sl = self.blocks.get(f"{sensor}_bias_gauss_markov")
+            if sl is not None:
+                decay[sl], q[sl] = -1.0 / tau, 2.0 * sig**2 / tau
+        return decay, q
+
+    def bias_parts(self, x: NDArray) -> tuple[NDArray, NDArray]:
+        """The Gauss-Markov bias estimates (gyro, accel) (3,) in ``x`` (zeros without them)."""
+        sg, sa = self.blocks.get("gyro_bias_gauss_markov"), self.blocks.get("accel_bias_gauss_markov")
+        return (x[sg] if sg is not None else np.zeros(3)), (x[sa] if sa is not None else np.zeros(3))
+
+    def prior_sigma(self, imu_config) -> NDArray[np.float64]:
+        """1-sigma (n,) of the extra states from the IMU spec (ppm, urad)."""
+        c = imu_config
+        spec = {"gyro_scale_factor": c.gyro_scale_factor_ppm * 1e-6, "accel_scale_factor": c.accel_scale_factor_ppm * 1e-6,
+                "gyro_misalignment": c.gyro_misalignment_urad * 1e-6, "accel_misalignment": c.accel_misalignment_urad * 1e-6,
+                "gyro_bias_gauss_markov": c.gyro_bias_instability, "accel_bias_gauss_markov": c.accel_bias_instability}
+        out = np.zeros(self.n)
+        for name, sl in self.blocks.items():
+            out[sl] = spec[name]
+        return out
+
+    def truth(self, gyro_matrix: NDArray, accel_matrix: NDArray) -> NDArray[np.float64]:
+        """Extra-state values (n,) of true sensor matrices ``I + E`` (3, 3)."""
+        out = np.zeros(self.n)
+        for sensor, m in (("gyro", gyro_matrix), ("accel", accel_matrix)):
+            e = np.asarray(m, float) - np.eye(3)
+            sl = self.blocks.get(f"{sensor}_scale_factor")
+            if sl is not None:
+                out[sl] = np.diag(e)
+            sl = self.blocks.get(f"{sensor}_misalignment")
+            if sl is not None:
+                out[sl] = e[_OFF_ROWS, _OFF_COLS]
+        return out
 
 
 def skew(v: NDArray) -> NDArray[np.float64]:
@@ -249,9 +375,10 @@ def noise_densities(imu_config) -> NDArray[np.float64]:
 def discrete_transition(
     r_ib: NDArray, omega_b: NDArray, f_b: NDArray, p_i: NDArray, big_t: float,
     densities: NDArray, *, tau_g: float | None, tau_a: float | None,
-    sf_g: float = 0.0, sf_a: float = 0.0, body: Body = MOON,
+    sf_g: float = 0.0, sf_a: float = 0.0, body: Body = MOON, u_g: NDArray | None = None,
+    u_a: NDArray | None = None, decay: NDArray | None = None, q_extra: NDArray | None = None,
 ) -> tuple[NDArray, NDArray]:
-    """Discrete (Phi, Qd) (15, 15) of the core error state over a group of duration T.
+    """Discrete (Phi, Qd) (15 + n, 15 + n) of the core error state over a group of duration T.
 
     F is continuous-time: the mechanisation rotates each delta-v with the attitude at the
     start of its sample, so its bias-to-velocity coupling is smaller than F's by ~dt / T
@@ -267,8 +394,23 @@ def discrete_transition(
     tau_g, tau_a : Gauss-Markov correlation times [s], or None for random walks.
     sf_g, sf_a : relative scale-factor + misalignment 1-sigma (inflation of the bias
         densities by ``(sf |omega|)^2`` and ``(sf |f|)^2`` over a 60 s correlation).
+    u_g, u_a : (3, n) input Jacobians of the n optional IMU error states
+        (:meth:`ImuErrorLayout.input_jacobians`).
+    decay, q_extra : (n,) their F diagonal and noise densities (:meth:`ImuErrorLayout.gauss_markov`;
+        default 0: random constants).
     """
-    f = _F_TEMPLATE.copy()
+    n_x = 0 if u_g is None else u_g.shape[1]
+    if n_x:
+        f = np.zeros((15 + n_x, 15 + n_x))
+        f[:15, :15] = _F_TEMPLATE
+        f[0:3, 15:] = -u_g
+        f[6:9, 15:] = -r_ib @ u_a
+        if decay is not None:
+            f[15:, 15:] = np.diag(decay)
+        eye = np.eye(15 + n_x)
+    else:
+        f = _F_TEMPLATE.copy()
+        eye = _I15
     f[0:3, 0:3] = -skew(omega_b)
     f[6:9, 0:3] = -r_ib @ skew(f_b)
     f[6:9, 3:6] = gravity_gradient(p_i, body)
@@ -279,8 +421,8 @@ def discrete_transition(
         f[12:15, 12:15] = _MINUS_I3 / tau_a
     ft = f * big_t
     ft2 = ft @ ft
-    phi = _I15 + ft + 0.5 * ft2 + (ft2 @ ft) * (1.0 / 6.0)
-    qc = densities
+    phi = eye + ft + 0.5 * ft2 + (ft2 @ ft) * (1.0 / 6.0)
+    qc = densities if not n_x else np.r_[densities, np.zeros(n_x) if q_extra is None else q_extra]
     if sf_g or sf_a:
         qc = qc.copy()
         qc[9:12] += 2.0 * (sf_g * float(np.linalg.norm(omega_b))) ** 2 / _SF_CORRELATION_S

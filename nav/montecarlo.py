@@ -5,8 +5,9 @@ truth trajectory (the scenario's), each run with its own dispersed initial estim
 from the initial covariance, the descent-orbit-insertion knowledge) and its own measurement
 errors (:mod:`lunarsim.nav.behaviour`), and scores the estimates.
 
-Seeding (DESIGN.md): run k draws from ``np.random.SeedSequence(seed, spawn_key=(STAGE, k))``
-(:data:`STAGE` = 50, "montecarlo"; children: dispersion, measurements), so its numbers do
+Seeding (DESIGN.md): run k draws from ``lunarsim.rng.seed_sequence(seed, "nav.montecarlo", k)``
+= ``np.random.SeedSequence(seed, spawn_key=(50, k))`` (:data:`STAGE`; children: dispersion,
+measurements), so its numbers do
 not depend on the worker count, the order or the other runs; the same run index gets the
 same draws in every strategy / suite of a comparison (common random numbers).
 
@@ -54,14 +55,15 @@ from pydantic import Field
 from scipy.spatial.transform import Rotation
 
 from lunarsim.errors import ConfigError, InputError, OutputError
+from lunarsim.rng import STAGES, seed_sequence
 from lunarsim.schema import Section
 
 from .behaviour import BehaviourConfig, Scene, build_scene, generate
 
 log = logging.getLogger(__name__)
 
-#: SeedSequence stage of Monte Carlo runs (``spawn_key=(STAGE, run)``).
-STAGE = 50
+#: SeedSequence stage of Monte Carlo runs (``spawn_key=(STAGE, run)``), lunarsim.rng.STAGES["nav.montecarlo"]
+STAGE = STAGES["nav.montecarlo"]
 #: Strategies (thesis §10.4-10.6): name -> (crater_mode, relative_mode) of FilterConfig.
 STRATEGIES: dict[str, tuple[str, str]] = {
     "tight": ("tight", "epipolar"),
@@ -81,6 +83,15 @@ SUITES: dict[str, tuple[str, ...]] = {
 }
 BLOCKS: dict[str, slice] = {"attitude": slice(0, 3), "position": slice(3, 6), "velocity": slice(6, 9),
                             "biases": slice(9, 15)}
+#: NEES blocks of the optional IMU error states (FilterConfig.imu_error_states): block -> dof
+#: (gyro and accelerometer together: scale factors 3 + 3, misalignments 6 + 6)
+EXTRA_BLOCKS: dict[str, int] = {"scale_factor": 6, "misalignment": 12}
+BLOCK_DOF: dict[str, int] = {"attitude": 3, "position": 3, "velocity": 3, "biases": 6, **EXTRA_BLOCKS}
+
+
+def blocks_of(result: dict) -> list[str]:
+    """NEES blocks present in a run result (the core four, then the IMU error blocks)."""
+    return [b for b in BLOCK_DOF if f"nees_{b}" in result]
 COMPARE = ("strategies", "suites")
 
 
@@ -235,7 +246,7 @@ def initial_covariance(dispersion: DispersionConfig, imu_config) -> NDArray[np.f
 
 def run_rngs(seed: int, run: int) -> tuple[np.random.Generator, np.random.Generator]:
     """(dispersion, measurement) generators of run ``run``."""
-    ss = np.random.SeedSequence(int(seed), spawn_key=(STAGE, int(run)))
+    ss = seed_sequence(int(seed), "nav.montecarlo", int(run))
     a, b = ss.spawn(2)
     return np.random.default_rng(a), np.random.default_rng(b)
 
@@ -256,7 +267,10 @@ def run_one(ctx: Context, run: int) -> dict[str, NDArray]:
     """One Monte Carlo run: measurements, dispersed start, filter, errors at the record times."""
     r_disp, r_meas = run_rngs(ctx.seed, run)
     t_gen, c_gen = time.perf_counter(), time.process_time()
-    meas = generate(ctx.scene, ctx.behaviour, r_meas, map_key=(ctx.seed << 20) ^ run)
+    fc = ctx.filter_config  # draw only what the filter uses (each kind has its own stream)
+    meas = generate(ctx.scene, ctx.behaviour, r_meas, map_key=(ctx.seed << 20) ^ run,
+                    fixes="crater" in ctx.kinds and fc.crater_mode == "loose",
+                    features="relative" in ctx.kinds and fc.relative_mode != "off")
     t_gen, c_gen = time.perf_counter() - t_gen, time.process_time() - c_gen
     imu_cfg = ctx.scene.imu_config
     cov0 = initial_covariance(ctx.dispersion, imu_cfg)
@@ -311,6 +325,19 @@ def score_run(ctx: Context, res, meas, *, run: int, gen_s: float = 0.0, filter_s
         p = cov[:, sl, sl]
         x = e[:, sl]
         nees[name] = np.einsum("ni,ni->n", x, np.linalg.solve(p, x[:, :, None])[:, :, 0])
+    blocks = getattr(res, "imu_error_blocks", None) or {}
+    if blocks:  # the optional IMU error states: truth from the run's sensor matrices
+        from .imu_propagation import ImuErrorLayout
+
+        xs, cx = np.asarray(res.imu_errors), np.asarray(res.imu_error_cov)
+        for g in EXTRA_BLOCKS:  # (the Gauss-Markov bias states are scored in the total bias)
+            if f"gyro_{g}" not in blocks:
+                continue
+            n_x = xs.shape[1]
+            cols = np.r_[np.arange(n_x)[blocks[f"gyro_{g}"]], np.arange(n_x)[blocks[f"accel_{g}"]]]
+            x = ImuErrorLayout([g]).truth(meas.gyro_matrix, meas.accel_matrix)[None, :] - xs[:, cols]
+            p = cx[:, cols[:, None], cols[None, :]]
+            nees[g] = np.einsum("ni,ni->n", x, np.linalg.solve(p, x[:, :, None])[:, :, 0])
     r = ctx.site_from_i
     pos_site = np.einsum("nij,nj->ni", r, e[:, 3:6])
     vel_site = np.einsum("nij,nj->ni", r, e[:, 6:9])
@@ -360,11 +387,17 @@ def _worker_run(run: int) -> dict[str, NDArray]:
 
 
 def run_many(ctx: Context, runs: Sequence[int], *, workers: int = 1,
-             on_result: Callable[[int, dict], None] | None = None) -> dict[int, dict]:
-    """Run the given run indices in this process (workers == 1) or on a spawn process pool;
-    ``on_result(run, result)`` as each finishes (in completion order). A script calling this
-    with workers > 1 needs the ``if __name__ == "__main__":`` guard (spawn re-imports it)."""
+             on_result: Callable[[int, dict], None] | None = None, scheduler: str | None = None) -> dict[int, dict]:
+    """Run the given run indices in this process (workers == 1), on a spawn process pool or,
+    with ``scheduler``, on Dask (``"local"``: a LocalCluster of ``workers`` processes, one
+    thread each; ``tcp://host:port``: an existing cluster); ``on_result(run, result)`` as
+    each finishes (in completion order). A run's numbers depend only on (seed, run): the
+    same for every scheduler and worker count. A script calling this with workers > 1 needs
+    the ``if __name__ == "__main__":`` guard (spawn re-imports it)."""
     out: dict[int, dict] = {}
+    if scheduler is not None:
+        _run_dask(ctx, runs, scheduler, workers, out, on_result)
+        return out
     if workers <= 1 or len(runs) <= 1:
         for k in runs:
             out[k] = run_one(ctx, k)
@@ -380,6 +413,31 @@ def run_many(ctx: Context, runs: Sequence[int], *, workers: int = 1,
             if on_result:
                 on_result(k, out[k])
     return out
+
+
+def _run_dask(ctx: Context, runs: Sequence[int], scheduler: str, workers: int, out: dict,
+              on_result: Callable[[int, dict], None] | None) -> None:
+    """:func:`run_many` on Dask (the context scattered once to every worker)."""
+    if not runs:
+        return
+    from distributed import as_completed
+
+    from lunarsim.datasets.parallel import _Dask
+
+    dask = _Dask(scheduler, workers)
+    try:
+        shared = dask.client.scatter(ctx, broadcast=True)
+        futs = {dask.client.submit(run_one, shared, int(k), pure=False): int(k) for k in runs}
+        try:
+            for f in as_completed(list(futs)):
+                k = futs[f]
+                out[k] = f.result()
+                if on_result:
+                    on_result(k, out[k])
+        finally:
+            dask.client.cancel(list(futs))
+    finally:
+        dask.close()
 
 
 # ----------------------------------------------------------------------------- aggregation
@@ -410,8 +468,8 @@ def aggregate(results: Sequence[dict]) -> tuple[dict, dict[str, NDArray]]:
         env[f"{q}_std"] = e.std(axis=0, ddof=1) if m > 1 else np.zeros_like(e[0])
         env[f"{q}_sigma"] = np.sqrt(np.mean(s**2, axis=0))
     summary: dict[str, Any] = {"runs": m}
-    dofs = {"attitude": 3, "position": 3, "velocity": 3, "biases": 6}
-    for b, n in dofs.items():
+    for b in blocks_of(results[0]):
+        n = BLOCK_DOF[b]
         mean = np.mean(np.stack([r[f"nees_{b}"] for r in results]), axis=0)
         lo, hi = nees_bounds(m, n)
         env[f"nees_{b}_mean"] = mean
@@ -468,7 +526,8 @@ def runs_table(results: Sequence[dict]) -> bytes:
     cols += [f"final_pos_{a}_m" for a in "enu"] + ["final_pos_norm_m"]
     cols += [f"final_vel_{a}_m_s" for a in "enu"] + ["final_vel_norm_m_s"]
     cols += [f"final_att_{a}_deg" for a in "xyz"] + ["final_att_norm_deg"]
-    cols += ["rmse_pos_m", "rmse_vel_m_s", "rmse_att_deg"] + [f"mean_nees_{b}" for b in BLOCKS]
+    blocks = blocks_of(results[0]) if results else list(BLOCKS)
+    cols += ["rmse_pos_m", "rmse_vel_m_s", "rmse_att_deg"] + [f"mean_nees_{b}" for b in blocks]
     rows = []
     for r in sorted(results, key=lambda r: int(r["run"])):
         p, v, a = r["err_pos_site"], r["err_vel_site"], np.degrees(r["err_att_body"])
@@ -476,7 +535,7 @@ def runs_table(results: Sequence[dict]) -> bytes:
         for x in (p, v, a):
             row += [float(c) for c in x[-1]] + [float(np.linalg.norm(x[-1]))]
         row += [float(np.sqrt(np.mean(np.sum(x**2, axis=1)))) for x in (p, v, a)]
-        row += [float(np.mean(r[f"nees_{b}"])) for b in BLOCKS]
+        row += [float(np.mean(r[f"nees_{b}"])) for b in blocks]
         rows.append(row)
     return _csv(cols, rows)
 
@@ -493,7 +552,7 @@ def series_table(results: Sequence[dict], step: int) -> bytes:
                 for j, ax in enumerate(axes):
                     rows.append([int(r["run"]), float(r["t"][i]), q, ax, float(r[f"err_{key}"][i, j] * s),
                                  float(r[f"sig_{key}"][i, j] * s)])
-            for b in BLOCKS:
+            for b in blocks_of(r):
                 rows.append([int(r["run"]), float(r["t"][i]), f"nees_{b}", "", float(r[f"nees_{b}"][i]), ""])
     return _csv(["run", "t_s", "quantity", "axis", "error", "sigma"], rows)
 
@@ -505,7 +564,7 @@ def envelopes_table(env: dict[str, NDArray]) -> bytes:
             for j, ax in enumerate(axes):
                 cols.append(f"{q}_{ax}_{stat}")
                 data.append(env[f"{q}_{stat}"][:, j])
-    for b in BLOCKS:
+    for b in [b for b in BLOCK_DOF if f"nees_{b}_mean" in env]:
         for s in ("mean", "lo", "hi"):
             cols.append(f"nees_{b}_{s}")
             data.append(env[f"nees_{b}_{s}"])
@@ -584,8 +643,9 @@ def _load_run(out: Path, k: int) -> dict | None:
 
 def run_study(scenario, config: MonteCarloConfig, out: str | Path, *, workers: int = 1, fit_report: dict | None = None,
               scene: Scene | None = None, trajectory=None, filter_fn: Callable | None = None,
-              figures: bool = True) -> dict:
-    """Run (or resume) a Monte Carlo study and write its folder (module docstring).
+              figures: bool = True, scheduler: str | None = None) -> dict:
+    """Run (or resume) a Monte Carlo study and write its folder (module docstring);
+    ``scheduler``: Dask (:func:`run_many`), else a process pool of ``workers``.
 
     Returns the summary (also ``summary.json``)."""
     out = Path(out)
@@ -609,14 +669,16 @@ def run_study(scenario, config: MonteCarloConfig, out: str | Path, *, workers: i
     if len(results):
         log.info("%s: resuming, %d of %d runs done", out, len(results), config.runs)
     t_runs = time.perf_counter()
-    results.update(run_many(ctx, todo, workers=workers, on_result=lambda k, r: _save_run(out, k, r)))
+    results.update(run_many(ctx, todo, workers=workers, on_result=lambda k, r: _save_run(out, k, r),
+                            scheduler=scheduler))
     t_runs = time.perf_counter() - t_runs
     ordered = [results[k] for k in range(config.runs)]
     summary, env = aggregate(ordered)
     summary.update({"strategy": config.strategy, "suite": config.suite, "kinds": list(SUITES[config.suite]),
                     "crater_mode": ctx.filter_config.crater_mode, "relative_mode": ctx.filter_config.relative_mode,
                     "t_start_s": ctx.meta["t_start"], "t_end_s": ctx.meta["t_end"], "study_key": key})
-    summary["time_s"].update({"context": t_ctx, "runs_wall": t_runs, "runs_done_now": len(todo), "workers": workers})
+    summary["time_s"].update({"context": t_ctx, "runs_wall": t_runs, "runs_done_now": len(todo), "workers": workers,
+                              "scheduler": scheduler or "process_pool"})
     step = max(1, int(round(config.series_step_s / config.record_step_s)))
     _write(out / "runs.csv", runs_table(ordered))
     _write(out / "series.csv", series_table(ordered, step))
@@ -655,7 +717,7 @@ def comparison_row(name: str, s: dict) -> list:
 
 def run_comparison(scenario, config: MonteCarloConfig, out: str | Path, compare: str, *, workers: int = 1,
                    fit_report: dict | None = None, filter_fn: Callable | None = None, figures: bool = True,
-                   study_figures: bool | None = None) -> list[dict]:
+                   study_figures: bool | None = None, scheduler: str | None = None) -> list[dict]:
     """Every strategy (``compare="strategies"``, the configured suite) or every suite
     (``"suites"``, the configured strategy) as sub-studies ``DIR/<name>``, then
     ``comparison.csv`` / ``comparison.json`` and the comparison figure (``study_figures``:
@@ -675,7 +737,8 @@ def run_comparison(scenario, config: MonteCarloConfig, out: str | Path, compare:
             ctx = build_context(scenario, cfg, trajectory=traj, filter_fn=filter_fn)
             scene = ctx.scene
         s = run_study(scenario, cfg, out / name, workers=workers, fit_report=fit_report, scene=scene, trajectory=traj,
-                      filter_fn=filter_fn, figures=figures if study_figures is None else study_figures)
+                      filter_fn=filter_fn, figures=figures if study_figures is None else study_figures,
+                      scheduler=scheduler)
         summaries.append(s)
         rows.append(comparison_row(name, s))
     _write(out / "comparison.csv", _csv(COMPARISON_COLUMNS, rows))

@@ -154,8 +154,8 @@ def altimeter_model(
 def pixel_rays_body(uv: NDArray, camera) -> NDArray[np.float64]:
     """Body-axes rays (N, 3) (camera z = 1 scaling, not unit) of pixels (N, 2)."""
     uv = np.asarray(uv, float).reshape(-1, 2)
-    x_cam = np.c_[(uv[:, 0] - camera.cx) / camera.fx, (uv[:, 1] - camera.cy) / camera.fy, np.ones(len(uv))]
-    return x_cam @ camera.body_from_cam.as_matrix().T
+    x_cam = np.stack([(uv[:, 0] - camera.cx) / camera.fx, (uv[:, 1] - camera.cy) / camera.fy, np.ones(len(uv))], axis=1)
+    return x_cam @ camera.body_from_cam_matrix.T
 
 
 def los_model(q_est: NDArray, p_est: NDArray, landmarks_i: NDArray, camera):
@@ -168,12 +168,12 @@ def los_model(q_est: NDArray, p_est: NDArray, landmarks_i: NDArray, camera):
     z : (N,) depth along the boresight [m] (points with z <= 0 are behind the camera).
     """
     r_ib = matrix_from_quat(q_est)
-    c_cb = camera.body_from_cam.as_matrix().T
+    c_cb = camera.body_from_cam_matrix.T
     x_b = (landmarks_i - p_est) @ r_ib  # R' (L - p)
     x_c = x_b @ c_cb.T
     x, y, z = x_c[:, 0], x_c[:, 1], x_c[:, 2]
     zs = np.where(np.abs(z) < 1e-9, 1e-9, z)
-    uv = np.c_[camera.fx * x / zs + camera.cx, camera.fy * y / zs + camera.cy]
+    uv = np.stack([camera.fx * x / zs + camera.cx, camera.fy * y / zs + camera.cy], axis=1)
     jp = np.zeros((len(z), 2, 3))
     jp[:, 0, 0] = camera.fx / zs
     jp[:, 0, 2] = -camera.fx * x / zs**2
@@ -221,7 +221,7 @@ def feature_point_model(
     du_dth = -np.einsum("ij,njk->nik", r_ib, _skew_n(c_b))
     j_theta = j_p @ du_dth * rho[:, None, None]
     # d u / d (u_px, v_px): derivative of the normalised ray
-    bfc = camera.body_from_cam.as_matrix()
+    bfc = camera.body_from_cam_matrix
     dcb = np.stack([bfc[:, 0] / camera.fx, bfc[:, 1] / camera.fy], axis=1)  # (3, 2) unnormalised
     cperp = np.eye(3)[None] - c_b[:, :, None] * c_b[:, None, :]
     dc = cperp @ dcb / cn[:, :, None]
@@ -257,13 +257,14 @@ def epipolar_model(
     y = np.sum(b * dxa, axis=1)
     bxd = _cross(b, d)
     j = np.zeros((len(y), 12))
-    j[:, 0:3] = -np.einsum("ni,ij,njk->nk", dxa, r2, _skew_n(c2))
-    j[:, 6:9] = -np.einsum("ni,ij,njk->nk", bxd, r1, _skew_n(c1))
+    # -w' [c x] (w = R' (d x a), one row per track) = (c x w)'
+    j[:, 0:3] = _cross(c2, dxa @ r2)
+    j[:, 6:9] = _cross(c1, bxd @ r1)
     axb = _cross(a, b)
     dd = (axb - (axb @ d)[:, None] * d[None]) / nb
     j[:, 9:12] = dd
     j[:, 3:6] = -dd
-    bfc = camera.body_from_cam.as_matrix()
+    bfc = camera.body_from_cam_matrix
     dc = np.stack([bfc[:, 0] / camera.fx, bfc[:, 1] / camera.fy], axis=1)  # d c / d (u, v)
     g1 = bxd @ r1 @ dc  # dy/da = b x d
     g2 = dxa @ r2 @ dc
