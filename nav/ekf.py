@@ -108,6 +108,7 @@ from .updates import (
     inertial_from_pf,
     los_model,
     position_fix_model,
+    repeated_tie_noise,
     star_tracker_model,
 )
 
@@ -263,13 +264,14 @@ class _State:
     feat_consider: bool = False  # feature points are Schmidt consider states (pseudo-absolute)
     xi: NDArray = field(default_factory=lambda: np.zeros(0))  # optional IMU error states (columns 15:nc)
     nc: int = 15  # core size: 15 + len(xi)
+    tie_count: dict = field(default_factory=dict)  # crater id -> accepted observations (crater_map_tie)
 
     def copy(self) -> _State:
         return _State(
             self.t, self.q.copy(), self.p.copy(), self.v.copy(), self.bg.copy(), self.ba.copy(),
             self.cov.copy(), list(self.feat_ids), self.feat_x_pf.copy(),
             None if self.clone is None else dict(self.clone), dict(self.pseudo), self.feat_consider,
-            self.xi.copy(), self.nc,
+            self.xi.copy(), self.nc, dict(self.tie_count),
         )
 
     def inject(self, dx: NDArray) -> None:
@@ -640,6 +642,19 @@ class NavigationFilter:
         self._log(m, "altimeter", model, "accepted" if ok else "gated", 1, nis)
 
     def _apply_crater(self, m, model):
+        """Crater update: loose (position fix) or tight (one line of sight per crater).
+
+        Tight, ``crater_map_tie = "repeated"``: a crater's catalog error is the same in every
+        image while the pixel noise is white; the k-th accepted observation of a crater id gets
+        the effective noise :func:`lunarsim.nav.updates.repeated_tie_noise` ``R_k = (k A +
+        B)((k-1) A + B) / b`` (A = sigma_l^2 J J' the landmark part in pixels, J = d uv / d
+        landmark of the current image; B = sigma_px^2 I), so that the white updates of k
+        observations carry the information of their exact batch (the landmark error counted
+        once). It ignores the process noise between the images (slightly conservative) and
+        the geometry's change (J of the current image). k counts this run's accepted
+        observations of the id (``crater_id < 0``: unknown, always k = 1); the count lives in
+        the state (restored with it on a delayed replay).
+        """
         if model == "loose":
             r, h, rm = position_fix_model(self.state.p, self.state.t, m.position_pf, m.cov_pf)
             ok, nis = self._update(r, self._full_h(h), rm)
@@ -651,16 +666,33 @@ class NavigationFilter:
             return
         mi = inertial_from_pf(s.t)
         lm_i = np.asarray(m.landmark_pf, float) @ mi.T
-        sig_px2 = np.asarray(m.sigma_px, float)[:, None, None] ** 2 * np.eye(2)
+        b_px2 = np.asarray(m.sigma_px, float) ** 2
+        sig_px2 = b_px2[:, None, None] * np.eye(2)
         sig_l2 = np.asarray(m.landmark_sigma_m, float)[:, None, None] ** 2
         cam = self.camera
+        ids = np.asarray(m.crater_id, np.int64).reshape(-1)
+        repeated = self.cfg.crater_map_tie == "repeated"
+        if repeated:
+            cnt = s.tie_count
+            k_obs = np.array([cnt.get(int(i), 0) + 1 if i >= 0 else 1 for i in ids], float)
+            repeated = bool(np.any(k_obs > 1))
+            b_safe = np.maximum(b_px2, 1e-12)
 
         def predict(q, p, _feat):
             uv_hat, jth, jp, jl, z = los_model(q, p, lm_i, cam)
-            rn = sig_px2 + sig_l2 * (jl @ jl.transpose(0, 2, 1))
+            a = sig_l2 * (jl @ jl.transpose(0, 2, 1))
+            if repeated:
+                rn = repeated_tie_noise(a, b_safe, k_obs)
+            else:
+                rn = sig_px2 + a
             return np.asarray(m.uv, float) - uv_hat, jth, jp, rn, z, None, None
 
-        self._los_batch(m, "crater", model, predict)
+        used = self._los_batch(m, "crater", model, predict)
+        if used is not None and self.cfg.crater_map_tie == "repeated":
+            cnt = s.tie_count
+            for i in ids[used]:
+                if i >= 0:
+                    cnt[int(i)] = cnt.get(int(i), 0) + 1
 
     @staticmethod
     def _stack(a, idx, rn, n):
@@ -680,7 +712,8 @@ class NavigationFilter:
         ``predict(q, p, feat_x_pf) -> (res (N, 2), j_theta, j_p (N, 2, 3), noise (N, 2, 2),
         depth z (N,), j_feature (N, 2, 3) or None, feature first columns (N,) or None)``,
         evaluated at the prior and again at each iterate (``los_iterations``: the linearised
-        innovation about the prior ``z - h(x_i) + H_i dx_i``; its NIS gates the batch)."""
+        innovation about the prior ``z - h(x_i) + H_i dx_i``; its NIS gates the batch).
+        Returns the points used (N,) bool when the batch was accepted, else None."""
         s = self.state
         res, jth, jp, rn, z, jf, fcols = predict(s.q, s.p, s.feat_x_pf)
         n_obs = len(res)
@@ -697,7 +730,7 @@ class NavigationFilter:
         k = int(use.sum())
         if k == 0:
             self._log(m, kind, model, "gated", 2 * n_obs, math.nan, n_obs=n_obs, n_used=0)
-            return
+            return None
         n = len(s.cov)
         consider = self.nc if s.feat_ids and s.feat_consider else None
         sparse = jf is None  # every point on the pose columns 0:6 only: P H' from P[:, :6]
@@ -761,6 +794,7 @@ class NavigationFilter:
             s.inject(dx)
         self._log(m, kind, model, "accepted" if ok else "gated", 2 * k, nis, n_obs=n_obs, n_used=k if ok else 0,
                   n_outliers=n_out)
+        return use if ok else None
 
     def _snoop(self, r, rm, sm) -> tuple[NDArray[np.bool_], NDArray | None]:
         """Points kept (K,) after data snooping, and ``S^-1`` of the kept batch (None when not

@@ -28,6 +28,15 @@ class FilterConfig(Section):
     """Crater absolute update: ``tight`` one line of sight per matched crater
     (:class:`CraterLosMeasurement`), ``loose`` the matcher's position fix
     (:class:`PositionFixMeasurement`); a record of the other kind is skipped (logged)."""
+    crater_map_tie: Literal["repeated", "white"] = "repeated"
+    """Tight crater update, the catalog (map-tie) error of a crater seen in several images:
+    ``white`` treats it as fresh noise in every image (over-confident: a crater's catalog
+    error is the same in every image, so consecutive fixes sharing craters have correlated
+    errors); ``repeated`` gives the k-th accepted observation of a crater id the effective
+    noise ``(k A + B)((k-1) A + B) / b`` (A the landmark part, B = b I the pixel part), so
+    that k observations carry the information of their exact batch (the landmark error
+    counted once; :meth:`lunarsim.nav.ekf.NavigationFilter._apply_crater`). Craters with
+    ``crater_id < 0`` (unknown) are always first observations."""
     relative_mode: Literal["pseudo_absolute", "augmentation", "epipolar", "off"] = "epipolar"
     """Relative optical update from tracked features (:class:`FeatureMeasurement`)."""
     gate_probability: float = Field(0.999, gt=0.0, lt=1.0)

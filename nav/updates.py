@@ -31,6 +31,7 @@ __all__ = [
     "feature_point_model",
     "epipolar_model",
     "pixel_rays_body",
+    "repeated_tie_noise",
 ]
 
 
@@ -182,6 +183,39 @@ def los_model(q_est: NDArray, p_est: NDArray, landmarks_i: NDArray, camera):
     j_l = jp @ (c_cb @ r_ib.T)  # d x_c / d L = C R'
     j_theta = jp @ c_cb @ _skew_n(x_b)  # d x_b / d dtheta = [x_b x]
     return uv, j_theta, -j_l, j_l, z
+
+
+def repeated_tie_noise(a: NDArray, b: NDArray, k: NDArray) -> NDArray[np.float64]:
+    """Effective white noise of the k-th observation of a landmark whose error is fixed.
+
+    An observation is ``z = h(x) + J e + v`` with the landmark error e the same in every
+    observation (``A = J cov(e) J'``) and white noise v of covariance ``B = b I``. For k
+    observations of an unchanged state the exact batch equals their mean, of covariance
+    ``A + B / k``: information ``I_k = (A + B/k)^-1``, of which the k-th observation adds
+    ``I_k - I_(k-1)``. B is a multiple of I, so A and B commute and, per eigenvalue a of A,
+    ``1/(a + b/k) - 1/(a + b/(k-1)) = b / ((k a + b)((k-1) a + b))``: the k-th observation
+    taken as white with noise
+
+        R_k = (k A + B)((k-1) A + B) / b = k (k-1) A^2 / b + (2k - 1) A + B
+
+    makes sequential updates carry exactly ``I_k`` after k observations (R_1 = A + B, the
+    usual white model; R_k grows like k^2: the landmark error is counted once).
+
+    Parameters
+    ----------
+    a : (N, d, d) landmark part A of each observation.
+    b : (N,) white variance b (> 0) of each observation.
+    k : (N,) observation number, >= 1.
+
+    Returns
+    -------
+    (N, d, d) effective noise covariances.
+    """
+    a = np.asarray(a, float)
+    b = np.asarray(b, float)[:, None, None]
+    k = np.asarray(k, float)[:, None, None]
+    eye = np.eye(a.shape[-1])
+    return k * (k - 1.0) * (a @ a) / b + (2.0 * k - 1.0) * a + b * eye
 
 
 def feature_point_model(

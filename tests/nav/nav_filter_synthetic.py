@@ -109,7 +109,7 @@ def measurements(traj, cam: CameraModel, t0: float, t1: float, rng, *, star_hz=5
             ok = np.isfinite(x_pf).all(axis=1)
             out.append(CraterLosMeasurement(
                 float(t), uvm[ok], np.full(ok.sum(), px_sigma), x_pf[ok] + rng.normal(0, map_sigma, x_pf[ok].shape),
-                np.full(ok.sum(), map_sigma), np.arange(ok.sum()), t_available=ta))
+                np.full(ok.sum(), map_sigma), i * n_craters + np.arange(ok.sum()), t_available=ta))
         if fix:
             sig = 20.0
             out.append(PositionFixMeasurement(float(t), st.position_pf[0] + rng.normal(0, sig, 3), np.eye(3) * sig**2,
