@@ -166,9 +166,10 @@ class MapTieModel(Section):
     sigma_m: float = Field(2.0, ge=0.0)
     diameter_fraction: float = Field(0.01, ge=0.0)
     fixed_per_crater: bool = True
-    """True: a crater's catalog error is the same in every image of a run (a map error: the
-    filter, which treats each update's landmark error as independent, sees correlated
-    errors); False: drawn anew in each image (white, what the filter models)."""
+    """True: a crater's catalog error is the same in every image of a run (a map error; the
+    filter's default ``crater_map_tie = "repeated"`` models it); False: drawn anew in each
+    image (white: pair it with the filter's ``crater_map_tie = "white"``, the default would
+    be conservative)."""
 
     def sigma(self, diameter_m) -> NDArray[np.float64]:
         return self.sigma_m + self.diameter_fraction * np.asarray(diameter_m, dtype=np.float64)

@@ -119,6 +119,7 @@ log = logging.getLogger(__name__)
 #: time tolerance [s] when comparing measurement and filter times
 _T_EPS = 1e-9
 #: data snooping stops at this many points (fewer cannot outvote an outlier)
+_TIE_SATURATION = 1e6  # crater_map_tie = repeated: effective / white noise beyond which a point is left out
 _MIN_SNOOP = 3
 
 
@@ -672,11 +673,26 @@ class NavigationFilter:
         cam = self.camera
         ids = np.asarray(m.crater_id, np.int64).reshape(-1)
         repeated = self.cfg.crater_map_tie == "repeated"
+        uv_meas = np.asarray(m.uv, float).reshape(-1, 2)
         if repeated:
             cnt = s.tie_count
             k_obs = np.array([cnt.get(int(i), 0) + 1 if i >= 0 else 1 for i in ids], float)
             repeated = bool(np.any(k_obs > 1))
             b_safe = np.maximum(b_px2, 1e-12)
+        if repeated:
+            # an observation whose effective noise exceeds _TIE_SATURATION x its white noise
+            # carries no information worth the conditioning of S: left out (a crater seen
+            # in very many images; near touchdown J, and with it A, grows without bound)
+            jl0 = los_model(s.q, s.p, lm_i, cam)[3]
+            a0 = 0.5 * sig_l2[:, 0, 0] * np.einsum("nij,nij->n", jl0, jl0)
+            ratio = (k_obs * a0 + b_safe) * ((k_obs - 1.0) * a0 + b_safe) / (b_safe * (a0 + b_safe))
+            keep = (k_obs <= 1.0) | (ratio < _TIE_SATURATION)
+            if not keep.all():
+                lm_i, uv_meas, sig_px2, sig_l2 = lm_i[keep], uv_meas[keep], sig_px2[keep], sig_l2[keep]
+                ids, k_obs, b_safe = ids[keep], k_obs[keep], b_safe[keep]
+                if len(ids) == 0:
+                    self._log(m, "crater", model, "saturated", n_obs=int(len(keep)), n_used=0)
+                    return
 
         def predict(q, p, _feat):
             uv_hat, jth, jp, jl, z = los_model(q, p, lm_i, cam)
@@ -685,7 +701,7 @@ class NavigationFilter:
                 rn = repeated_tie_noise(a, b_safe, k_obs)
             else:
                 rn = sig_px2 + a
-            return np.asarray(m.uv, float) - uv_hat, jth, jp, rn, z, None, None
+            return uv_meas - uv_hat, jth, jp, rn, z, None, None
 
         used = self._los_batch(m, "crater", model, predict)
         if used is not None and self.cfg.crater_map_tie == "repeated":
