@@ -683,8 +683,10 @@ class NavigationFilter:
             # an observation whose effective noise exceeds _TIE_SATURATION x its white noise
             # carries no information worth the conditioning of S: left out (a crater seen
             # in very many images; near touchdown J, and with it A, grows without bound)
-            jl0 = los_model(s.q, s.p, lm_i, cam)[3]
-            a0 = 0.5 * sig_l2[:, 0, 0] * np.einsum("nij,nij->n", jl0, jl0)
+            # landmark part per axis ~ (sigma_l f / depth)^2 (the on-axis projection)
+            axis_i = matrix_from_quat(s.q) @ cam.body_from_cam_matrix[:, 2]
+            depth = np.maximum((lm_i - s.p) @ axis_i, 1e-3)
+            a0 = sig_l2[:, 0, 0] * (cam.fx / depth) ** 2
             ratio = (k_obs * a0 + b_safe) * ((k_obs - 1.0) * a0 + b_safe) / (b_safe * (a0 + b_safe))
             keep = (k_obs <= 1.0) | (ratio < _TIE_SATURATION)
             if not keep.all():

@@ -214,8 +214,11 @@ def repeated_tie_noise(a: NDArray, b: NDArray, k: NDArray) -> NDArray[np.float64
     a = np.asarray(a, float)
     b = np.asarray(b, float)[:, None, None]
     k = np.asarray(k, float)[:, None, None]
-    eye = np.eye(a.shape[-1])
-    return k * (k - 1.0) * (a @ a) / b + (2.0 * k - 1.0) * a + b * eye
+    out = (k * (k - 1.0) / b) * np.matmul(a, a)
+    out += (2.0 * k - 1.0) * a
+    d = a.shape[-1]
+    out.reshape(len(a), d * d)[:, ::d + 1] += b[:, :, 0]
+    return out
 
 
 def feature_point_model(
