@@ -18,7 +18,9 @@ fast preset, 100 runs, --workers 2:
 filter                                 pos 3s [m]  vel 3s [m/s]  NEES in: pos  vel    att    bias   runs wall
 =====================================  ==========  ============  =====  =====  =====  =====  ========
 7a54fe9 (15 states, inflation 1)       0.38        0.014         0.89   0.21   0.94   0.05   266 s (load 6-8)
-imu_error_states all (24 extra), now   0.32        0.013         0.87   0.91   0.94   0.90   192 s (load 4-5)
+imu_error_states all (24 extra)         0.32        0.013         0.87   0.91   0.94   0.90   192 s (load 4-5)
+same, crater_map_tie white (4dc8c35)   0.32        0.013         0.867  0.907  0.939  0.898  270 s (load 4-7)
+crater_map_tie repeated (default, now) 0.30        0.012         0.900  0.908  0.940  0.898  223 s (load 4-5)
 =====================================  ==========  ============  =====  =====  =====  =====  ========
 
 (scale_factor and misalignment blocks: 1.00 inside.) 3s = 3 x RMS over runs of the 3-D
@@ -29,6 +31,11 @@ with 15 states; ~0.97 s filter at low load), so 100 runs on 2 free cores ~ 60-65
 (split fix in): velocity 0.95 but biases 0.18 (inflation 0) / velocity 0.47, biases 0.05
 (inflation 1); scale factors only: velocity 0.67, biases 0.40. The over-confident approach
 spike of 7a54fe9 was the split IMU sample (star tracker / altimeter between 1 s samples), fixed.
+crater_map_tie (the same 100 runs, paired): the behavioural map-tie error is fixed per crater;
+``white`` treats it as fresh in every image. Mean position NEES over the last 50 s 3.43 ->
+3.08, overall 3.15 -> 3.11; the other windows unchanged (t - t0 in 100-150 s 3.53, 540-560 s
+3.65: not map-tie; redrawing the map-tie error per image at 40 runs did not remove them in a
+paired sense either). CPU of the 100 runs identical (user 179.4 s vs 179.9 s).
 """
 
 from __future__ import annotations

@@ -20,7 +20,9 @@ IMU error states (``FilterConfig.imu_error_states``, default all)
 Updates
     Joseph form, chi-square gating at ``gate_probability``; star tracker (3 dof), altimeter
     (1), crater tight (2 per crater, each crater gated alone then one batch; the catalog sigma
-    enters through the Jacobian w.r.t. the landmark), crater loose (3, position fix),
+    enters through the Jacobian w.r.t. the landmark; ``crater_map_tie = "repeated"``: the k-th
+    observation of a crater id gets the effective noise that counts its fixed catalog error
+    once, :func:`lunarsim.nav.updates.repeated_tie_noise`), crater loose (3, position fix),
     relative optical (``relative_mode``):
 
     * ``pseudo_absolute``: at a track's first sighting its terrain point is ray-cast from the
