@@ -20,7 +20,7 @@ filter                                 pos 3s [m]  vel 3s [m/s]  NEES in: pos  v
 7a54fe9 (15 states, inflation 1)       0.38        0.014         0.89   0.21   0.94   0.05   266 s (load 6-8)
 imu_error_states all (24 extra)         0.32        0.013         0.87   0.91   0.94   0.90   192 s (load 4-5)
 same, crater_map_tie white (4dc8c35)   0.32        0.013         0.867  0.907  0.939  0.898  270 s (load 4-7)
-crater_map_tie repeated (default, now) 0.30        0.012         0.900  0.908  0.940  0.898  223 s (load 4-5)
+crater_map_tie repeated (default, now) 0.30        0.012         0.900  0.908  0.940  0.898  263 s (load 5-7)
 =====================================  ==========  ============  =====  =====  =====  =====  ========
 
 (scale_factor and misalignment blocks: 1.00 inside.) 3s = 3 x RMS over runs of the 3-D
@@ -35,7 +35,7 @@ crater_map_tie (the same 100 runs, paired): the behavioural map-tie error is fix
 ``white`` treats it as fresh in every image. Mean position NEES over the last 50 s 3.43 ->
 3.08, overall 3.15 -> 3.11; the other windows unchanged (t - t0 in 100-150 s 3.53, 540-560 s
 3.65: not map-tie; redrawing the map-tie error per image at 40 runs did not remove them in a
-paired sense either). CPU of the 100 runs identical (user 179.4 s vs 179.9 s).
+paired sense either). CPU of the 100 runs the same (user 175.7 s repeated at 944c195, 179.9 s white).
 """
 
 from __future__ import annotations
