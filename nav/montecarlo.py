@@ -375,43 +375,102 @@ def score_run(ctx: Context, res, meas, *, run: int, gen_s: float = 0.0, filter_s
 # ----------------------------------------------------------------------------- pool
 
 
-_WORKER_CTX: dict[str, Context] = {}
+_WORKER_CTX: dict[str, Any] = {}
 
 
-def _worker_init(ctx: Context) -> None:
-    _WORKER_CTX["ctx"] = ctx
+def _worker_warm() -> None:
+    """Pool initializer: the imports of a run (and of the figures), done while the parent
+    still builds the context (a spawned worker starts bare: ~3 s of imports each)."""
+    from . import behaviour, ekf, kernels  # noqa: F401
+
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot  # noqa: F401
+    except ImportError:  # figures are optional in a worker
+        pass
 
 
-def _worker_run(run: int) -> dict[str, NDArray]:
-    return run_one(_WORKER_CTX["ctx"], run)
+def _worker_context(path: str) -> Context:
+    """The study context pickled at ``path`` by the parent, read once per worker."""
+    if _WORKER_CTX.get("path") != path:
+        import pickle
+
+        with open(path, "rb") as f:
+            _WORKER_CTX["ctx"] = pickle.load(f)
+        _WORKER_CTX["path"] = path
+    return _WORKER_CTX["ctx"]
+
+
+def _worker_run(path: str, run: int) -> dict[str, NDArray]:
+    return run_one(_worker_context(path), run)
+
+
+def _worker_figures(env: dict, results: list, out: str, title: str, only: tuple[str, ...]) -> None:
+    from .montecarlo_figures import study_figures
+
+    study_figures(env, results, Path(out), title=title, only=only)
+
+
+def start_pool(workers: int) -> cf.ProcessPoolExecutor:
+    """A spawn process pool of ``workers`` whose workers import what a run needs as they
+    start (:func:`run_many` ``pool``): start it before building the context so that the
+    start-up overlaps it."""
+    return cf.ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
+                                  initializer=_worker_warm)
 
 
 def run_many(ctx: Context, runs: Sequence[int], *, workers: int = 1,
-             on_result: Callable[[int, dict], None] | None = None, scheduler: str | None = None) -> dict[int, dict]:
-    """Run the given run indices in this process (workers == 1), on a spawn process pool or,
-    with ``scheduler``, on Dask (``"local"``: a LocalCluster of ``workers`` processes, one
-    thread each; ``tcp://host:port``: an existing cluster); ``on_result(run, result)`` as
-    each finishes (in completion order). A run's numbers depend only on (seed, run): the
-    same for every scheduler and worker count. A script calling this with workers > 1 needs
-    the ``if __name__ == "__main__":`` guard (spawn re-imports it)."""
+             on_result: Callable[[int, dict], None] | None = None, scheduler: str | None = None,
+             pool: cf.ProcessPoolExecutor | None = None) -> dict[int, dict]:
+    """Run the given run indices in this process (workers == 1), on a spawn process pool
+    (``pool``: that one, e.g. from :func:`start_pool`, left running) or, with ``scheduler``, on
+    Dask (``"local"``: a LocalCluster of ``workers`` processes, one thread each;
+    ``tcp://host:port``: an existing cluster); ``on_result(run, result)`` as each finishes (in
+    completion order). A run's numbers depend only on (seed, run): the same for every
+    scheduler and worker count. A script calling this with workers > 1 needs the
+    ``if __name__ == "__main__":`` guard (spawn re-imports it). The pool's workers read the
+    context once each from a temporary pickle file."""
     out: dict[int, dict] = {}
     if scheduler is not None:
         _run_dask(ctx, runs, scheduler, workers, out, on_result)
         return out
-    if workers <= 1 or len(runs) <= 1:
+    if pool is None and (workers <= 1 or len(runs) <= 1):
         for k in runs:
             out[k] = run_one(ctx, k)
             if on_result:
                 on_result(k, out[k])
         return out
-    with cf.ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
-                                initializer=_worker_init, initargs=(ctx,)) as pool:
-        futs = {pool.submit(_worker_run, k): k for k in runs}
-        for f in cf.as_completed(futs):
-            k = futs[f]
-            out[k] = f.result()
-            if on_result:
-                on_result(k, out[k])
+    if not runs:
+        return out
+    import pickle
+    import tempfile
+
+    own = pool is None
+    fd, path = tempfile.mkstemp(prefix="lunarsim_mc_context_", suffix=".pkl")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            pickle.dump(ctx, f, protocol=pickle.HIGHEST_PROTOCOL)
+        if own:
+            pool = start_pool(workers)
+        futs = {pool.submit(_worker_run, path, k): k for k in runs}
+        try:
+            for f in cf.as_completed(futs):
+                k = futs[f]
+                out[k] = f.result()
+                if on_result:
+                    on_result(k, out[k])
+        finally:
+            for f in futs:
+                f.cancel()
+    finally:
+        if own and pool is not None:
+            pool.shutdown(wait=True, cancel_futures=True)
+        try:
+            os.unlink(path)
+        except OSError:
+            pass
     return out
 
 
@@ -657,9 +716,6 @@ def run_study(scenario, config: MonteCarloConfig, out: str | Path, *, workers: i
                           "runs": f"SeedSequence({int(scenario.seed)}, spawn_key=({STAGE}, run)) for run in 0..{config.runs - 1}"},
                 "frames": "errors: position/velocity site ENU axes, attitude body axes; TUM: site frame"}
     _prepare_dir(out, key, manifest)
-    t_wall = time.perf_counter()
-    ctx = build_context(scenario, config, trajectory=trajectory, scene=scene, filter_fn=filter_fn)
-    t_ctx = time.perf_counter() - t_wall
     results: dict[int, dict] = {}
     for k in range(config.runs):
         r = _load_run(out, k)
@@ -668,9 +724,24 @@ def run_study(scenario, config: MonteCarloConfig, out: str | Path, *, workers: i
     todo = [k for k in range(config.runs) if k not in results]
     if len(results):
         log.info("%s: resuming, %d of %d runs done", out, len(results), config.runs)
+    # the pool starts first: its workers' spawn and imports overlap the context build here
+    pool = start_pool(workers) if scheduler is None and workers > 1 and len(todo) > 1 else None
+    try:
+        return _run_study(scenario, config, out, key, results, todo, pool, workers=workers, scene=scene,
+                          trajectory=trajectory, filter_fn=filter_fn, figures=figures, scheduler=scheduler)
+    finally:
+        if pool is not None:
+            pool.shutdown(wait=True, cancel_futures=True)
+
+
+def _run_study(scenario, config: MonteCarloConfig, out: Path, key: str, results: dict, todo: list, pool, *,
+               workers: int, scene, trajectory, filter_fn, figures: bool, scheduler: str | None) -> dict:
+    t_wall = time.perf_counter()
+    ctx = build_context(scenario, config, trajectory=trajectory, scene=scene, filter_fn=filter_fn)
+    t_ctx = time.perf_counter() - t_wall
     t_runs = time.perf_counter()
     results.update(run_many(ctx, todo, workers=workers, on_result=lambda k, r: _save_run(out, k, r),
-                            scheduler=scheduler))
+                            scheduler=scheduler, pool=pool))
     t_runs = time.perf_counter() - t_runs
     ordered = [results[k] for k in range(config.runs)]
     summary, env = aggregate(ordered)
@@ -680,6 +751,14 @@ def run_study(scenario, config: MonteCarloConfig, out: str | Path, *, workers: i
     summary["time_s"].update({"context": t_ctx, "runs_wall": t_runs, "runs_done_now": len(todo), "workers": workers,
                               "scheduler": scheduler or "process_pool"})
     step = max(1, int(round(config.series_step_s / config.record_step_s)))
+    fig_title = f"{config.strategy} / {config.suite}, {config.runs} runs"
+    fig_jobs = []
+    if figures and pool is not None:  # drawn by the idle workers while this process writes the tables
+        from .montecarlo_figures import STUDY_FIGURES
+
+        slim = [{k: v for k, v in r.items() if k.startswith("err_")} for r in ordered[:50]]
+        fig_jobs = [pool.submit(_worker_figures, env, slim, str(out / "figures"), fig_title, (name,))
+                    for name in STUDY_FIGURES]
     _write(out / "runs.csv", runs_table(ordered))
     _write(out / "series.csv", series_table(ordered, step))
     _write(out / "envelopes.csv", envelopes_table(env))
@@ -692,10 +771,12 @@ def run_study(scenario, config: MonteCarloConfig, out: str | Path, *, workers: i
     q_true = (Rotation.from_matrix(ctx.site_from_i) * Rotation.from_quat(ctx.truth_q_i)).as_quat()
     _write(out / "tum" / "truth.txt", tum_text(ctx.record_t[sel], p_true[sel], q_true[sel]))
     _write(out / "summary.json", (json.dumps(summary, indent=1, sort_keys=True) + "\n").encode())
-    if figures:
+    for f in fig_jobs:
+        f.result()
+    if figures and not fig_jobs:
         from .montecarlo_figures import study_figures
 
-        study_figures(env, ordered, out / "figures", title=f"{config.strategy} / {config.suite}, {config.runs} runs")
+        study_figures(env, ordered, out / "figures", title=fig_title)
     return summary
 
 

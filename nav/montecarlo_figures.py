@@ -44,13 +44,23 @@ def _save(fig, base: Path) -> list[Path]:
     return out
 
 
-def study_figures(env: dict, results: Sequence[dict], out: Path, *, title: str = "", max_runs: int = 50) -> list[Path]:
-    """Error-vs-time and NEES figures of one study into ``out``."""
+#: the figures of a study (:func:`study_figures` ``only``)
+STUDY_FIGURES = ("position", "velocity", "attitude", "nees")
+
+
+def study_figures(env: dict, results: Sequence[dict], out: Path, *, title: str = "", max_runs: int = 50,
+                  only: Sequence[str] | None = None) -> list[Path]:
+    """Error-vs-time and NEES figures of one study into ``out`` (``only``: those of
+    :data:`STUDY_FIGURES` named, each independent of the others: they can be drawn by
+    separate processes)."""
     plt = _plt()
     out = Path(out)
+    want = STUDY_FIGURES if only is None else tuple(only)
     t = env["t"] - env["t"][0]
     written = []
     for key, name, axes, s, unit in _QUANT:
+        if name not in want:
+            continue
         fig, axs = plt.subplots(3, 1, figsize=(8, 7.5), sharex=True)
         for j, ax in enumerate(axs):
             for r in results[:max_runs]:
@@ -72,6 +82,8 @@ def study_figures(env: dict, results: Sequence[dict], out: Path, *, title: str =
         fig.tight_layout()
         written += _save(fig, out / f"errors_{name}")
         plt.close(fig)
+    if "nees" not in want:
+        return written
     blocks = [b for b in BLOCK_DOF if f"nees_{b}_mean" in env]
     fig, axs = plt.subplots(len(blocks), 1, figsize=(8, 1.6 * len(blocks) + 1.6), sharex=True)
     for ax, b in zip(axs, blocks, strict=True):
