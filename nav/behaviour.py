@@ -353,11 +353,17 @@ def _blur_px(traj, t: float, cam: CameraModel, exposure_s: float, cast) -> float
     t1 = min(t + exposure_s, traj.t_end)
     p0, r0 = traj.camera_pose(t)
     p1, r1 = traj.camera_pose(t1)
-    ray = r0[0].apply([0.0, 0.0, 1.0])
-    s = cast(p0, ray[None])[0]
+    return _blur_px_of_poses(p0[0], r0[0].as_matrix(), p1[0], r1[0].as_matrix(), cam, cast)
+
+
+def _blur_px_of_poses(p0, m0, p1, m1, cam: CameraModel, cast) -> float:
+    """:func:`_blur_px` of the camera poses at shutter open (p0 pf [m], ``pf_from_cam`` m0)
+    and close (p1, m1)."""
+    ray = m0[:, 2]
+    s = cast(p0[None], ray[None])[0]
     if not np.isfinite(s):
         return 0.0
-    uv, _ = _project((p0[0] + s * ray)[None], p1[0], r1[0], cam)
+    uv, _ = _project((p0 + s * ray)[None], p1, m1, cam)
     return float(np.hypot(uv[0, 0] - cam.cx, uv[0, 1] - cam.cy))
 
 
@@ -408,15 +414,22 @@ def build_scene(scenario, trajectory, *, t_start: float, t_end: float, config: B
     images = []
     pick = np.random.default_rng(np.random.SeedSequence(scenario.seed, spawn_key=(0xBE4A,)))
     img_dt = 1.0 / scenario.trajectory.images.frame_rate_hz
-    for t in np.arange(t_start + img_dt, t_end - config.image_latency_s - config.exposure_s, img_dt):
-        p, r = trajectory.camera_pose(t)
-        cols = _image_craters(world, p[0], r[0], cam, config.detection.min_diameter_px, cast)
+    t_img = np.arange(t_start + img_dt, t_end - config.image_latency_s - config.exposure_s, img_dt)
+    if len(t_img):  # every image's pose in one evaluation (and at shutter close, for the blur)
+        p_img, r_img = trajectory.camera_pose(t_img)
+        q_img, m_img = r_img.as_quat(), r_img.as_matrix()
+        if config.exposure_s > 0:
+            p_cls, r_cls = trajectory.camera_pose(np.minimum(t_img + config.exposure_s, trajectory.t_end))
+            m_cls = r_cls.as_matrix()
+    for i, t in enumerate(t_img):
+        cols = _image_craters(world, p_img[i], m_img[i], cam, config.detection.min_diameter_px, cast)
         if len(cols[0]) > config.scene_craters_per_image:
             sel = np.sort(pick.choice(len(cols[0]), config.scene_craters_per_image, replace=False))
             cols = tuple(c[sel] for c in cols)
         ids, lm, uv, dpx, dm = cols
-        images.append(ImageTruth(float(t), p[0], r[0].as_quat(), r[0].as_matrix(), ids, lm, uv, dpx, dm,
-                                 _blur_px(trajectory, float(t), cam, config.exposure_s, cast)))
+        blur = (_blur_px_of_poses(p_img[i], m_img[i], p_cls[i], m_cls[i], cam, cast) if config.exposure_s > 0
+                else 0.0)
+        images.append(ImageTruth(float(t), p_img[i], q_img[i], m_img[i], ids, lm, uv, dpx, dm, blur))
     all_ids = np.unique(np.concatenate([i.crater_id for i in images])) if images else np.zeros(0, np.int64)
     images = [replace(i, uid=np.searchsorted(all_ids, i.crater_id)) for i in images]
     log.info("behavioural scene: %d IMU steps, %d images, %.0f craters per image", n_steps, len(images),

@@ -378,9 +378,34 @@ def score_run(ctx: Context, res, meas, *, run: int, gen_s: float = 0.0, filter_s
 _WORKER_CTX: dict[str, Any] = {}
 
 
+def _single_thread_blas() -> None:
+    """One BLAS thread in this process (the bundled OpenBLAS of numpy / scipy wheels; others
+    are left alone): a run's matrices are small (<= ~50 x 50) and the pool already has one
+    process per core, so BLAS threads only oversubscribe the cores (~10 % more CPU per run)."""
+    import ctypes
+    import glob
+
+    import scipy
+
+    for pkg in (np, scipy):
+        for lib in glob.glob(os.path.join(os.path.dirname(pkg.__file__) + ".libs", "lib*openblas*.so*")):
+            try:
+                so = ctypes.CDLL(lib)
+            except OSError:
+                continue
+            for name in ("scipy_openblas_set_num_threads64_", "scipy_openblas_set_num_threads",
+                         "openblas_set_num_threads64_", "openblas_set_num_threads"):
+                fn = getattr(so, name, None)
+                if fn is not None:
+                    fn(1)
+                    break
+
+
 def _worker_warm() -> None:
-    """Pool initializer: the imports of a run (and of the figures), done while the parent
-    still builds the context (a spawned worker starts bare: ~3 s of imports each)."""
+    """Pool initializer: one BLAS thread, the imports of a run (and of the figures), done
+    while the parent still builds the context (a spawned worker starts bare: ~3 s of imports
+    each)."""
+    _single_thread_blas()
     from . import behaviour, ekf, kernels  # noqa: F401
 
     try:
@@ -417,8 +442,14 @@ def start_pool(workers: int) -> cf.ProcessPoolExecutor:
     """A spawn process pool of ``workers`` whose workers import what a run needs as they
     start (:func:`run_many` ``pool``): start it before building the context so that the
     start-up overlaps it."""
-    return cf.ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
+    pool = cf.ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
                                   initializer=_worker_warm)
+    pool.submit(_noop)  # the first submit spawns the workers (a pool alone starts none)
+    return pool
+
+
+def _noop() -> None:
+    return None
 
 
 def run_many(ctx: Context, runs: Sequence[int], *, workers: int = 1,
