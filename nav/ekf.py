@@ -1076,9 +1076,10 @@ def _check_init(init: InitialState, imu: ImuBlock, n_extra: int = 0) -> None:
 
 def _check_measurements(measurements, t0: float, t1: float, camera) -> None:
     last: dict[str, float] = {}
+    default = FilterConfig()  # (one, not one per record: a pydantic model costs ~50 us)
     for i, m in enumerate(measurements):
         name = f"measurements[{i}] ({type(m).__name__})"
-        _kind_of(m, FilterConfig())
+        _kind_of(m, default)
         t = float(_finite(f"{name}.t", m.t, ()))
         if not t0 - _T_EPS <= t <= t1 + _T_EPS:
             raise bad_value(f"{name}.t", t, f"a time within the filter span [init.t = {t0!r}, last IMU sample {t1!r}] s")
