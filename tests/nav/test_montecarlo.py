@@ -173,3 +173,31 @@ def test_run_streams_are_the_registered_rng_stage():
     ref = seed_sequence(7, "nav.montecarlo", 3).spawn(2)
     assert np.array_equal(a.random(4), np.random.default_rng(ref[0]).random(4))
     assert np.array_equal(b.random(4), np.random.default_rng(ref[1]).random(4))
+
+
+def test_figures_drawn_by_the_pool_workers_match_the_parent(study, tmp_path):
+    """workers > 1: the idle workers draw one figure each; the PNGs are those drawn in-process."""
+    sc, cfg, traj, scene = study
+    kw = dict(scene=scene, trajectory=traj, filter_fn=constant_filter, figures=True)
+    MC.run_study(sc, cfg, tmp_path / "w1", workers=1, **kw)
+    MC.run_study(sc, cfg, tmp_path / "w2", workers=2, **kw)
+    names = sorted(p.name for p in (tmp_path / "w1" / "figures").iterdir())
+    assert names == sorted(p.name for p in (tmp_path / "w2" / "figures").iterdir())
+    assert len(names) == 8 and not any(n.startswith(".") for n in names)
+    for n in names:
+        if n.endswith(".png"):
+            assert (tmp_path / "w1" / "figures" / n).read_bytes() == (tmp_path / "w2" / "figures" / n).read_bytes(), n
+
+
+def test_study_figures_only_draws_the_named_figures(tmp_path):
+    from lunarsim.nav.montecarlo_figures import STUDY_FIGURES, study_figures
+
+    t = np.arange(5.0)
+    env = {"t": t, **{f"{q}_{s}": np.ones((5, 3)) for q in ("pos_site", "vel_site", "att_body")
+                      for s in ("mean", "std", "sigma")},
+           **{f"nees_position_{s}": np.full(5, v) for s, v in (("mean", 3.0), ("lo", 2.0), ("hi", 4.0))}}
+    runs = [{f"err_{q}": np.zeros((5, 3)) for q in ("pos_site", "vel_site", "att_body")}]
+    written = study_figures(env, runs, tmp_path, only=("velocity",))
+    assert sorted(p.name for p in written) == ["errors_velocity.pdf", "errors_velocity.png"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["errors_velocity.pdf", "errors_velocity.png"]
+    assert STUDY_FIGURES == ("position", "velocity", "attitude", "nees")
