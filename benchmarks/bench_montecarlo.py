@@ -29,6 +29,28 @@ with 15 states; ~0.97 s filter at low load), so 100 runs on 2 free cores ~ 60-65
 (split fix in): velocity 0.95 but biases 0.18 (inflation 0) / velocity 0.47, biases 0.05
 (inflation 1); scale factors only: velocity 0.67, biases 0.40. The over-confident approach
 spike of 7a54fe9 was the split IMU sample (star tracker / altimeter between 1 s samples), fixed.
+
+Speed of the whole command (``lunarsim montecarlo <fast preset> --runs 100 --workers 2``),
+2026-12-22, before (91585ee) and after back to back on the 2-core box, both under load 6-8
+from other jobs (so ~2.5-3 x the free-machine wall):
+
+==========  ===========  =========  ==========  ===================================
+version     total wall   context    runs wall   CPU per run (generation + filter)
+==========  ===========  =========  ==========  ===================================
+91585ee     253.1 s      18.3 s     218.7 s     0.248 + 1.204 s
+after       222.5 s      11.3 s     193.1 s     0.245 + 1.173 s
+==========  ===========  =========  ==========  ===================================
+
+summary.json identical (every number bit for bit). What changed: the pool starts before the
+context build (workers spawn and import while the parent builds the scene; a
+ProcessPoolExecutor spawns nothing until the first submit), the context goes to each worker
+once through a temporary pickle file, one BLAS thread per worker, the four figures are drawn
+by the idle workers while the parent writes the tables, the scene's image poses come from
+one vectorised trajectory evaluation (image truths differ from the per-image loop by
+rounding only: <= 8e-16 in the rotation, 1e-12 px), one FilterConfig for the input check.
+The 60 s target is not met: 100 runs x ~1.2 CPU-s / 2 cores = 60 s for the runs alone; the
+per-run filter (Python overhead spread over ~3900 updates and ~1000 covariance steps) is
+what remains to cut.
 """
 
 from __future__ import annotations
