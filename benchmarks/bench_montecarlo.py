@@ -31,17 +31,19 @@ with 15 states; ~0.97 s filter at low load), so 100 runs on 2 free cores ~ 60-65
 spike of 7a54fe9 was the split IMU sample (star tracker / altimeter between 1 s samples), fixed.
 
 Speed of the whole command (``lunarsim montecarlo <fast preset> --runs 100 --workers 2``),
-2026-12-22, before (91585ee) and after back to back on the 2-core box, both under load 6-8
-from other jobs (so ~2.5-3 x the free-machine wall):
+2026-12-22 03:15-03:24 UTC, before (91585ee) and after back to back on the 2-core box, both
+under load 6-6.5 from other jobs (no idle core: the overlaps below gain little then; the
+free-machine wall is ~2.5-3 x less):
 
 ==========  ===========  =========  ==========  ===================================
 version     total wall   context    runs wall   CPU per run (generation + filter)
 ==========  ===========  =========  ==========  ===================================
-91585ee     253.1 s      18.3 s     218.7 s     0.248 + 1.204 s
-after       222.5 s      11.3 s     193.1 s     0.245 + 1.173 s
+91585ee     261.0 s      20.1 s     224.8 s     0.257 + 1.205 s
+after       258.2 s      17.0 s     219.0 s     0.242 + 1.163 s
 ==========  ===========  =========  ==========  ===================================
 
-summary.json identical (every number bit for bit). What changed: the pool starts before the
+Results: summary.json within 2.9e-9 relative (per-run errors within 1e-8 m, 4e-10 m/s,
+1.2e-12 rad), from the vectorised image poses. What changed: the pool starts before the
 context build (workers spawn and import while the parent builds the scene; a
 ProcessPoolExecutor spawns nothing until the first submit), the context goes to each worker
 once through a temporary pickle file, one BLAS thread per worker, the four figures are drawn
