@@ -51,7 +51,7 @@ by the idle workers while the parent writes the tables, the scene's image poses 
 one vectorised trajectory evaluation (image truths differ from the per-image loop by
 rounding only: <= 8e-16 in the rotation, 1e-12 px), one FilterConfig for the input check.
 The 60 s target is not met: 100 runs x ~1.2 CPU-s / 2 cores = 60 s for the runs alone; the
-per-run filter (Python overhead spread over ~3900 updates and ~1000 covariance steps) is
+per-run filter (Python overhead spread over ~1050 updates and ~1000 covariance steps) is
 what remains to cut.
 """
 
