@@ -36,6 +36,30 @@ crater_map_tie (the same 100 runs, paired): the behavioural map-tie error is fix
 3.08, overall 3.15 -> 3.11; the other windows unchanged (t - t0 in 100-150 s 3.53, 540-560 s
 3.65: not map-tie; redrawing the map-tie error per image at 40 runs did not remove them in a
 paired sense either). CPU of the 100 runs the same (user 175.7 s repeated at 944c195, 179.9 s white).
+
+Speed of the whole command (``lunarsim montecarlo <fast preset> --runs 100 --workers 2``),
+2026-12-22 03:15-03:24 UTC, before (91585ee) and after back to back on the 2-core box, both
+under load 6-6.5 from other jobs (no idle core: the overlaps below gain little then; the
+free-machine wall is ~2.5-3 x less):
+
+==========  ===========  =========  ==========  ===================================
+version     total wall   context    runs wall   CPU per run (generation + filter)
+==========  ===========  =========  ==========  ===================================
+91585ee     261.0 s      20.1 s     224.8 s     0.257 + 1.205 s
+after       258.2 s      17.0 s     219.0 s     0.242 + 1.163 s
+==========  ===========  =========  ==========  ===================================
+
+Results: summary.json within 2.9e-9 relative (per-run errors within 1e-8 m, 4e-10 m/s,
+1.2e-12 rad), from the vectorised image poses. What changed: the pool starts before the
+context build (workers spawn and import while the parent builds the scene; a
+ProcessPoolExecutor spawns nothing until the first submit), the context goes to each worker
+once through a temporary pickle file, one BLAS thread per worker, the four figures are drawn
+by the idle workers while the parent writes the tables, the scene's image poses come from
+one vectorised trajectory evaluation (image truths differ from the per-image loop by
+rounding only: <= 8e-16 in the rotation, 1e-12 px), one FilterConfig for the input check.
+The 60 s target is not met: 100 runs x ~1.2 CPU-s / 2 cores = 60 s for the runs alone; the
+per-run filter (Python overhead spread over ~1050 updates and ~1000 covariance steps) is
+what remains to cut.
 """
 
 from __future__ import annotations
