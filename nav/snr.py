@@ -25,12 +25,12 @@ import math
 
 import numpy as np
 
-#: Quantisation noise of rounding to the nearest DN [DN^2].
-SIGMA_Q2_DN2 = 1.0 / 12.0
+from lunarsim.render.emva import linear_snr
 
 
 def temporal_snr(signal_e: float, *, dark_e: float, read_noise_e: float, gain_dn_per_e: float) -> float:
-    """EMVA 1288 SNR of a pixel holding ``signal_e`` mean photo-electrons (module docstring).
+    """EMVA 1288 SNR of a pixel holding ``signal_e`` mean photo-electrons (module docstring;
+    :func:`lunarsim.render.emva.linear_snr` with ``sigma_d^2 = sigma_read^2 + mu_dark``).
 
     Parameters
     ----------
@@ -45,9 +45,8 @@ def temporal_snr(signal_e: float, *, dark_e: float, read_noise_e: float, gain_dn
     """
     if not math.isfinite(signal_e):
         return math.nan
-    mu = max(float(signal_e), 0.0)
-    var = mu + max(float(dark_e), 0.0) + float(read_noise_e) ** 2 + SIGMA_Q2_DN2 / float(gain_dn_per_e) ** 2
-    return mu / math.sqrt(var)
+    sigma_d2 = max(float(dark_e), 0.0) + float(read_noise_e) ** 2
+    return float(linear_snr(max(float(signal_e), 0.0), sigma_d2, float(gain_dn_per_e)))
 
 
 def frame_snr(frame, scenario) -> dict[str, float]:

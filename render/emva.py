@@ -164,8 +164,14 @@ class EmvaResult:
 
     def snr_model(self, mu_p: np.ndarray) -> np.ndarray:
         """Linear-model SNR ``eta mu_p / sqrt(sigma_d^2 + sigma_q^2 / K^2 + eta mu_p)``."""
-        mu_e = self.eta * np.asarray(mu_p, dtype=np.float64)
-        return mu_e / np.sqrt(self.sigma_d_e**2 + SIGMA_Q2 / self.K_dn_per_e**2 + mu_e)
+        return linear_snr(self.eta * np.asarray(mu_p, dtype=np.float64), self.sigma_d_e**2, self.K_dn_per_e)
+
+
+def linear_snr(mu_e, sigma_d2_e2, gain_dn_per_e):
+    """EMVA 1288 linear-model SNR of a pixel holding ``mu_e`` mean photo-electrons:
+    ``mu_e / sqrt(sigma_d^2 + sigma_q^2 / K^2 + mu_e)`` (``sigma_d^2`` [e-^2]: dark temporal
+    variance, read noise and dark-current shot noise; ``sigma_q^2`` = 1/12 DN^2)."""
+    return mu_e / np.sqrt(sigma_d2_e2 + SIGMA_Q2 / gain_dn_per_e**2 + mu_e)
 
 
 def _fit(x: np.ndarray, y: np.ndarray, what: str) -> tuple[float, float, float]:
