@@ -15,7 +15,7 @@ care; ``lunarsim.nav.scoring``):
   point ignored; area under the precision-recall curve, recall over the cared-for labels);
 * the best strict F1 over confidence thresholds and the threshold reaching it;
 * the centre offset along the Sun axis of the lenient matches [px], median (negative:
-  towards the anti-sun side).
+  towards the anti-sun side), and the median of that offset / the detected radius (``/r``).
 
 Frames are split by terrain seed: the sweeps share their seed list, frame k of every swept
 value has seed k. ``--frames`` (default 0-4) are the evaluation frames; ``--tune`` prints the
@@ -95,11 +95,12 @@ def _isnum(s: str) -> bool:
 
 
 def detector_key(det: BaselineDetector) -> str:
-    """Hash of the configuration (without the operating point) and of the detector's source."""
+    """Hash of the configuration (without the operating point) and of the source of the
+    detector and of what it is given (``DetectionMeta``, ``frame_meta``)."""
     cfg = det.config.model_dump(exclude=set(CANDIDATES))
     h = hashlib.sha256(json.dumps(cfg, sort_keys=True, default=str).encode())
     here = Path(__file__).resolve().parents[1] / "nav"
-    for name in ("detector.py", "kernels.py", "ellipse.py"):
+    for name in ("detector.py", "kernels.py", "ellipse.py", "detections.py", "evaluate.py"):
         h.update((here / name).read_bytes())
     return h.hexdigest()[:16]
 
@@ -154,7 +155,7 @@ def average_precision(conf: np.ndarray, status: np.ndarray, n_care: int) -> tupl
 def evaluate(items, nav: NavConfig, det: BaselineDetector) -> dict:
     """Pooled scores of (all-candidate detections, labels, meta, time) items at the operating point."""
     counts = {s: [0, 0, 0] for s in ("strict", "lenient")}
-    along, confs, stats, times, n_care, n_det = [], [], [], [], 0, 0
+    along, radius, confs, stats, times, n_care, n_det = [], [], [], [], [], 0, 0
     for d, labels, meta, t in items:
         full = score_frame(d, labels, setting="strict", config=nav)
         confs.append(d.confidence)
@@ -174,10 +175,13 @@ def evaluate(items, nav: NavConfig, det: BaselineDetector) -> dict:
                 du = kept.u_px[tp] - labels["u_px"][li]
                 dv = kept.v_px[tp] - labels["v_px"][li]
                 along.append(du * meta.sun_dir_px[0] + dv * meta.sun_dir_px[1])
+                radius.append(kept.a_px[tp])
     out = {s: rates(*counts[s]) | dict(zip(("tp", "fp", "fn"), counts[s], strict=True)) for s in counts}
     ap, f1, thr = average_precision(np.concatenate(confs), np.concatenate(stats), n_care)
     a = np.concatenate(along) if along else np.zeros(0)
+    ar = a / np.concatenate(radius) if along else np.zeros(0)
     out.update(ap=ap, best_f1=f1, best_f1_conf=thr, bias_px=float(np.median(a)) if a.size else float("nan"),
+               bias_r=float(np.median(ar)) if ar.size else float("nan"),
                n_care=n_care, n_kept=n_det, frames=len(items), time_s_median=float(np.median(times)))
     return out
 
@@ -187,12 +191,13 @@ def _row(name: str, r: dict, b: dict | None) -> str:
         s, le = x["strict"], x["lenient"]
         return (f"{s['detection_rate']:.2f}/{s['false_detection_rate']:.2f} {s['quality']:.2f}  "
                 f"{le['detection_rate']:.2f}/{le['false_detection_rate']:.2f}  {x['ap']:.2f} {x['best_f1']:.2f}"
-                f"@{x['best_f1_conf']:.2f} {x['bias_px']:+.2f} {x['n_kept'] / max(x['frames'], 1):5.0f}")
+                f"@{x['best_f1_conf']:.2f} {x['bias_px']:+.2f} {x.get('bias_r', float('nan')):+.3f} "
+                f"{x['n_kept'] / max(x['frames'], 1):5.0f}")
     return f"{name:<28s}{r['n_care'] / max(r['frames'], 1):5.0f}  {part(r)}" + (f"  | {part(b)}" if b else "")
 
 
 def report(results: dict, before: dict | None) -> None:
-    head = "strict DR/FDR  Q   lenient    AP  bestF1@c  bias  kept"
+    head = "strict DR/FDR  Q   lenient    AP  bestF1@c  bias  /r     kept"
     for mode in MODES:
         if mode not in results:
             continue

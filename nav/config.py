@@ -92,7 +92,39 @@ class DetectorConfig(Section):
     proportional to the radius: ~0 at Sun 18-50 deg, -0.02..-0.06 r at 10 deg, -0.2 r (mare;
     highlands -0.11 r) at 2 deg, and at 74-82 deg -0.04 r on frames 0-4 but +0.02..+0.07 r on
     frames 5-6. A larger gain barely moves the 2 deg residual (gain 0.4 / 0.7 / 1.0: -0.16 /
-    -0.14 / -0.12 r on frames 5-6) while it biases 18-50 deg, so it is not corrected here."""
+    -0.14 / -0.12 r on frames 5-6) while it biases 18-50 deg; ``centre_bias_per_radius``
+    corrects it by Sun elevation."""
+    centre_bias_per_radius: tuple[tuple[float, float], ...] = ((2.0, 0.139), (10.0, 0.019), (18.0, 0.0))
+    """Centre correction along the Sun axis by Sun elevation: (elevation [deg], b) pairs, the
+    centre moving by b times the detected radius towards the Sun (linear in elevation between
+    the nodes, the end values beyond them), when the Sun elevation at the ground is known
+    (``DetectionMeta.sun_elevation_rad``); empty: none.
+
+    Why: under a grazing Sun the cast shadow of the sun-side rim fills most of a degraded bowl
+    and the matched filter centres on the dark-to-lit edge on the far floor, at about -0.2 r
+    (2 deg Sun, mare frames 5-9); many detections are the lit far-wall crescent at 0.4-0.7 of
+    the crater's radius, whose crest window (0.5-1.7 of it) misses the sun-side rim. From the
+    crater centre the two crests are equidistant within 0.03 r at every elevation, but
+    re-measuring them from the moved centre (up to 4 passes, gain 1) only took the 2 deg
+    residual from -0.16 to -0.10 r while widening the spread of the offsets at every
+    elevation (median absolute deviation 0.055 -> 0.070 r at 10 deg), so the residual is
+    corrected by this calibration instead.
+
+    Provenance: minus the median offset along the Sun axis / detected radius of the lenient
+    matches at the operating point (``min_confidence``), Sun given, on the TUNING frames 5-9 of
+    the sweeps sweep_sun_main (mare) and sweep_sun_high (highlands) of
+    benchmarks/detect_sweep_frames.py, pooled over both surfaces (549-2192 matches per
+    elevation); measured with this table empty, centre_shift_gain 0.4: 2 deg -0.139 (mare
+    -0.170, highlands -0.085), 10 deg -0.019 (-0.011, -0.040). From 18 deg up the pooled
+    medians are -0.036..+0.021 and differ more between the surfaces (26-50 deg: mare
+    +0.007..+0.011, highlands +0.037..+0.047) than from zero: not a Sun effect the table
+    could correct for both, so it is 0 there.
+
+    Held-out frames 0-4 (Sun given; median offset along the Sun axis / detected radius, table
+    empty -> this table): mare 2 deg -0.195 -> -0.058 (-1.57 -> -0.54 px), 10 deg -0.022 ->
+    -0.003 (-0.20 -> -0.04 px); highlands 2 deg -0.126 -> +0.012 (-1.03 -> +0.09 px), 10 deg
+    -0.064 -> -0.047 (-0.55 -> -0.40 px); strict and lenient detection / false detection rates
+    unchanged within 0.01 (the confidence is computed before the correction)."""
     confidence_weights: tuple[float, ...] = (-4.653, -0.3513, 0.137, -3.612, 2.231, -1.701, 2.082,
                                              -2.563, 2.293, -0.4859, -0.767, 0.3807)
     """Logistic confidence, P(the detection is a crater: a lenient match): intercept and one
@@ -252,6 +284,13 @@ class DetectorConfig(Section):
             raise ValueError(f"clip_percentiles = {self.clip_percentiles!r}: expected 0 <= lo < hi <= 100")
         if self.pair_along_min >= self.pair_along_max:
             raise ValueError("pair_along_min must be below pair_along_max")
+        t = self.centre_bias_per_radius
+        el = [e for e, _ in t]
+        if (any(len(p) != 2 for p in t) or not all(math.isfinite(e) and math.isfinite(b) and 0.0 <= e <= 90.0
+                                                    and abs(b) <= 0.5 for e, b in t)
+                or any(b <= a for a, b in zip(el, el[1:], strict=False))):
+            raise ValueError(f"centre_bias_per_radius = {t!r}: expected (elevation_deg, b) pairs, elevations "
+                             "increasing within [0, 90], |b| <= 0.5")
         w = self.confidence_weights
         if len(w) != N_CONFIDENCE_FEATURES + 1 or not all(math.isfinite(x) for x in w):
             raise ValueError(f"confidence_weights = {w!r}: expected {N_CONFIDENCE_FEATURES + 1} finite numbers "

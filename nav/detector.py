@@ -1139,12 +1139,15 @@ def log_noise_sigma(img: np.ndarray) -> float:
     return float(np.median(np.abs(np.diff(rows, axis=1)))) / (0.6745 * math.sqrt(2.0))
 
 
-def detect_template(image: np.ndarray, sun: np.ndarray | None, cfg: DetectorConfig, *, pool=None):
+def detect_template(image: np.ndarray, sun: np.ndarray | None, cfg: DetectorConfig, *, pool=None,
+                    sun_elevation_rad: float | None = None):
     """The shading-template detector. Returns (ellipses (M, 5), confidence (M,), sun, info).
 
     ``sun``: (2,) unit vector towards the Sun in the image, or None (estimated here: gradient
     axis, sign from the template responses; :class:`BaselineDetector` uses the pairing
     statistics instead). ``pool``: optional executor for a second thread.
+    ``sun_elevation_rad``: Sun elevation at the ground, if known (the centre correction
+    :func:`centre_bias_per_radius`).
     """
     img = log_shading(image, cfg)
     noise = log_noise_sigma(img)
@@ -1187,7 +1190,21 @@ def detect_template(image: np.ndarray, sun: np.ndarray | None, cfg: DetectorConf
     ell = np.stack([u, v, radius, radius, np.zeros_like(radius)], 1)
     feats = confidence_features(cand, rim, lobe_means(smooth, u, v, radius, sun), noise, cfg)
     conf = confidence_from_features(feats, cfg.confidence_weights)
+    b = centre_bias_per_radius(sun_elevation_rad, cfg)
+    if b != 0.0:  # after the features: the confidence is that of the centre its weights were fitted at
+        ell[:, 0] += b * radius * sun[0]
+        ell[:, 1] += b * radius * sun[1]
     return ell, conf, sun, {"candidates": len(keep), "estimated": estimated, "features": feats}
+
+
+def centre_bias_per_radius(sun_elevation_rad: float | None, cfg: DetectorConfig) -> float:
+    """The centre correction towards the Sun / radius at a Sun elevation
+    (``cfg.centre_bias_per_radius``, linear between its nodes); 0 when the elevation is unknown."""
+    t = cfg.centre_bias_per_radius
+    if sun_elevation_rad is None or not t or not math.isfinite(sun_elevation_rad):
+        return 0.0
+    el, b = zip(*t, strict=True)
+    return float(np.interp(math.degrees(sun_elevation_rad), el, b))
 
 
 # -- the detector -------------------------------------------------------------------------------------
@@ -1271,7 +1288,8 @@ class BaselineDetector:
             img = normalise_image(image, cfg)
             shade_m, lit_m = threshold_masks(img, cfg, noise_sigma(image, cfg))
             sun = self._estimate_sun(img, extract_objects(shade_m, cfg), extract_objects(lit_m, cfg))[0]
-        ell, conf, sun, info = detect_template(image, sun, cfg, pool=self._pool() if cfg.threads > 1 else None)
+        ell, conf, sun, info = detect_template(image, sun, cfg, pool=self._pool() if cfg.threads > 1 else None,
+                                               sun_elevation_rad=None if meta is None else meta.sun_elevation_rad)
         d = 2.0 * ell[:, 2]
         ok = np.all(np.isfinite(ell), axis=1) & (d >= cfg.min_diameter_px)
         if cfg.max_diameter_px is not None:

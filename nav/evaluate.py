@@ -84,23 +84,48 @@ def frame_meta(record: dict[str, Any], scenario) -> DetectionMeta:
     """What the flight system knows for one frame: intrinsics, exposure, sun direction.
 
     The sun direction in the image is derived from a unit sun vector in the camera frame when
-    the frame record carries ``sun_dir_cam_x/y/z``; otherwise the detector estimates it.
+    the frame record carries ``sun_dir_cam_x/y/z``; otherwise the detector estimates it. With
+    the mid-exposure attitude (``q_mid_pf_from_cam_*``) and the footprint centre
+    (``footprint_center_pf_m_*``, its direction from the Moon's centre: the local vertical)
+    the Sun elevation at the footprint is filled in (``sun_elevation_rad``: the detector's
+    centre correction).
     """
     cam = scenario.camera
     cx = cam.cx_px if cam.cx_px is not None else (cam.width_px - 1) / 2.0
     cy = cam.cy_px if cam.cy_px is not None else (cam.height_px - 1) / 2.0
-    sun = None
+    sun = elevation = None
     keys = ("sun_dir_cam_x", "sun_dir_cam_y", "sun_dir_cam_z")
     if all(k in record for k in keys):
         s = np.array([float(record[k]) for k in keys])
         if np.all(np.isfinite(s)) and np.linalg.norm(s) > 0:
+            s = s / np.linalg.norm(s)
+            up = _local_vertical_cam(record)
+            if up is not None:
+                elevation = float(np.arcsin(np.clip(s @ up, -1.0, 1.0)))
             try:
-                sun = sun_direction_in_image(s / np.linalg.norm(s), cam.fx, cam.fy, cx, cy)
+                sun = sun_direction_in_image(s, cam.fx, cam.fy, cx, cy)
             except InputError:
                 sun = None
     exposure = record.get("exposure_s")
     return DetectionMeta(sun_dir_px=sun, fx=cam.fx, fy=cam.fy, cx=cx, cy=cy,
-                         exposure_s=float(exposure) if exposure is not None else None)
+                         exposure_s=float(exposure) if exposure is not None else None,
+                         sun_elevation_rad=elevation)
+
+
+def _local_vertical_cam(record: dict[str, Any]) -> np.ndarray | None:
+    """Unit local vertical at the footprint centre in the camera frame (mid-exposure attitude),
+    or None when the record lacks ``q_mid_pf_from_cam_*`` or ``footprint_center_pf_m_*``."""
+    from scipy.spatial.transform import Rotation
+
+    try:
+        q = np.array([float(record[f"q_mid_pf_from_cam_{a}"]) for a in "xyzw"])
+        c = np.array([float(record[f"footprint_center_pf_m_{a}"]) for a in "xyz"])
+    except (KeyError, TypeError, ValueError):
+        return None
+    nq, nc = float(np.linalg.norm(q)), float(np.linalg.norm(c))
+    if not (np.all(np.isfinite(q)) and np.all(np.isfinite(c)) and nq > 0 and nc > 0):
+        return None
+    return Rotation.from_quat(q / nq).inv().apply(c / nc)
 
 
 def frame_truth(record: dict[str, Any]):
