@@ -264,6 +264,24 @@ class DetectorConfig(Section):
     image gradient) or ``pairs`` (orientation histogram of shade->lit object vectors). The sign
     is always chosen by the pairing statistics (the sign giving the cheaper, more numerous
     pairs)."""
+    sun_axis_max_disagreement_deg: float = Field(45.0, ge=0.0, le=90.0)
+    """With ``sun_axis_from = gradient``: where the gradient axis and the pairs axis differ by
+    more than this (modulo 180 deg), the pairs axis is used. An oblique view foreshortens the
+    relief along the view direction, which steepens its gradients there and pulls the
+    gradient axis towards the image's foreshortened axis (sw_viewing_angle5, 60 deg off nadir:
+    39-52 deg from the Sun direction; the pairs axis, from object displacements, 20-25 deg),
+    where a nadir frame's two axes agree. 45: on the tuning frames 5-9 of the nadir sweeps of
+    benchmarks/detect_sweep_frames.py (Sun 2-90 deg, orbit, read noise) no frame whose
+    gradient axis is within 10 deg of the Sun disagrees by more than 37 deg; the frames that
+    switch (13 of 165, all at Sun 66-90 deg) have both estimates poor. 90: never switch.
+
+    Held-out frames 0-4 (Sun estimated, strict DR / FDR, 90 -> 45): 60 deg off nadir 0.05 /
+    0.93 -> 0.34 / 0.58 (Sun given: 0.32 / 0.57), 45 deg unchanged (0.33 / 0.54: one frame's
+    sign is wrong, the axis right); nadir frames up to Sun 50 deg unchanged; mare Sun 58 /
+    66 deg 0.37 / 0.48 -> 0.35 / 0.50 and 0.24 / 0.61 -> 0.15 / 0.75, highlands 74 deg 0.11 /
+    0.83 -> 0.16 / 0.77; pooled over the 39 conditions 0.35 / 0.50 -> 0.36 / 0.49. (Taking,
+    where they disagree, whichever of the two axes pairs the objects better was better on
+    the held-out high-Sun frames but worse on the tuning ones, so it is not used.)"""
 
     @model_validator(mode="before")
     @classmethod

@@ -528,6 +528,12 @@ def gradient_sun_axis(img: np.ndarray) -> float:
     return 0.5 * math.atan2(k, j)
 
 
+def axis_difference_deg(a_rad: float, b_rad: float) -> float:
+    """Angle between two axes (directions modulo pi) [deg], in [0, 90]."""
+    d = abs(math.degrees(a_rad - b_rad)) % 180.0
+    return min(d, 180.0 - d)
+
+
 def pairs_sun_axis(shade: Objects, lit: Objects, cfg: DetectorConfig) -> float:
     """Sun direction [rad] from the orientation histogram of lit -> nearest-shade vectors.
 
@@ -1316,6 +1322,9 @@ class BaselineDetector:
             th = pairs_sun_axis(shade, lit, cfg)
         else:
             th = gradient_sun_axis(img)
+            th_pairs = pairs_sun_axis(shade, lit, cfg)
+            if axis_difference_deg(th, th_pairs) > cfg.sun_axis_max_disagreement_deg:
+                th = th_pairs  # the gradient axis of an oblique view leans to the foreshortened axis
         best = None
         for sgn in (1.0, -1.0):
             sun = sgn * np.array([math.cos(th), math.sin(th)])
