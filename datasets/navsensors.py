@@ -429,6 +429,13 @@ def _bisect(clearance, o, d, lo, hi, tol):
     return 0.5 * (lo + hi)
 
 
+def far_resolution_m(resolution_m: float, extent_m: float, region_m: float) -> float:
+    """Terrain cell [m] of a raycast group whose ground spans ``extent_m``: ``resolution_m``
+    within ``region_m``, growing with the span beyond it (``resolution_m extent_m / region_m``),
+    so that the group's crater region holds about as many craters as one of ``region_m``."""
+    return float(resolution_m) * max(1.0, float(extent_m) / float(region_m))
+
+
 def terrain_raycaster(world, resolution_m: float, *, region_m: float = 4000.0, **kwargs) -> Raycaster:
     """:func:`heightfield_raycaster` over ``world.height_at(lat, lon, resolution_m)`` (duck-typed
     lunarsim.terrain.World).
@@ -438,6 +445,13 @@ def terrain_raycaster(world, resolution_m: float, *, region_m: float = 4000.0, *
     the first ray's own extent); each group marches over one
     :meth:`~lunarsim.terrain.World.height_sampler` (the region's craters resolved once, not at
     every step of the march), which returns the same heights.
+
+    A group whose ground spans ``L > region_m`` (a ray near or above the horizon: an oblique
+    camera's body-fixed altimeter, marched out to ``max_range_m``) sees the terrain at the
+    coarser cell ``resolution_m L / region_m`` (:func:`far_resolution_m`): its region then
+    holds about as many craters as a ``region_m`` one at ``resolution_m``, instead of
+    (L / region_m)^2 as many (a 50 km track at 3.5 m: 21 s of crater resolution). Groups
+    within ``region_m`` (every ray that meets the ground within a few km) are unchanged.
     """
     radius_m = kwargs.get("radius_m", MOON.radius_m)
     reach = kwargs.get("max_range_m", math.inf)
@@ -463,7 +477,8 @@ def terrain_raycaster(world, resolution_m: float, *, region_m: float = 4000.0, *
                     break
                 lo, hi, stop = lo2, hi2, stop + 1
             lat, lon, _ = pf_to_latlon(ends[start:stop].reshape(-1, 3), radius_m=radius_m)
-            sampler = world.height_sampler(lat, lon, resolution_m, margin_m=0.25 * region_m)
+            res = far_resolution_m(resolution_m, float(np.max(hi - lo)), region_m)
+            sampler = world.height_sampler(lat, lon, res, margin_m=0.25 * region_m)
             out[start:stop] = heightfield_raycaster(sampler, **kwargs)(o[start:stop], d[start:stop])
             start = stop
         return out

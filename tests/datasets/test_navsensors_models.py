@@ -236,3 +236,37 @@ def test_terrain_raycaster_ranges_are_those_of_marching_height_at():
     want = heightfield_raycaster(lambda la, lo: world.height_at(la, lo, 8.0), tol_m=0.5)(o, d)
     np.testing.assert_allclose(got, want, rtol=0, atol=0.125)  # the march's bisection stops at tol / 4
     assert np.all((got > 700.0) & (got < 1000.0))
+
+
+def test_terrain_raycaster_sees_a_long_track_at_a_coarser_cell():
+    # a ray 20 deg below the horizon from 800 m meets the ground ~2.3 km away: its group spans
+    # far more than region_m (500 m), so its craters are resolved at res x span / region_m, and its
+    # range is that of marching height_at at that cell; a near ray keeps the given cell
+    from lunarsim.datasets.navsensors import far_resolution_m, terrain_raycaster
+    from lunarsim.frames import latlon_to_pf
+    from lunarsim.terrain import World
+
+    world = World({"relief": {"roughness_target": "relief"}, "maturity": {"enabled": False},
+                   "boulders": {"enabled": False}, "craters": {"d_min_m": 30.0}}, 5)
+    asked = []
+    sampler = world.height_sampler
+
+    def spy(lat, lon, res, **kw):
+        asked.append(res)
+        return sampler(lat, lon, res, **kw)
+
+    world.height_sampler = spy
+    ground = latlon_to_pf(np.zeros(1), np.zeros(1), 0.0, radius_m=R)[0]
+    up, north = ground / R, np.array([0.0, 0.0, 1.0])
+    dip = math.radians(20.0)
+    o = np.stack([ground + 800.0 * up, ground + 800.0 * up])
+    d = np.stack([-math.sin(dip) * up + math.cos(dip) * north, -up])
+    kw = dict(tol_m=0.5, max_slope_deg=30.0, max_range_m=30e3)
+    cast = terrain_raycaster(world, 8.0, region_m=500.0, **kw)
+    far, near = cast(o[:1], d[:1])[0], cast(o[1:], d[1:])[0]
+    assert len(asked) == 2 and asked[1] == 8.0
+    assert asked[0] > 30.0  # the track is ~2.2 km long: about 8 m x 4.4
+    want_far = heightfield_raycaster(lambda la, lo: world.height_at(la, lo, asked[0]), **kw)(o[:1], d[:1])[0]
+    assert far == pytest.approx(want_far, abs=0.125) and 2e3 < far < 2.8e3
+    assert 700.0 < near < 900.0
+    assert far_resolution_m(8.0, 1500.0, 2000.0) == 8.0 and far_resolution_m(8.0, 6000.0, 2000.0) == 24.0
