@@ -13,13 +13,19 @@ scene       the rest of ``Renderer.__init__`` (albedo map, BSDF, Mitsuba scene a
 render      ``Renderer.render`` (the frame and the auto-exposure metering render)
 sensor      ``Sensor.capture``
 labels      ``Renderer.ground_truth`` + ``Renderer.labels``
+static      ``SequenceProducer.produce_static`` (catalog, truth, IMU, star tracker and the
+            altimeter, whose terrain raycast is timed on its own as ``altimeter``)
 
 After one warm-up frame (drjit kernel cache) every angle runs ``--repeats`` times; the
 medians are printed with the ratio to the nadir frame (total, and without the plan, which a
 dataset builds once) and the load average before each run. ``--frames N``: instead, frames
 1..N of one plan through one producer (its terrain cache on, as ``lunarsim generate``), the
-mean time per frame (terrain built once per clipmap and reused).
-Run: ``.venv/bin/python benchmarks/bench_oblique.py [--angles 0,30,45,60] [--repeats 2] [--frames N]``.
+mean time per frame (terrain built once per clipmap and reused). ``--config PATH``: a
+scenario YAML instead of the demo (e.g. a sweep frame's resolved scenario, its
+``manifest.json`` "scenario" written as YAML), whose own image times are kept: frames
+0..count-1 are produced, as ``lunarsim generate`` does.
+Run: ``.venv/bin/python benchmarks/bench_oblique.py [--angles 0,30,45,60] [--repeats 2] [--frames N]
+[--config PATH]``.
 """
 
 from __future__ import annotations
@@ -66,7 +72,7 @@ class StageTimer:
 
 
 def instrument() -> StageTimer:
-    from lunarsim.datasets import sequence
+    from lunarsim.datasets import navsensors, sequence
     from lunarsim.render.renderer import Renderer
     from lunarsim.render.sensor import Sensor
     from lunarsim.terrain import clipmap, patch, world
@@ -82,22 +88,31 @@ def instrument() -> StageTimer:
     st.wrap(Renderer, "ground_truth", "labels")
     st.wrap(Renderer, "labels", "labels")
     st.wrap(sequence, "_build_plan", "plan")
+    st.wrap(sequence.SequenceProducer, "produce_static", "static", minus=("altimeter", "catalog", "terrain"))
+    st.wrap(navsensors.Altimeter, "measure", "altimeter")
     return st
 
 
-def one_frame(angle_deg: float, sets: list[str], st: StageTimer, frames: int = 1) -> dict[str, float]:
+def one_frame(angle_deg: float, sets: list[str], st: StageTimer, frames: int = 1,
+              config: Path | None = None) -> dict[str, float]:
     from lunarsim.config import load_scenario
     from lunarsim.datasets.cache import TerrainCache
     from lunarsim.datasets.sequence import SequenceProducer
 
-    scenario = load_scenario(DEMO, [f"trajectory.attitude.off_nadir_deg={angle_deg}", "trajectory.images.start_s=706",
-                                    f"trajectory.images.count={frames + 1}", *sets])
+    if config is None:
+        scenario = load_scenario(DEMO, [f"trajectory.attitude.off_nadir_deg={angle_deg}", "trajectory.images.start_s=706",
+                                        f"trajectory.images.count={frames + 1}", *sets])
+        first = 1
+    else:
+        scenario = load_scenario(config, [f"trajectory.attitude.off_nadir_deg={angle_deg}", *sets])
+        first, frames = 0, scenario.trajectory.images.count
     st.t.clear()
     t0 = time.perf_counter()
     prod = SequenceProducer(cache=TerrainCache(0 if frames == 1 else 2))
     ctx = prod.prepare(scenario)
-    for k in range(1, frames + 1):
+    for k in range(first, first + frames):
         out = prod.produce(ctx, scenario, k)
+    prod.produce_static(scenario, (first, first + frames))
     total = time.perf_counter() - t0
     r = {k: v / frames for k, v in st.t.items()}
     r["plan"] = st.t.get("plan", 0.0)
@@ -108,7 +123,7 @@ def one_frame(angle_deg: float, sets: list[str], st: StageTimer, frames: int = 1
     return r
 
 
-STAGES = ("plan", "terrain", "catalog", "meshing", "scene", "render", "sensor", "labels")
+STAGES = ("plan", "terrain", "catalog", "meshing", "scene", "render", "sensor", "labels", "static", "altimeter")
 
 
 def main() -> None:
@@ -117,20 +132,22 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=2)
     ap.add_argument("--frames", type=int, default=1, help="frames per run (mean per frame)")
     ap.add_argument("--set", action="append", default=[], help="extra scenario overrides")
+    ap.add_argument("--config", type=Path, default=None, help="scenario YAML instead of the demo (its image times kept)")
     args = ap.parse_args()
     from lunarsim.render import backend
 
     backend.init(threads=1)
     st = instrument()
     angles = [float(a) for a in args.angles.split(",")]
-    print(f"one demo frame (512^2, spp from the scenario), {os.cpu_count()} cores, drjit 1 thread")
-    one_frame(angles[0], args.set, st)  # warm-up: kernel cache
+    print(f"one {'demo' if args.config is None else args.config} frame (spp from the scenario), "
+          f"{os.cpu_count()} cores, drjit 1 thread")
+    one_frame(angles[0], args.set, st, config=args.config)  # warm-up: kernel cache
     med: dict[float, dict[str, float]] = {}
     for a in angles:
         runs = []
         for _ in range(args.repeats):
             load = os.getloadavg()[0]
-            runs.append(one_frame(a, args.set, st, args.frames))
+            runs.append(one_frame(a, args.set, st, args.frames, args.config))
             print(f"  {a:4.0f} deg: {runs[-1]['total']:6.2f} s (load {load:.2f})", flush=True)
         med[a] = {k: statistics.median(r.get(k, 0.0) for r in runs)
                   for k in (*STAGES, "total", "levels", "triangles", "patches")}
