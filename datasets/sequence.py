@@ -70,6 +70,7 @@ from scipy.spatial.transform import Rotation
 
 from lunarsim.errors import ConfigError
 from lunarsim.frames import SiteFrame, direction_from_elevation_azimuth
+from lunarsim.terrain.clipmap import VIEW_MARGIN_M
 
 from .cache import TerrainCache, tree_key
 from .producer import FrameOutput, catalog_table
@@ -81,8 +82,8 @@ _BORDER_SAMPLES = 9
 #: Image rays (per side of a grid over the image) the clipmap windows are fitted to.
 _GRID_SAMPLES = 17
 #: Ground beyond what a frame sees that its clipmap's coarsest level covers on every side [m]
-#: (terrain that may shade the view: 150 m of relief at 8.5 deg of Sun elevation).
-CLIPMAP_MARGIN_M = 1000.0
+#: (terrain that may shade the view: :data:`lunarsim.terrain.clipmap.VIEW_MARGIN_M`).
+CLIPMAP_MARGIN_M = VIEW_MARGIN_M
 #: Peak memory of a frame: this many bytes per pixel (sensor maps, render and ground-truth
 #: buffers, layers; measured: +312 MiB from 512^2 to 1024^2, all layers) on top of
 #: FRAME_BASE_BYTES (interpreter, renderer, terrain patch).

@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from lunarsim.errors import OutputError
+from lunarsim.errors import InputError, OutputError
 from lunarsim.frames import SiteFrame
 
 from .camera import Pose
@@ -102,8 +102,10 @@ def write_overlay(path: Path, image_u8: np.ndarray, table: dict[str, np.ndarray]
     _atomic(path, lambda tmp: fig.savefig(tmp, dpi=100, format="png"))
 
 
-def render_scenario(scenario: Any, out_dir: Path, *, frames: int = 1) -> dict:
+def render_scenario(scenario: Any, out_dir: Path, *, frames: int = 1, fit: str = "poses") -> dict:
     """Build the world patch around the view target, render ``frames`` frames, write files.
+    ``fit``: what a clipmap is fitted to (:func:`scenario_terrain`; "around" renders on the
+    terrain ``lunarsim serve`` builds).
 
     Returns a JSON-able summary (files, seeds, timings).
     """
@@ -117,7 +119,7 @@ def render_scenario(scenario: Any, out_dir: Path, *, frames: int = 1) -> dict:
     except OSError as e:
         raise OutputError(f"{out_dir}: cannot create the output directory ({e})") from None
     t0 = time.perf_counter()
-    world, poses, patch = scenario_terrain(scenario, frames=frames)
+    world, poses, patch = scenario_terrain(scenario, frames=frames, fit=fit)
     catalog = world.patch_catalog(patch)
     t_terrain = time.perf_counter() - t0
     renderer = Renderer(scenario, patch, catalog=catalog)
@@ -155,15 +157,20 @@ def render_scenario(scenario: Any, out_dir: Path, *, frames: int = 1) -> dict:
     }  # fmt: skip
 
 
-def scenario_terrain(scenario: Any, *, frames: int = 1) -> tuple[Any, list[Pose], Any]:
+def scenario_terrain(scenario: Any, *, frames: int = 1, fit: str = "poses") -> tuple[Any, list[Pose], Any]:
     """The world, the ``frames`` poses of ``camera.view`` and the terrain (patch or clipmap)
     that ``lunarsim render`` renders them on (also the terrain of ``lunarsim serve``).
 
     Poses are in the site frame of the terrain (origin on the reference sphere at the view
-    target, ENU axes); the first looks at the ground under the target.
+    target, ENU axes); the first looks at the ground under the target. ``fit``: what a
+    clipmap's windows are fitted to (:func:`_terrain`): ``"poses"`` the views of the poses
+    (``lunarsim render``), ``"around"`` every direction from the first pose's position
+    (``lunarsim serve``, whose clients turn the camera).
     """
     from lunarsim.terrain import World
 
+    if fit not in FITS:
+        raise InputError(f"fit = {fit!r}: expected one of {', '.join(FITS)}")
     view = scenario.camera.view
     rc = scenario.render
     tc = scenario.terrain
@@ -174,16 +181,27 @@ def scenario_terrain(scenario: Any, *, frames: int = 1) -> tuple[Any, list[Pose]
     horiz = np.array([math.sin(view.azimuth), math.cos(view.azimuth), 0.0])
     poses = [Pose.from_view(np.array([0.0, 0.0, ground]) + k * view.step_m * horiz, view.altitude_m,
                             view.off_nadir, view.azimuth) for k in range(frames)]  # fmt: skip
-    return world, poses, _terrain(world, (lat, lon), poses, scenario, site_height_m=ground)
+    return world, poses, _terrain(world, (lat, lon), poses, scenario, site_height_m=ground, fit=fit)
 
 
-def _terrain(world, center, poses, scenario, *, site_height_m: float = 0.0):
+#: What :func:`scenario_terrain` fits a clipmap's windows to.
+FITS = ("poses", "around")
+#: Rays per side of the grid over the image (or, ``fit="around"``, over elevation x azimuth)
+#: that a clipmap's windows are fitted to (as ``lunarsim generate``).
+GRID_SAMPLES = 17
+
+
+def _terrain(world, center, poses, scenario, *, site_height_m: float = 0.0, fit: str = "poses"):
     """The terrain of ``lunarsim render``: the patch ``render.patch_extent_m`` x
     ``render.patch_resolution_m`` around the target, or, when the views reach beyond it
-    (``render.terrain_lod``: auto) or always (clipmap), a clipmap of such patches with the
-    cell doubling per level out to the farthest ground the image border sees (to the
-    horizon and beyond it by terrain.clipmap.HORIZON_RELIEF_M of relief)."""
-    from lunarsim.terrain.clipmap import build_clipmap, view_reach
+    (``render.terrain_lod``: auto) or always (clipmap), a clipmap from that cell with windows
+    fitted to what the views see (:func:`lunarsim.terrain.clipmap.frustum_windows`, as
+    ``lunarsim generate``'s oblique frames: each level's cell at most
+    ``output.patches.resolution_factor`` x ``clipmap_cell_factor`` pixels where it is used,
+    the coarsest out to the horizon and beyond it by terrain.clipmap.HORIZON_RELIEF_M of
+    relief, plus terrain.clipmap.VIEW_MARGIN_M of ground that may shade the view; a level
+    at most ``output.patches.clipmap_cells`` (and ``max_cells``) a side)."""
+    from lunarsim.terrain.clipmap import VIEW_MARGIN_M, build_windowed, frustum_windows, view_reach
 
     from .camera import Camera
 
@@ -198,15 +216,42 @@ def _terrain(world, center, poses, scenario, *, site_height_m: float = 0.0):
     for pose in poses:
         pf_from_cam = pose.pf_from_cam(site)
         r, _ = view_reach(pose.position_pf(site), pf_from_cam.apply(rays_cam), site.origin_pf,
-                              world.radius_m + site_height_m)
+                          world.radius_m + site_height_m)
         reach = max(reach, r)
     if rc.terrain_lod == "auto" and reach <= 0.5 * extent:
         return world.patch(center, extent, res)
-    cells = max(8, 4 * math.ceil(extent / res / 4))
-    clip = build_clipmap(world, center, res, cells, 2.0 * reach)
-    log.info("terrain: clipmap of %d levels (%d cells at %.3g m doubling), reach %.0f m",
-             len(clip.levels), cells, res, reach)
+    pc = scenario.output.patches
+    cells = min(pc.clipmap_cells, 4 * ((pc.max_cells - 1) // 4))  # a level's side at most, as generate's
+    n = GRID_SAMPLES
+    if fit == "poses":
+        grid = cam.unproject(_grid_pixels(cam.width, cam.height, n))
+        positions = np.stack([pose.position_pf(site) for pose in poses])
+        dirs = np.stack([pose.pf_from_cam(site).apply(grid).reshape(n, n, 3) for pose in poses])
+    else:
+        positions = poses[0].position_pf(site)[None]
+        dirs = site.vector_to_pf(_all_directions_site(n, 2 * n).reshape(-1, 3)).reshape(1, n, 2 * n, 3)
+    windows, region = frustum_windows(positions, dirs, site.origin_pf, world.radius_m + site_height_m, res,
+                                      max(cam.fx, cam.fy), max_cell_px=pc.resolution_factor * pc.clipmap_cell_factor,
+                                      margin_m=VIEW_MARGIN_M, max_side_cells=cells,
+                                      cut="far" if fit == "poses" else "around")
+    clip = build_windowed(world, center, res, windows, region_site=region, region_margin_m=VIEW_MARGIN_M)
+    log.info("terrain: clipmap of %d levels fitted to the %s (from %.3g m doubling), reach %.0f m",
+             len(clip.levels), "views" if fit == "poses" else "views around the camera", res, reach)
     return clip
+
+
+def _grid_pixels(width: int, height: int, n: int) -> np.ndarray:
+    """An n x n grid of pixel positions over the image, its outer pixel edges included."""
+    u, v = np.meshgrid(np.linspace(-0.5, width - 0.5, n), np.linspace(-0.5, height - 0.5, n))
+    return np.column_stack([u.ravel(), v.ravel()])
+
+
+def _all_directions_site(n_elevation: int, n_azimuth: int) -> np.ndarray:
+    """(n_elevation, n_azimuth, 3) unit directions (site ENU) from straight down to 10 deg above
+    the horizontal, all the way round (the first and last azimuth columns coincide)."""
+    el = np.radians(np.linspace(-90.0, 10.0, n_elevation))[:, None]
+    az = np.linspace(0.0, 2.0 * math.pi, n_azimuth)[None, :]
+    return np.stack(np.broadcast_arrays(np.cos(el) * np.sin(az), np.cos(el) * np.cos(az), np.sin(el)), axis=-1)
 
 
 def _border_pixels(width: int, height: int, n: int = 17) -> np.ndarray:

@@ -1,9 +1,10 @@
 """What the server answers with: one scenario's terrain, renderer, sensor and ground truth.
 
 :class:`SceneService` is shared by every connection; :class:`View` is one connection's camera
-state (pose, field of view, Sun, frame counter). The terrain is built once, exactly as
+state (pose, field of view, Sun, frame counter). The terrain is built once, as
 ``lunarsim render`` builds it for the scenario's ``camera.view``
-(:func:`lunarsim.render.output.scenario_terrain`); renderers are built per (focal lengths,
+(:func:`lunarsim.render.output.scenario_terrain`) but, where it is a clipmap, fitted to every
+direction from the camera (``fit="around"``: clients turn it); renderers are built per (focal lengths,
 Sun) and cached. Mitsuba scenes are not thread-safe: every call that touches one holds
 :attr:`SceneService.lock`, so concurrent clients are served one render at a time.
 """
@@ -94,7 +95,7 @@ class SceneService:
         self.image_format = image_format
         self.lock = threading.RLock()
         t0 = time.perf_counter()
-        self.world, poses, self.patch = scenario_terrain(scenario)
+        self.world, poses, self.patch = scenario_terrain(scenario, fit="around")
         self.default_pose = poses[0]
         cam = scenario.camera
         self.width, self.height = int(cam.width_px), int(cam.height_px)

@@ -181,6 +181,10 @@ def check_windows(windows: list[Window]) -> None:
                              "(halved) with at least one cell on every side")
 
 
+#: Ground beyond what the views see that a fitted clipmap's coarsest level covers on every
+#: side [m] (terrain that may shade the view: 150 m of relief at 8.5 deg of Sun elevation).
+VIEW_MARGIN_M = 1000.0
+
 #: Relief above the site level assumed beyond the horizon [m]: terrain that high stays visible
 #: sqrt(2 R h) past the geometric horizon (500 m: 42 km on the Moon), so a clipmap reaching
 #: to the horizon reaches that much further.
@@ -242,7 +246,7 @@ def _sphere_hit(o: NDArray, d: NDArray, radius_m: float) -> tuple[NDArray, NDArr
 def frustum_windows(positions_pf: ArrayLike, dirs_pf: ArrayLike, center_pf: ArrayLike, radius_m: float,
                     resolution_m: float, focal_px: float, *, max_cell_px: float, relief_m: float = NEAR_RELIEF_M,
                     far_relief_m: float = HORIZON_RELIEF_M, pad_cells: int = 2, margin_m: float = 0.0,
-                    max_side_cells: int | None = None,
+                    max_side_cells: int | None = None, cut: str = "far",
                     max_levels: int = 24) -> tuple[list[Window], NDArray[np.float64] | None]:
     """Clipmap windows (finest first) fitted to what the cameras see, and the convex polygon
     (site east, north [m], counter-clockwise) of that ground (None when degenerate): a
@@ -257,8 +261,9 @@ def frustum_windows(positions_pf: ArrayLike, dirs_pf: ArrayLike, center_pf: Arra
     it: to the horizon and ``sqrt(2 R far_relief_m)`` beyond, as :func:`view_reach`) and
     ``margin_m`` more on every side (terrain shading the view). Every window has ``pad_cells``
     of its cells beyond what it must cover, holds the finer one (:func:`check_windows`), and,
-    but the coarsest, at most ``max_side_cells`` cells a side (cut on its side away from the
-    cameras: the next level covers the rest).
+    but the coarsest, at most ``max_side_cells`` cells a side (``cut``: "far" cuts it on its
+    side away from the cameras, "around" keeps the ``max_side_cells`` centred below them, for
+    views all round; the next level covers the rest).
 
     Parameters
     ----------
@@ -283,6 +288,8 @@ def frustum_windows(positions_pf: ArrayLike, dirs_pf: ArrayLike, center_pf: Arra
     res, f, mcp = float(resolution_m), float(focal_px), float(max_cell_px)
     if not (math.isfinite(mcp) and mcp > 0):
         raise InputError(f"max_cell_px = {max_cell_px!r}: expected a finite number > 0 px")
+    if cut not in ("far", "around"):
+        raise InputError(f"cut = {cut!r}: expected 'far' or 'around'")
     site = SiteFrame.at_pf(np.asarray(center_pf, dtype=np.float64))
     R = float(radius_m)
 
@@ -321,7 +328,7 @@ def frustum_windows(positions_pf: ArrayLike, dirs_pf: ArrayLike, center_pf: Arra
         top += 1
     while True:
         boxes, region = _boxes(top, near, crossings, coarse, xy, pos, res, f, mcp, R + relief_m, pad_cells,
-                               margin_m, max_side_cells)
+                               margin_m, max_side_cells, cut)
         i0, i1, j0, j1 = boxes[-1]
         if max_side_cells is None or max(i1 - i0, j1 - j0) <= 2 * max_side_cells or top >= max_levels - 1:
             break
@@ -348,7 +355,8 @@ def _hull(points: NDArray) -> NDArray[np.float64] | None:
     return np.ascontiguousarray(points[h.vertices], dtype=np.float64)
 
 
-def _boxes(top, near, crossings, coarse, xy, pos, res, f, mcp, radius_hi, pad_cells, margin_m, max_side_cells):
+def _boxes(top, near, crossings, coarse, xy, pos, res, f, mcp, radius_hi, pad_cells, margin_m, max_side_cells,
+           cut="far"):
     """Windows (before nesting) of levels 0..top and the region (see frustum_windows)."""
     boxes, region = [], None
     for k in range(top + 1):
@@ -379,8 +387,8 @@ def _boxes(top, near, crossings, coarse, xy, pos, res, f, mcp, radius_hi, pad_ce
         j1, i1 = (np.ceil(hi / r).astype(int) + pad_cells).tolist()
         if k < top and max_side_cells is not None:  # cut the far side (away from the cameras)
             cam = np.floor(xy(pos).mean(axis=0) / r).astype(int)
-            j0, j1 = _cut(j0, j1, int(cam[0]), int(max_side_cells))
-            i0, i1 = _cut(i0, i1, int(cam[1]), int(max_side_cells))
+            j0, j1 = _cut(j0, j1, int(cam[0]), int(max_side_cells), cut)
+            i0, i1 = _cut(i0, i1, int(cam[1]), int(max_side_cells), cut)
         boxes.append([i0, i1, j0, j1])
     return boxes, region
 
@@ -414,10 +422,14 @@ def _crossing_points(o: NDArray, dg: NDArray, tg: NDArray, t_k: float, radius_m:
     return xy(o + t_k * lo)
 
 
-def _cut(a: int, b: int, near: int, side: int) -> tuple[int, int]:
-    """Node range [a, b] cut to ``side`` cells, keeping the end nearer to ``near``."""
+def _cut(a: int, b: int, near: int, side: int, how: str = "far") -> tuple[int, int]:
+    """Node range [a, b] cut to ``side`` cells, keeping the end nearer to ``near`` ("far") or
+    the ``side`` cells centred on ``near``, within [a, b] ("around")."""
     if b - a <= side:
         return a, b
+    if how == "around":
+        lo = min(max(near - side // 2, a), b - side)
+        return lo, lo + side
     if abs(near - a) <= abs(b - near):
         return a, a + side
     return b - side, b

@@ -76,3 +76,68 @@ def test_oblique_and_near_horizon_views_see_terrain_to_the_horizon(tmp_path, cap
         assert seen[below].all(), f"{off_nadir} deg: {np.count_nonzero(below & ~seen)} pixels below the horizon see no terrain"
         if off_nadir == 84:
             assert (~seen[dip < -1.0]).all()  # the sky stays black
+
+
+def _cells_seen(terrain, position_site):
+    """Cell [m] of the finest clipmap level whose window holds each surface point (N, 3)."""
+    cell = np.full(len(position_site), np.nan)
+    for lv in reversed(terrain.levels):  # coarsest first: finer levels overwrite
+        x, y = position_site[:, 0], position_site[:, 1]
+        inside = (x >= lv.x_m[0]) & (x <= lv.x_m[-1]) & (y >= lv.y_m[0]) & (y <= lv.y_m[-1])
+        cell[inside] = lv.resolution_m
+    return cell
+
+
+def test_render_clipmap_is_fitted_to_the_view_cell_within_the_pixel_footprint():
+    """``lunarsim render`` at 80 deg (to the horizon): the clipmap's windows are fitted to the frustum as the
+    dataset's are (issue 11 item 7): wherever the terrain is coarser than the finest cell,
+    its cell is at most ~1.5 pixels at the slant range (centred squares of 60 cells, the old
+    build, gave 2.5-5 px), and the sky pixels see nothing."""
+    from lunarsim.config import load_scenario
+    from lunarsim.render.camera import Camera
+    from lunarsim.render.output import scenario_terrain
+    from lunarsim.render.renderer import Renderer
+
+    sets = ["seed=3", "render.spp=1", "camera.width_px=40", "camera.height_px=30", "camera.fov_deg=30",
+            "render.patch_extent_m=1200", "render.patch_resolution_m=20", "camera.view.altitude_m=900",
+            "camera.view.off_nadir_deg=80"]
+    sc = load_scenario(None, sets)
+    _, poses, terrain = scenario_terrain(sc)
+    assert len(terrain.levels) >= 2
+    gt = Renderer(sc, terrain).ground_truth(poses[0])
+    seen = np.isfinite(gt.range_m.ravel())
+    dip = _view_rays_depression_deg(sets, 40, 30).ravel()
+    assert seen[dip > 3.0].all() and not seen[dip < -1.0].any()
+    cell = _cells_seen(terrain, gt.position_site.reshape(-1, 3)[seen])
+    footprint = gt.range_m.ravel()[seen] / Camera.from_config(sc.camera).fx
+    coarse = cell > 20.0
+    assert coarse.sum() > 100  # much of the view is beyond the finest level
+    assert np.all(cell[coarse] <= 1.5 * 1.1 * footprint[coarse]), np.max(cell[coarse] / footprint[coarse])
+
+
+def test_serve_clipmap_holds_every_direction_from_the_camera():
+    """``lunarsim serve``'s clients turn the camera: its clipmap is fitted to every direction
+    from the scenario view's position (fit="around"), so a view turned 180 deg still sees
+    terrain in every pixel below the horizon."""
+    from scipy.spatial.transform import Rotation
+
+    from lunarsim.config import load_scenario
+    from lunarsim.render.camera import Camera, Pose
+    from lunarsim.render.output import scenario_terrain
+    from lunarsim.render.renderer import Renderer
+
+    sets = ["seed=3", "render.spp=1", "camera.width_px=40", "camera.height_px=30", "camera.fov_deg=30",
+            "render.patch_extent_m=1200", "render.patch_resolution_m=20", "camera.view.altitude_m=900",
+            "camera.view.off_nadir_deg=60"]
+    sc = load_scenario(None, sets)
+    _, poses, terrain = scenario_terrain(sc, fit="around")
+    turn = Rotation.from_euler("z", 180.0, degrees=True)
+    back = Pose(turn * poses[0].site_from_cam, poses[0].position_site)
+    gt = Renderer(sc, terrain).ground_truth(back)
+    seen = np.isfinite(gt.range_m.ravel())
+    cam = Camera.from_config(sc.camera)
+    _, d = cam.rays(cam.pixel_centers(), back)
+    dip = np.degrees(-np.arcsin(d[:, 2] / np.linalg.norm(d, axis=1)))
+    assert dip.max() > 3.0
+    assert seen[dip > 3.0].all(), f"{np.count_nonzero((dip > 3.0) & ~seen)} pixels below the horizon see no terrain"
+    assert not seen[dip < -1.0].any()

@@ -406,9 +406,10 @@ start -60 80 600 200 -45 -10
 
 def test_flight_file_matches_the_pipeline_byte_for_byte(server, scenario, tmp_path):
     """A flight file through the server equals Renderer + Sensor + ground truth run directly on
-    the terrain ``lunarsim render`` builds, frame for frame (the sensor's shot noise is seeded
-    by the frame index; read noise, dark current and fixed pattern are off). The range scale
-    is a power of two: GetRangeImage carries single-precision floats."""
+    the terrain the server builds (scenario_terrain, fit="around"), frame for frame (the
+    sensor's shot noise is seeded by the frame index; read noise, dark current and fixed
+    pattern are off). The range scale is a power of two: GetRangeImage carries
+    single-precision floats."""
     from lunarsim.datasets.trajio import read_pangu_flight
     from lunarsim.render.output import scenario_terrain
     from lunarsim.render.renderer import Renderer
@@ -416,7 +417,7 @@ def test_flight_file_matches_the_pipeline_byte_for_byte(server, scenario, tmp_pa
 
     lock = server.service.lock  # Mitsuba scenes are not used from two threads at once
     with lock:
-        _, _, patch = scenario_terrain(scenario)
+        _, _, patch = scenario_terrain(scenario, fit="around")  # the server's terrain
         renderer = Renderer(scenario, patch)
     sensor = Sensor.from_camera(scenario.camera, seed=scenario.seed)
     max_dn = scenario.camera.sensor.max_dn
@@ -438,14 +439,15 @@ def test_flight_file_matches_the_pipeline_byte_for_byte(server, scenario, tmp_pa
 
 def test_first_image_equals_lunarsim_render(server, scenario, tmp_path):
     """A fresh connection starts at the scenario's ``camera.view`` pose: its first image is
-    frame 0 of ``lunarsim render`` through the sensor, its range image that frame's range_m."""
+    frame 0 of ``lunarsim render`` (on the server's terrain, fitted to every direction from
+    the camera) through the sensor, its range image that frame's range_m."""
     import OpenEXR
 
     from lunarsim.render.output import render_scenario
     from lunarsim.render.sensor import Sensor
 
     with server.service.lock:  # Mitsuba scenes are not used from two threads at once
-        render_scenario(scenario, tmp_path)
+        render_scenario(scenario, tmp_path, fit="around")  # on the server's terrain
     with OpenEXR.File(str(tmp_path / "frame_0000.exr")) as f:
         ch = f.channels()
         radiance, range_m = ch["radiance"].pixels, ch["range_m"].pixels

@@ -269,3 +269,16 @@ def test_frustum_windows_stay_bounded_from_orbit():
     xy = site.from_pf(p / np.linalg.norm(p, axis=1, keepdims=True) * R)[:, :2]
     assert 0.5 * hit.size < hit.sum() < hit.size
     assert (_finest_level(windows, 64.0, xy) < len(windows)).all()
+
+
+def test_window_cut_far_keeps_the_camera_end_around_centres_on_it():
+    from lunarsim.terrain.clipmap import _cut
+
+    assert _cut(0, 100, 3, 20) == (0, 20) and _cut(0, 100, 97, 20) == (80, 100)
+    assert _cut(0, 100, 50, 20, "around") == (40, 60)  # "far" would keep one end: (0, 20)
+    assert _cut(0, 100, 5, 20, "around") == (0, 20) and _cut(0, 100, 99, 20, "around") == (80, 100)
+    assert _cut(0, 10, 50, 20, "around") == (0, 10)
+    with pytest.raises(InputError, match="cut"):
+        r = MOON.radius_m
+        frustum_windows(np.zeros((1, 3)) + [r + 1e3, 0, 0], -np.ones((1, 2, 2, 3)), [r, 0, 0], r, 1.0, 100.0,
+                        max_cell_px=1.5, cut="middle")
