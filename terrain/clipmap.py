@@ -144,20 +144,25 @@ def build_windowed(world, center: ArrayLike, resolution_m: float, windows: list[
                    region_site: ArrayLike | None = None, region_margin_m: float = 0.0) -> Clipmap:
     """A clipmap whose level k covers ``windows[k]`` of its lattice (cell ``resolution_m``
     2^k, one site frame at ``center``); each window holds the finer one with at least one of
-    its own cells on every side (:func:`check_windows`). ``region_site``, ``region_margin_m``:
+    its own cells on every side (:func:`check_windows`). The levels' craters are resolved
+    once for all of them (``World.patches``, where the world has it). ``region_site``, ``region_margin_m``:
     the ground the views see (:class:`Clipmap`; :func:`frustum_windows` returns it)."""
     res = float(resolution_m)
     if not (math.isfinite(res) and res > 0):
         raise InputError(f"resolution_m = {resolution_m!r}: expected a finite number > 0 m")
     check_windows(windows)
-    levels = []
+    grids = []
     for k, (i0, i1, j0, j1) in enumerate(windows):
         r = res * 2**k
         if (i0 + i1, j0 + j1, i1 - i0) == (0, 0, j1 - j0):  # a centred square
-            levels.append(world.patch(center, (j1 - j0) * r, r))
+            grids.append(((j1 - j0) * r, r, None))
         else:
-            levels.append(world.patch(center, ((j1 - j0) * r, (i1 - i0) * r), r,
-                                      offset_m=(0.5 * (j0 + j1) * r, 0.5 * (i0 + i1) * r)))
+            grids.append((((j1 - j0) * r, (i1 - i0) * r), r, (0.5 * (j0 + j1) * r, 0.5 * (i0 + i1) * r)))
+    if hasattr(world, "patches"):  # the levels' craters resolved once (World.patches)
+        levels = world.patches(center, grids)
+    else:
+        levels = [world.patch(center, ext, r) if off is None else world.patch(center, ext, r, offset_m=off)
+                  for ext, r, off in grids]
     region = None if region_site is None else np.asarray(region_site, dtype=np.float64).reshape(-1, 2)
     return Clipmap(levels, region, float(region_margin_m))
 

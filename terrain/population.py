@@ -146,6 +146,13 @@ class CraterSet:
     def __len__(self) -> int:
         return len(self.pop)
 
+    def take(self, idx: NDArray) -> CraterSet:
+        """The craters ``idx`` (in that order) with the values resolved for the whole set
+        (a crater's resolution does not depend on which others are taken with it)."""
+        idx = np.asarray(idx, dtype=np.int64)
+        return CraterSet(pop=self.pop.take(idx), morph=_sub_morph(self.morph, idx),
+                         **{f.name: getattr(self, f.name)[idx] for f in fields(self) if f.name not in ("pop", "morph")})
+
 
 def _axes(world_map, pop: Population) -> tuple[NDArray, NDArray, NDArray]:
     unit = world_map.unit_from_xy(pop.X, pop.Y)

@@ -403,9 +403,36 @@ class World:
         """:meth:`patch` of the crater layer alone (no relief, DEM or boulders)."""
         return self._build_patch(center, extent_m, resolution_m, relief=False)
 
-    def _build_patch(self, center, extent_m, resolution_m, *, relief: bool = True,
-                     population: Population | None = None, offset_m=None) -> HeightPatch:
-        """The patch (``relief=False``: the crater layer alone, without a catalog)."""
+    def patches(self, center: ArrayLike, levels: list[tuple[float | tuple[float, float], float,
+                                                           tuple[float, float] | None]]) -> list[HeightPatch]:
+        """:meth:`patch` of several grids of one site frame (``levels``: (extent_m,
+        resolution_m, offset_m) each, e.g. a clipmap's), their craters resolved once: the
+        union of the populations each grid stamps (sorted by id: a function of the grids
+        alone, whatever was asked before or on which worker) is resolved as one set and each
+        grid stamps its own craters from it. Heights equal the grids' own :meth:`patch` to
+        float rounding (a crater's overprinting is a property of the crater; only the frame
+        its arithmetic is done in differs)."""
+        self._ready()
+        grids = [self._grid(center, ext, res, off) for ext, res, off in levels]
+        if self.sfd is None:
+            return [self._build_patch(center, ext, res, offset_m=off) for ext, res, off in levels]
+        pops = []
+        for (site, x, y), (_, res, _) in zip(grids, levels, strict=True):
+            M = site.pf_from_site.as_matrix()
+            box = self._patch_box(lambda xs, ys, M=M, site=site: self.map.xy_from_site_grid(site.origin_pf, M, xs, ys),
+                                  x, y)
+            d_lod = max(self.config.craters.lod_min_cells * float(res), self.config.craters.d_min_m)
+            pops.append(self._lod_population(self.population(box, d_lod, self._d_max_stamped()), float(res)))
+        union = Population.concat(pops)
+        ids, first = np.unique(union.id, return_index=True)
+        union = union.take(first)
+        cs = self.resolve(union) if len(union) else None
+        return [self._build_patch(center, ext, res, offset_m=off,
+                                  resolved=None if cs is None else cs.take(np.searchsorted(ids, pop.id)))
+                for (ext, res, off), pop in zip(levels, pops, strict=True)]
+
+    def _grid(self, center, extent_m, resolution_m, offset_m=None) -> tuple[SiteFrame, NDArray, NDArray]:
+        """Site frame and node coordinates (x east, y north [m]) of a patch's grid."""
         _, _, nx, ny = self._check_patch_args(extent_m, resolution_m)
         res = float(resolution_m)
         lat, lon = self._center(center)
@@ -418,6 +445,16 @@ class World:
                 raise InputError(f"offset_m = {offset_m!r}: expected finite (east, north) metres within an "
                                  f"eighth of a circumference ({0.25 * np.pi * self.radius_m:.4g} m)")
             x, y = x + off[0], y + off[1]
+        return site, x, y
+
+    def _build_patch(self, center, extent_m, resolution_m, *, relief: bool = True,
+                     population: Population | None = None, offset_m=None,
+                     resolved: CraterSet | None = None) -> HeightPatch:
+        """The patch (``relief=False``: the crater layer alone, without a catalog);
+        ``resolved``: the craters it stamps, already resolved (:meth:`patches`)."""
+        res = float(resolution_m)
+        site, x, y = self._grid(center, extent_m, resolution_m, offset_m)
+        ny, nx = y.size, x.size
         xy_of = SiteGridMap(self.map, site.origin_pf, site.pf_from_site.as_matrix())
         h = self.relief.on_grid(xy_of, x, y, res, self._dem_res()) if relief else np.zeros((ny, nx))
         if self.dem is not None and relief:
@@ -427,7 +464,8 @@ class World:
         ids, ncr, cat, albedo = np.zeros(0, np.int64), 0, CraterCatalog.empty(), None
         d_lod = max(self.config.craters.lod_min_cells * res, self.config.craters.d_min_m)
         if self.sfd is not None:
-            ids, cat, albedo = self._stamp_patch(h, zs, site, x, y, res, d_lod, catalog=relief, population=population)
+            ids, cat, albedo = self._stamp_patch(h, zs, site, x, y, res, d_lod, catalog=relief, population=population,
+                                                 resolved=resolved)
             ncr = ids.size
         nb = 0
         if self.config.boulders.enabled and relief:
@@ -503,21 +541,25 @@ class World:
                                         coefficients=coefficients)
         return sel, P, I, rows
 
-    def _stamp_patch(self, h, zs, site, x, y, res, d_lod, *, catalog: bool = True, population=None):
+    def _stamp_patch(self, h, zs, site, x, y, res, d_lod, *, catalog: bool = True, population=None,
+                     resolved: CraterSet | None = None):
         """Stamp the craters into h; returns (sorted ids, patch catalog, maturity albedo or None)."""
         M = site.pf_from_site.as_matrix()
 
         def xy_of(xs, ys):
             return self.map.xy_from_site_grid(site.origin_pf, M, xs, ys)
 
-        if population is None:
-            pop = self.population(self._patch_box(xy_of, x, y), d_lod, self._d_max_stamped())
+        if resolved is not None:
+            cs = resolved
         else:
-            pop = population.take(np.nonzero(population.d >= d_lod)[0])
-        pop = self._lod_population(pop, res)
-        if len(pop) == 0:
+            if population is None:
+                pop = self.population(self._patch_box(xy_of, x, y), d_lod, self._d_max_stamped())
+            else:
+                pop = population.take(np.nonzero(population.d >= d_lod)[0])
+            pop = self._lod_population(pop, res)
+            cs = self.resolve(pop) if len(pop) else None
+        if cs is None or len(cs) == 0:
             return np.zeros(0, np.int64), CraterCatalog.empty(), None
-        cs = self.resolve(pop)
         coef = popm.ellipse_coefficients(cs, np.arange(len(cs)), site, self.radius_m)
         c = coef[2]
         reach = cs.a * morph.WINDOW_MAX * 1.01 + 2 * res

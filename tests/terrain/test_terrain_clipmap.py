@@ -282,3 +282,38 @@ def test_window_cut_far_keeps_the_camera_end_around_centres_on_it():
         r = MOON.radius_m
         frustum_windows(np.zeros((1, 3)) + [r + 1e3, 0, 0], -np.ones((1, 2, 2, 3)), [r, 0, 0], r, 1.0, 100.0,
                         max_cell_px=1.5, cut="middle")
+
+
+def test_shared_crater_resolution_gives_the_per_level_heights_whatever_came_before():
+    # World.patches resolves the union of the levels' craters once: each level's heights,
+    # crater ids and catalog equal its own World.patch to float rounding, and its bytes do
+    # not depend on what the world (a worker) built before
+    from lunarsim.terrain import World
+
+    cfg = {"relief": {"roughness_target": "relief"}, "maturity": {"enabled": False},
+           "boulders": {"enabled": False}, "craters": {"d_min_m": 4.0}}
+    center = (math.radians(10.0), math.radians(20.0))
+    windows = [(-20, 44, -24, 24), (-12, 30, -14, 14), (-8, 18, -8, 8)]
+    world = World(cfg, 7)
+    resolved = []
+    resolve = world.resolve
+    world.resolve = lambda pop: resolved.append(len(pop)) or resolve(pop)
+    fresh = build_windowed(world, center, 2.0, windows)
+    assert len(resolved) == 1  # once for the three levels (per level: 3 times)
+    busy = World(cfg, 7)
+    busy.patch(center, 900.0, 3.0)  # another frame's patch first (another worker's history)
+    busy.patch((center[0] + 1e-3, center[1]), 500.0, 1.0)
+    again = build_windowed(busy, center, 2.0, windows)
+    single, diffs = World(cfg, 7), []
+    for k, (i0, i1, j0, j1) in enumerate(windows):
+        r = 2.0 * 2**k
+        own = single.patch(center, ((j1 - j0) * r, (i1 - i0) * r), r, offset_m=(0.5 * (j0 + j1) * r, 0.5 * (i0 + i1) * r))
+        lv = fresh.levels[k]
+        assert lv.heights.tobytes() == again.levels[k].heights.tobytes()
+        np.testing.assert_array_equal(lv.crater_ids, own.crater_ids)
+        assert lv.lod["craters"] == own.lod["craters"] > 50
+        np.testing.assert_allclose(lv.heights, own.heights, rtol=0, atol=1e-3)  # float32 heights [m]
+        diffs.append(float(np.max(np.abs(lv.heights - own.heights))))
+        np.testing.assert_array_equal(lv.catalog.id, own.catalog.id)
+        np.testing.assert_allclose(lv.catalog.depth_m, own.catalog.depth_m, rtol=1e-9, atol=1e-9)
+    print("max |shared - per level| [m]:", diffs)
