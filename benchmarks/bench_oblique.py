@@ -6,7 +6,8 @@ terrain cache, so the terrain, mesh and scene are built for every run. The per-s
 come from timers wrapped around the library's functions:
 
 plan        frame plan (trajectory, footprints, patch schedule)
-terrain     ``World.patch`` of every level (heights, craters, albedo)
+terrain     ``World.patch`` of every level, or ``World.patches`` of a clipmap's (heights,
+            craters, albedo)
 catalog     ``World.patch_catalog`` (the craters the terrain shows)
 meshing     ``HeightPatch.to_mesh`` / the clipmap's one mesh
 scene       the rest of ``Renderer.__init__`` (albedo map, BSDF, Mitsuba scene and BVH)
@@ -79,6 +80,8 @@ def instrument() -> StageTimer:
 
     st = StageTimer()
     st.wrap(world.World, "patch", "terrain")
+    if hasattr(world.World, "patches"):  # a clipmap's levels, their craters resolved once
+        st.wrap(world.World, "patches", "terrain")
     st.wrap(world.World, "patch_catalog", "catalog")
     st.wrap(patch.HeightPatch, "to_mesh", "meshing")
     st.wrap(clipmap.Clipmap, "to_mesh", "meshing")
