@@ -11,12 +11,14 @@ midpoints. A shared vertex takes the finer level's height and albedo. The crater
 the union of the levels' (the finest level's row for a crater several levels stamp).
 
 :func:`build_clipmap` makes centred squares (``n`` cells, each level twice as wide, out to a
-reach: ``lunarsim render``); :func:`frustum_windows` fits the windows to what a camera sees,
-each level only where its cell is needed (at most ``max_cell_px`` pixels at the slant range
-of the ground), and a convex region of that ground outside which the mesh keeps no
-triangle (``lunarsim generate``'s oblique frames). Seen from the camera, the cell size then
-grows with distance about as the pixel footprint does, so a view to the horizon costs a few
-windows instead of one patch fine enough everywhere.
+reach); :func:`frustum_windows` fits the windows to what a camera sees, each level only
+where its cell is needed (at most ``max_cell_px`` pixels at the slant range of the ground),
+and a convex region of that ground outside which the mesh keeps no triangle (``lunarsim
+generate``'s oblique frames and ``lunarsim render``'s; ``lunarsim serve`` fits them to every
+direction from its camera). Seen from the camera, the cell size then grows with distance
+about as the pixel footprint does, so a view to the horizon costs a few windows instead of
+one patch fine enough everywhere. :func:`build_windowed` resolves the levels' craters once
+(``World.patches``).
 """
 
 from __future__ import annotations
