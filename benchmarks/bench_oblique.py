@@ -27,6 +27,13 @@ scenario YAML instead of the demo (e.g. a sweep frame's resolved scenario, its
 0..count-1 are produced, as ``lunarsim generate`` does.
 Run: ``.venv/bin/python benchmarks/bench_oblique.py [--angles 0,30,45,60] [--repeats 2] [--frames N]
 [--config PATH]``.
+
+Measured 2026-12-22 (2 cores shared, load 5-7; one run each, back to back), the viewing-angle
+sweep's frame at t = 726.06 s (1.35-1.55 km, spp 1, layers and labels), ``--config`` its
+resolved scenario: before (the altimeter's horizontal ray marched 50 km over craters down to
+7 m, per-level crater resolution) 0/45/60 deg 11.5 / 47.6 / 21.8 s wall (altimeter 3.7 /
+36.4 / 11.8 s); after 13.7 / 12.5 / 14.2 s (0.92x / 1.04x). ``lunarsim generate`` of the same
+frames, CPU (user + sys): before 15.9 / 41.4 / 26.5 s, after 17.0 / 16.7 / 19.3 s.
 """
 
 from __future__ import annotations
