@@ -11,12 +11,14 @@ midpoints. A shared vertex takes the finer level's height and albedo. The crater
 the union of the levels' (the finest level's row for a crater several levels stamp).
 
 :func:`build_clipmap` makes centred squares (``n`` cells, each level twice as wide, out to a
-reach: ``lunarsim render``); :func:`frustum_windows` fits the windows to what a camera sees,
-each level only where its cell is needed (at most ``max_cell_px`` pixels at the slant range
-of the ground), and a convex region of that ground outside which the mesh keeps no
-triangle (``lunarsim generate``'s oblique frames). Seen from the camera, the cell size then
-grows with distance about as the pixel footprint does, so a view to the horizon costs a few
-windows instead of one patch fine enough everywhere.
+reach); :func:`frustum_windows` fits the windows to what a camera sees, each level only
+where its cell is needed (at most ``max_cell_px`` pixels at the slant range of the ground),
+and a convex region of that ground outside which the mesh keeps no triangle (``lunarsim
+generate``'s oblique frames and ``lunarsim render``'s; ``lunarsim serve`` fits them to every
+direction from its camera). Seen from the camera, the cell size then grows with distance
+about as the pixel footprint does, so a view to the horizon costs a few windows instead of
+one patch fine enough everywhere. :func:`build_windowed` resolves the levels' craters once
+(``World.patches``).
 """
 
 from __future__ import annotations
@@ -144,20 +146,25 @@ def build_windowed(world, center: ArrayLike, resolution_m: float, windows: list[
                    region_site: ArrayLike | None = None, region_margin_m: float = 0.0) -> Clipmap:
     """A clipmap whose level k covers ``windows[k]`` of its lattice (cell ``resolution_m``
     2^k, one site frame at ``center``); each window holds the finer one with at least one of
-    its own cells on every side (:func:`check_windows`). ``region_site``, ``region_margin_m``:
+    its own cells on every side (:func:`check_windows`). The levels' craters are resolved
+    once for all of them (``World.patches``, where the world has it). ``region_site``, ``region_margin_m``:
     the ground the views see (:class:`Clipmap`; :func:`frustum_windows` returns it)."""
     res = float(resolution_m)
     if not (math.isfinite(res) and res > 0):
         raise InputError(f"resolution_m = {resolution_m!r}: expected a finite number > 0 m")
     check_windows(windows)
-    levels = []
+    grids = []
     for k, (i0, i1, j0, j1) in enumerate(windows):
         r = res * 2**k
         if (i0 + i1, j0 + j1, i1 - i0) == (0, 0, j1 - j0):  # a centred square
-            levels.append(world.patch(center, (j1 - j0) * r, r))
+            grids.append(((j1 - j0) * r, r, None))
         else:
-            levels.append(world.patch(center, ((j1 - j0) * r, (i1 - i0) * r), r,
-                                      offset_m=(0.5 * (j0 + j1) * r, 0.5 * (i0 + i1) * r)))
+            grids.append((((j1 - j0) * r, (i1 - i0) * r), r, (0.5 * (j0 + j1) * r, 0.5 * (i0 + i1) * r)))
+    if hasattr(world, "patches"):  # the levels' craters resolved once (World.patches)
+        levels = world.patches(center, grids)
+    else:
+        levels = [world.patch(center, ext, r) if off is None else world.patch(center, ext, r, offset_m=off)
+                  for ext, r, off in grids]
     region = None if region_site is None else np.asarray(region_site, dtype=np.float64).reshape(-1, 2)
     return Clipmap(levels, region, float(region_margin_m))
 
@@ -180,6 +187,10 @@ def check_windows(windows: list[Window]) -> None:
             raise InputError(f"windows[{k}] = {tuple(w)!r}: expected it to hold windows[{k - 1}] = {tuple(f)!r} "
                              "(halved) with at least one cell on every side")
 
+
+#: Ground beyond what the views see that a fitted clipmap's coarsest level covers on every
+#: side [m] (terrain that may shade the view: 150 m of relief at 8.5 deg of Sun elevation).
+VIEW_MARGIN_M = 1000.0
 
 #: Relief above the site level assumed beyond the horizon [m]: terrain that high stays visible
 #: sqrt(2 R h) past the geometric horizon (500 m: 42 km on the Moon), so a clipmap reaching
@@ -242,7 +253,7 @@ def _sphere_hit(o: NDArray, d: NDArray, radius_m: float) -> tuple[NDArray, NDArr
 def frustum_windows(positions_pf: ArrayLike, dirs_pf: ArrayLike, center_pf: ArrayLike, radius_m: float,
                     resolution_m: float, focal_px: float, *, max_cell_px: float, relief_m: float = NEAR_RELIEF_M,
                     far_relief_m: float = HORIZON_RELIEF_M, pad_cells: int = 2, margin_m: float = 0.0,
-                    max_side_cells: int | None = None,
+                    max_side_cells: int | None = None, cut: str = "far",
                     max_levels: int = 24) -> tuple[list[Window], NDArray[np.float64] | None]:
     """Clipmap windows (finest first) fitted to what the cameras see, and the convex polygon
     (site east, north [m], counter-clockwise) of that ground (None when degenerate): a
@@ -257,8 +268,9 @@ def frustum_windows(positions_pf: ArrayLike, dirs_pf: ArrayLike, center_pf: Arra
     it: to the horizon and ``sqrt(2 R far_relief_m)`` beyond, as :func:`view_reach`) and
     ``margin_m`` more on every side (terrain shading the view). Every window has ``pad_cells``
     of its cells beyond what it must cover, holds the finer one (:func:`check_windows`), and,
-    but the coarsest, at most ``max_side_cells`` cells a side (cut on its side away from the
-    cameras: the next level covers the rest).
+    but the coarsest, at most ``max_side_cells`` cells a side (``cut``: "far" cuts it on its
+    side away from the cameras, "around" keeps the ``max_side_cells`` centred below them, for
+    views all round; the next level covers the rest).
 
     Parameters
     ----------
@@ -283,6 +295,8 @@ def frustum_windows(positions_pf: ArrayLike, dirs_pf: ArrayLike, center_pf: Arra
     res, f, mcp = float(resolution_m), float(focal_px), float(max_cell_px)
     if not (math.isfinite(mcp) and mcp > 0):
         raise InputError(f"max_cell_px = {max_cell_px!r}: expected a finite number > 0 px")
+    if cut not in ("far", "around"):
+        raise InputError(f"cut = {cut!r}: expected 'far' or 'around'")
     site = SiteFrame.at_pf(np.asarray(center_pf, dtype=np.float64))
     R = float(radius_m)
 
@@ -321,7 +335,7 @@ def frustum_windows(positions_pf: ArrayLike, dirs_pf: ArrayLike, center_pf: Arra
         top += 1
     while True:
         boxes, region = _boxes(top, near, crossings, coarse, xy, pos, res, f, mcp, R + relief_m, pad_cells,
-                               margin_m, max_side_cells)
+                               margin_m, max_side_cells, cut)
         i0, i1, j0, j1 = boxes[-1]
         if max_side_cells is None or max(i1 - i0, j1 - j0) <= 2 * max_side_cells or top >= max_levels - 1:
             break
@@ -348,7 +362,8 @@ def _hull(points: NDArray) -> NDArray[np.float64] | None:
     return np.ascontiguousarray(points[h.vertices], dtype=np.float64)
 
 
-def _boxes(top, near, crossings, coarse, xy, pos, res, f, mcp, radius_hi, pad_cells, margin_m, max_side_cells):
+def _boxes(top, near, crossings, coarse, xy, pos, res, f, mcp, radius_hi, pad_cells, margin_m, max_side_cells,
+           cut="far"):
     """Windows (before nesting) of levels 0..top and the region (see frustum_windows)."""
     boxes, region = [], None
     for k in range(top + 1):
@@ -379,8 +394,8 @@ def _boxes(top, near, crossings, coarse, xy, pos, res, f, mcp, radius_hi, pad_ce
         j1, i1 = (np.ceil(hi / r).astype(int) + pad_cells).tolist()
         if k < top and max_side_cells is not None:  # cut the far side (away from the cameras)
             cam = np.floor(xy(pos).mean(axis=0) / r).astype(int)
-            j0, j1 = _cut(j0, j1, int(cam[0]), int(max_side_cells))
-            i0, i1 = _cut(i0, i1, int(cam[1]), int(max_side_cells))
+            j0, j1 = _cut(j0, j1, int(cam[0]), int(max_side_cells), cut)
+            i0, i1 = _cut(i0, i1, int(cam[1]), int(max_side_cells), cut)
         boxes.append([i0, i1, j0, j1])
     return boxes, region
 
@@ -414,10 +429,14 @@ def _crossing_points(o: NDArray, dg: NDArray, tg: NDArray, t_k: float, radius_m:
     return xy(o + t_k * lo)
 
 
-def _cut(a: int, b: int, near: int, side: int) -> tuple[int, int]:
-    """Node range [a, b] cut to ``side`` cells, keeping the end nearer to ``near``."""
+def _cut(a: int, b: int, near: int, side: int, how: str = "far") -> tuple[int, int]:
+    """Node range [a, b] cut to ``side`` cells, keeping the end nearer to ``near`` ("far") or
+    the ``side`` cells centred on ``near``, within [a, b] ("around")."""
     if b - a <= side:
         return a, b
+    if how == "around":
+        lo = min(max(near - side // 2, a), b - side)
+        return lo, lo + side
     if abs(near - a) <= abs(b - near):
         return a, a + side
     return b - side, b
