@@ -93,7 +93,7 @@ from .imu_propagation import (
     quat_mul,
     quat_retract,
 )
-from .kernels import propagate_covariance
+from .kernels import crater_los_batch, propagate_covariance, sparse_update
 from .measurements import (
     AltimeterMeasurement,
     CraterLosMeasurement,
@@ -404,8 +404,11 @@ class NavigationFilter:
             self._total_bias = jm
         self.decay, q_x = lay.gauss_markov(imu_config)
         self._corr_key, self._corr = None, None  # (I + E)^-1 of the current xi
-        #: covariance step by the compiled kernel (False: the numpy reference, discrete_transition)
+        #: compiled kernels for the covariance step, the generic update and the tight crater batch
+        #: (:mod:`lunarsim.nav.kernels`); False: the numpy reference (discrete_transition, _los_batch)
         self.compiled = True
+        self._gate_arr = np.zeros(0)
+        self._c_cb = None if camera is None else np.ascontiguousarray(camera.body_from_cam_matrix.T)
         self.qc = np.r_[self.densities, q_x]
         self.q_x = q_x
         self.nc = nc = 15 + lay.n
@@ -587,6 +590,16 @@ class NavigationFilter:
             hc = h[:, cols]
         else:
             hc = h
+        if self.compiled:  # kernels.sparse_update: the same update in one compiled call
+            status, nis, cov, dx = sparse_update(
+                p, np.asarray(cols, np.int64), np.ascontiguousarray(hc, dtype=float),
+                np.ascontiguousarray(rm, dtype=float), np.ascontiguousarray(r, dtype=float), gate,
+                -1 if consider is None else consider)
+            if status:
+                return False, (math.nan if status == 2 else nis)
+            self.state.cov = cov
+            self.state.inject(dx)
+            return True, nis
         ph = p[:, cols] @ hc.T
         sm = hc @ ph[cols] + rm
         try:
@@ -698,6 +711,23 @@ class NavigationFilter:
                     self._log(m, "crater", model, "saturated", n_obs=int(len(keep)), n_used=0)
                     return
 
+        if self.compiled:  # the same update in one compiled call (kernels.crater_los_batch)
+            used = self._crater_compiled(m, model, lm_i, uv_meas, b_safe if repeated else b_px2, sig_l2,
+                                         k_obs if repeated else np.ones(len(lm_i)), repeated)
+        else:
+            used = self._los_batch(m, "crater", model, self._crater_predict(lm_i, uv_meas, sig_px2, sig_l2, repeated,
+                                                                            b_safe if repeated else None,
+                                                                            k_obs if repeated else None))
+        if used is not None and self.cfg.crater_map_tie == "repeated":
+            cnt = s.tie_count
+            for i in ids[used]:
+                if i >= 0:
+                    cnt[int(i)] = cnt.get(int(i), 0) + 1
+
+    def _crater_predict(self, lm_i, uv_meas, sig_px2, sig_l2, repeated, b_safe, k_obs):
+        """The crater prediction of :meth:`_los_batch` (the numpy reference path)."""
+        cam = self.camera
+
         def predict(q, p, _feat):
             uv_hat, jth, jp, jl, z = los_model(q, p, lm_i, cam)
             a = sig_l2 * (jl @ jl.transpose(0, 2, 1))
@@ -707,12 +737,35 @@ class NavigationFilter:
                 rn = sig_px2 + a
             return uv_meas - uv_hat, jth, jp, rn, z, None, None
 
-        used = self._los_batch(m, "crater", model, predict)
-        if used is not None and self.cfg.crater_map_tie == "repeated":
-            cnt = s.tie_count
-            for i in ids[used]:
-                if i >= 0:
-                    cnt[int(i)] = cnt.get(int(i), 0) + 1
+        return predict
+
+    def _gate_table(self, dof_max: int) -> NDArray:
+        """chi-square gates (dof_max + 1,) by dof (index 0 unused), grown and kept."""
+        g = self._gate_arr
+        if len(g) <= dof_max:
+            g = self._gate_arr = np.array([math.nan] + [self.gates(d) for d in range(1, 2 * dof_max + 1)])
+        return g
+
+    def _crater_compiled(self, m, model, lm_i, uv_meas, b_px2, sig_l2, k_obs, repeated):
+        """:meth:`_los_batch` of the crater prediction as :func:`lunarsim.nav.kernels.crater_los_batch`."""
+        s, cam, c = self.state, self.camera, self.cfg
+        n_obs = len(lm_i)
+        consider = self.nc if s.feat_ids and s.feat_consider else -1
+        status, nis, k, n_out, use, cov, dx = crater_los_batch(
+            s.cov, s.q, s.p, np.ascontiguousarray(lm_i), np.ascontiguousarray(uv_meas), self._c_cb, cam.fx, cam.fy,
+            cam.cx, cam.cy, np.ascontiguousarray(b_px2, dtype=float), np.ascontiguousarray(sig_l2.reshape(-1)),
+            np.ascontiguousarray(k_obs, dtype=float), bool(repeated), self._gate_table(2 * n_obs), c.los_iterations,
+            c.los_convergence, consider, _MIN_SNOOP)
+        if status == 0:
+            self._log(m, "crater", model, "gated", 2 * n_obs, math.nan, n_obs=n_obs, n_used=0)
+            return None
+        ok = status == 1
+        if ok:
+            s.cov = cov
+            s.inject(dx)
+        self._log(m, "crater", model, "accepted" if ok else "gated", 2 * k, nis, n_obs=n_obs, n_used=k if ok else 0,
+                  n_outliers=n_out)
+        return use if ok else None
 
     @staticmethod
     def _stack(a, idx, rn, n):
@@ -1176,7 +1229,7 @@ def _check_measurements(measurements, t0: float, t1: float, camera) -> None:
 def run_filter(
     init: InitialState, imu: ImuBlock, measurements: Sequence, *, config: FilterConfig, imu_config,
     camera=None, raycast=None, phase_at: Callable[[float], str] | None = None, j2: bool = False,
-    body: Body = MOON, record_times: NDArray | None = None,
+    body: Body = MOON, record_times: NDArray | None = None, compiled: bool = True,
 ) -> FilterResult:
     """Run the error-state EKF over an IMU block and measurement records.
 
@@ -1204,6 +1257,9 @@ def run_filter(
     body : Body
     record_times : (M,) float, optional
         Output times (default: every ``propagation_dt_s`` from ``init.t``, and the last IMU time).
+    compiled : bool
+        Compiled kernels (default) or the numpy reference path (:attr:`NavigationFilter.compiled`;
+        the same results to rounding).
 
     Returns
     -------
@@ -1222,6 +1278,7 @@ def run_filter(
     t_last = float(np.asarray(imu.t)[-1])
     _check_measurements(measurements, float(init.t), t_last, camera)
     f = NavigationFilter(init, imu, config, imu_config, camera, raycast, phase_at, j2, body, record_times)
+    f.compiled = bool(compiled)
     order = sorted(range(len(measurements)), key=lambda i: (available_at(measurements[i]), i))
     if any(available_at(m) > m.t + _T_EPS for m in measurements):
         f.enable_history()

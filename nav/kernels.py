@@ -413,3 +413,452 @@ def propagate_covariance(cov, nc, r_ib, omega_b, f_b, grad, big_t, qc, inv_tau_g
             for j in range(nc, n):
                 out[i, j] = 0.5 * (cov[i, j] + cov[j, i])
     return out
+
+
+@numba.njit(**_JIT)
+def _inv_into(a, out):  # pragma: no cover - compiled
+    """``out = a^-1`` (m, m) by Gauss-Jordan elimination with partial pivoting (LAPACK's
+    getrf pivoting rule); False (out undefined) for an exactly singular matrix, where
+    ``np.linalg.inv`` raises."""
+    m = a.shape[0]
+    w = a.copy()
+    for i in range(m):
+        for j in range(m):
+            out[i, j] = 1.0 if i == j else 0.0
+    for c in range(m):
+        piv = c
+        best = abs(w[c, c])
+        for r in range(c + 1, m):
+            v = abs(w[r, c])
+            if v > best:
+                best, piv = v, r
+        if best == 0.0 or not math.isfinite(best):
+            return False
+        if piv != c:
+            for j in range(m):
+                w[c, j], w[piv, j] = w[piv, j], w[c, j]
+                out[c, j], out[piv, j] = out[piv, j], out[c, j]
+        d = 1.0 / w[c, c]
+        for j in range(m):
+            w[c, j] *= d
+            out[c, j] *= d
+        for r in range(m):
+            if r != c:
+                f = w[r, c]
+                if f != 0.0:
+                    for j in range(m):
+                        w[r, j] -= f * w[c, j]
+                        out[r, j] -= f * out[c, j]
+    return True
+
+
+@numba.njit(**_JIT)
+def _joseph_posterior(p, k, ph, s):  # pragma: no cover - compiled
+    """:func:`lunarsim.nav.ekf._posterior`: ``P - A - A' + K S K'`` (A = K (P H')'),
+    symmetrised; p (n, n), k and ph (n, m), s (m, m)."""
+    n, m = k.shape
+    ks = k @ s
+    post = np.empty((n, n))
+    for i in range(n):
+        for j in range(n):
+            a_ij = 0.0
+            a_ji = 0.0
+            b = 0.0
+            for l in range(m):
+                a_ij += k[i, l] * ph[j, l]
+                a_ji += k[j, l] * ph[i, l]
+                b += ks[i, l] * k[j, l]
+            post[i, j] = p[i, j] - a_ij - a_ji + b
+    out = np.empty((n, n))
+    for i in range(n):
+        for j in range(n):
+            out[i, j] = 0.5 * (post[i, j] + post[j, i])
+    return out
+
+
+@numba.njit(**_JIT)
+def sparse_update(cov, cols, hc, rm, r, gate, consider):  # pragma: no cover - compiled
+    """One Joseph-form Kalman update whose Jacobian is non-zero only on the columns ``cols``
+    (:meth:`lunarsim.nav.ekf.NavigationFilter._update`, one compiled call).
+
+    Parameters
+    ----------
+    cov : (n, n) prior covariance; cols : (c,) int64 columns of ``hc`` (m, c) in the state.
+    rm : (m, m) noise covariance; r : (m,) innovation; gate : NIS threshold.
+    consider : first consider state (Schmidt: gain rows from it on are zero), -1: none.
+
+    Returns
+    -------
+    status : 0 accepted, 1 gated (NIS outside [0, gate]), 2 singular innovation covariance.
+    nis : float (NaN when singular).
+    cov_post : (n, n) posterior (the prior itself unless accepted).
+    dx : (n,) correction (zeros unless accepted).
+    """
+    n = cov.shape[0]
+    m, c = hc.shape
+    ph = np.zeros((n, m))
+    for i in range(n):
+        for l in range(m):
+            a = 0.0
+            for j in range(c):
+                a += cov[i, cols[j]] * hc[l, j]
+            ph[i, l] = a
+    sm = np.empty((m, m))
+    for l1 in range(m):
+        for l2 in range(m):
+            a = 0.0
+            for j in range(c):
+                a += hc[l1, j] * ph[cols[j], l2]
+            sm[l1, l2] = a + rm[l1, l2]
+    s_inv = np.empty((m, m))
+    dx = np.zeros(n)
+    if not _inv_into(sm, s_inv):
+        return 2, np.nan, cov, dx
+    w = s_inv.T @ r  # r' S^-1
+    nis = 0.0
+    for l in range(m):
+        nis += w[l] * r[l]
+    if not (0.0 <= nis <= gate):
+        return 1, nis, cov, dx
+    k = ph @ s_inv
+    if consider >= 0:
+        k[consider:] = 0.0
+    dx = k @ r
+    return 0, nis, _joseph_posterior(cov, k, ph, sm), dx
+
+
+@numba.njit(**_JIT)
+def _los_predict(q, p, lm_i, uv_meas, c_cb, fx, fy, cx, cy, b_px2, sig_l2, k_obs, repeated, res, a6, rn, z):  # pragma: no cover
+    """Crater line-of-sight prediction of every point (:func:`lunarsim.nav.updates.los_model`
+    and the noise of :meth:`lunarsim.nav.ekf.NavigationFilter._apply_crater`): fills
+    ``res`` (N, 2) = measured - predicted pixels, ``a6`` (N, 2, 6) = [d uv / d dtheta,
+    d uv / d dp], ``rn`` (N, 2, 2) the noise (white pixel + landmark, or
+    :func:`lunarsim.nav.updates.repeated_tie_noise` when ``repeated``), ``z`` (N,) depth."""
+    x, y, zq, wq = q[0], q[1], q[2], q[3]
+    r = np.empty((3, 3))
+    r[0, 0], r[0, 1], r[0, 2] = 1 - 2 * (y * y + zq * zq), 2 * (x * y - wq * zq), 2 * (x * zq + wq * y)
+    r[1, 0], r[1, 1], r[1, 2] = 2 * (x * y + wq * zq), 1 - 2 * (x * x + zq * zq), 2 * (y * zq - wq * x)
+    r[2, 0], r[2, 1], r[2, 2] = 2 * (x * zq - wq * y), 2 * (y * zq + wq * x), 1 - 2 * (x * x + y * y)
+    # m = C R' (d x_c / d L)
+    m = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            a = 0.0
+            for k in range(3):
+                a += c_cb[i, k] * r[j, k]
+            m[i, j] = a
+    xb = np.empty(3)
+    xc = np.empty(3)
+    jp = np.zeros((2, 3))
+    sk = np.empty((3, 3))
+    cs = np.empty((2, 3))
+    jl = np.empty((2, 3))
+    for n in range(lm_i.shape[0]):
+        d0, d1, d2 = lm_i[n, 0] - p[0], lm_i[n, 1] - p[1], lm_i[n, 2] - p[2]
+        for j in range(3):
+            xb[j] = d0 * r[0, j] + d1 * r[1, j] + d2 * r[2, j]
+        for i in range(3):
+            xc[i] = xb[0] * c_cb[i, 0] + xb[1] * c_cb[i, 1] + xb[2] * c_cb[i, 2]
+        zz = xc[2]
+        zs = 1e-9 if abs(zz) < 1e-9 else zz
+        z[n] = zz
+        res[n, 0] = uv_meas[n, 0] - (fx * xc[0] / zs + cx)
+        res[n, 1] = uv_meas[n, 1] - (fy * xc[1] / zs + cy)
+        jp[0, 0] = fx / zs
+        jp[0, 2] = -fx * xc[0] / zs**2
+        jp[1, 1] = fy / zs
+        jp[1, 2] = -fy * xc[1] / zs**2
+        # skew(x_b)
+        sk[0, 0], sk[0, 1], sk[0, 2] = 0.0, -xb[2], xb[1]
+        sk[1, 0], sk[1, 1], sk[1, 2] = xb[2], 0.0, -xb[0]
+        sk[2, 0], sk[2, 1], sk[2, 2] = -xb[1], xb[0], 0.0
+        for i in range(2):
+            for j in range(3):
+                a = 0.0
+                b = 0.0
+                for k in range(3):
+                    a += jp[i, k] * m[k, j]
+                    b += jp[i, k] * c_cb[k, j]
+                jl[i, j] = a
+                cs[i, j] = b
+        for i in range(2):
+            for j in range(3):
+                a = 0.0
+                for k in range(3):
+                    a += cs[i, k] * sk[k, j]
+                a6[n, i, j] = a
+                a6[n, i, 3 + j] = -jl[i, j]
+        s2 = sig_l2[n]
+        a00 = s2 * (jl[0, 0] * jl[0, 0] + jl[0, 1] * jl[0, 1] + jl[0, 2] * jl[0, 2])
+        a01 = s2 * (jl[0, 0] * jl[1, 0] + jl[0, 1] * jl[1, 1] + jl[0, 2] * jl[1, 2])
+        a11 = s2 * (jl[1, 0] * jl[1, 0] + jl[1, 1] * jl[1, 1] + jl[1, 2] * jl[1, 2])
+        b = b_px2[n]
+        if repeated:
+            kk = k_obs[n]
+            f = kk * (kk - 1.0) / b
+            g = 2.0 * kk - 1.0
+            rn[n, 0, 0] = f * (a00 * a00 + a01 * a01) + g * a00 + b
+            rn[n, 0, 1] = f * (a00 * a01 + a01 * a11) + g * a01
+            rn[n, 1, 0] = f * (a01 * a00 + a11 * a01) + g * a01
+            rn[n, 1, 1] = f * (a01 * a01 + a11 * a11) + g * a11 + b
+        else:
+            rn[n, 0, 0] = b + a00
+            rn[n, 0, 1] = a01
+            rn[n, 1, 0] = a01
+            rn[n, 1, 1] = b + a11
+
+
+@numba.njit(**_JIT)
+def _los_linearise(cov, a6, rn, res, sel, h, rm, ph, sm, r_lin):  # pragma: no cover - compiled
+    """Batch of the points ``sel`` (K,): H (2K, 6) on the pose columns, block-diagonal R,
+    P H' (n, 2K), S = H P H' + R and the stacked residuals (2K,)."""
+    n = cov.shape[0]
+    k2 = 2 * sel.size
+    for u in range(sel.size):
+        j = sel[u]
+        for i in range(2):
+            for c in range(6):
+                h[2 * u + i, c] = a6[j, i, c]
+            r_lin[2 * u + i] = res[j, i]
+    for i in range(k2):
+        for l in range(k2):
+            rm[i, l] = 0.0
+    for u in range(sel.size):
+        j = sel[u]
+        for i in range(2):
+            for l in range(2):
+                rm[2 * u + i, 2 * u + l] = rn[j, i, l]
+    for i in range(n):
+        for l in range(k2):
+            a = 0.0
+            for c in range(6):
+                a += cov[i, c] * h[l, c]
+            ph[i, l] = a
+    for i in range(k2):
+        for l in range(k2):
+            a = 0.0
+            for c in range(6):
+                a += h[i, c] * ph[c, l]
+            sm[i, l] = a + rm[i, l]
+
+
+@numba.njit(**_JIT)
+def _quat_retract(q, d):  # pragma: no cover - compiled
+    """:func:`lunarsim.nav.imu_propagation.quat_retract`."""
+    x, y, z = d[0], d[1], d[2]
+    ang = math.sqrt(x * x + y * y + z * z)
+    k = 0.5 - ang * ang / 48.0 if ang < 1e-6 else math.sin(0.5 * ang) / ang
+    x1, y1, z1, w1 = k * x, k * y, k * z, math.cos(0.5 * ang)
+    x0, y0, z0, w0 = q[0], q[1], q[2], q[3]
+    xo = w0 * x1 + x0 * w1 + y0 * z1 - z0 * y1
+    yo = w0 * y1 - x0 * z1 + y0 * w1 + z0 * x1
+    zo = w0 * z1 + x0 * y1 - y0 * x1 + z0 * w1
+    wo = w0 * w1 - x0 * x1 - y0 * y1 - z0 * z1
+    nq = 1.0 / math.sqrt(xo * xo + yo * yo + zo * zo + wo * wo)
+    out = np.empty(4)
+    out[0], out[1], out[2], out[3] = xo * nq, yo * nq, zo * nq, wo * nq
+    return out
+
+
+@numba.njit(**_JIT)
+def crater_los_batch(cov, q, p, lm_i, uv_meas, c_cb, fx, fy, cx, cy, b_px2, sig_l2, k_obs, repeated, gates,
+                     iterations, tol, consider, min_snoop):  # pragma: no cover - compiled
+    """The tight crater update of one image in one compiled call
+    (:meth:`lunarsim.nav.ekf.NavigationFilter._los_batch` with the crater prediction of
+    ``_apply_crater``; the numpy path is the reference): per-point 2-dof gating, data
+    snooping, the iterated (Gauss-Newton) batch on the pose columns 0:6, the batch gate and the
+    Joseph posterior.
+
+    Parameters
+    ----------
+    cov : (n, n) prior covariance; q (4,), p (3,) nominal attitude and position (inertial).
+    lm_i, uv_meas : (N, 3) inertial landmarks [m], (N, 2) measured pixels.
+    c_cb : (3, 3) cam_from_body; fx, fy, cx, cy : intrinsics [px].
+    b_px2, sig_l2, k_obs : (N,) white pixel variance, landmark variance [m^2], observation count.
+    repeated : bool, ``crater_map_tie = "repeated"`` noise.
+    gates : (2N + 1,) chi-square thresholds by dof (index = dof).
+    iterations, tol : ``los_iterations``, ``los_convergence``; consider : first consider state or -1.
+    min_snoop : snooping stops at this many points.
+
+    Returns
+    -------
+    status : 0 no point passed its gate, 1 batch accepted, 2 batch gated.
+    nis : batch NIS (NaN if not computed); k : points in the batch; n_out : snooped out.
+    use : (N,) bool points of the batch; cov_post (n, n) (the prior unless accepted); dx (n,).
+    """
+    n = cov.shape[0]
+    nn = lm_i.shape[0]
+    res = np.empty((nn, 2))
+    a6 = np.empty((nn, 2, 6))
+    rn = np.empty((nn, 2, 2))
+    z = np.empty(nn)
+    _los_predict(q, p, lm_i, uv_meas, c_cb, fx, fy, cx, cy, b_px2, sig_l2, k_obs, repeated, res, a6, rn, z)
+    use = np.zeros(nn, np.bool_)
+    dx = np.zeros(n)
+    # per-point gate on the pose block
+    kk = 0
+    for j in range(nn):
+        s = np.empty((2, 2))
+        for i in range(2):
+            for l in range(2):
+                acc = 0.0
+                for c1 in range(6):
+                    t = 0.0
+                    for c2 in range(6):
+                        t += cov[c1, c2] * a6[j, l, c2]
+                    acc += a6[j, i, c1] * t
+                s[i, l] = acc + rn[j, i, l]
+        det = s[0, 0] * s[1, 1] - s[0, 1] * s[1, 0]
+        r0, r1 = res[j, 0], res[j, 1]
+        nis1 = (s[1, 1] * r0 * r0 - 2 * s[0, 1] * r0 * r1 + s[0, 0] * r1 * r1) / det
+        if z[j] > 0 and det > 0 and nis1 <= gates[2]:
+            use[j] = True
+            kk += 1
+    if kk == 0:
+        return 0, np.nan, 0, 0, use, cov, dx
+    sel = np.flatnonzero(use)
+    k2 = 2 * kk
+    h = np.empty((k2, 6))
+    rm = np.empty((k2, k2))
+    ph = np.empty((n, k2))
+    sm = np.empty((k2, k2))
+    r_lin = np.empty(k2)
+    _los_linearise(cov, a6, rn, res, sel, h, rm, ph, sm, r_lin)
+    # data snooping (NavigationFilter._snoop) on the block-diagonal R
+    keep = np.ones(kk, np.bool_)
+    have_inv = False
+    s_inv = np.empty((k2, k2))
+    nk = kk
+    while nk > min_snoop:
+        rows = np.empty(2 * nk, np.int64)
+        c = 0
+        for u in range(kk):
+            if keep[u]:
+                rows[c], rows[c + 1] = 2 * u, 2 * u + 1
+                c += 2
+        ssub = np.empty((2 * nk, 2 * nk))
+        for i in range(2 * nk):
+            for l in range(2 * nk):
+                ssub[i, l] = sm[rows[i], rows[l]]
+        si = np.empty((2 * nk, 2 * nk))
+        if not _inv_into(ssub, si):
+            have_inv = False
+            break
+        wr = np.empty(2 * nk)
+        nis_b = 0.0
+        for i in range(2 * nk):
+            acc = 0.0
+            for l in range(2 * nk):
+                acc += si[i, l] * r_lin[rows[l]]
+            wr[i] = acc
+            nis_b += r_lin[rows[i]] * acc
+        if nis_b <= gates[2 * nk]:
+            have_inv = True
+            s_inv = si
+            break
+        best, worst = -np.inf, -1
+        for u in range(nk):  # e_j = R_j w_j, C_jj = R_j (S^-1)_jj R_j
+            i0 = rows[2 * u]
+            r00, r01, r10, r11 = rm[i0, i0], rm[i0, i0 + 1], rm[i0 + 1, i0], rm[i0 + 1, i0 + 1]
+            e0 = r00 * wr[2 * u] + r01 * wr[2 * u + 1]
+            e1 = r10 * wr[2 * u] + r11 * wr[2 * u + 1]
+            s00, s01, s10, s11 = si[2 * u, 2 * u], si[2 * u, 2 * u + 1], si[2 * u + 1, 2 * u], si[2 * u + 1, 2 * u + 1]
+            t00, t01 = r00 * s00 + r01 * s10, r00 * s01 + r01 * s11
+            t10, t11 = r10 * s00 + r11 * s10, r10 * s01 + r11 * s11
+            c00, c01 = t00 * r00 + t01 * r10, t00 * r01 + t01 * r11
+            c10, c11 = t10 * r00 + t11 * r10, t10 * r01 + t11 * r11
+            dc = c00 * c11 - c01 * c10
+            wj = (c11 * e0 * e0 - (c01 + c10) * e0 * e1 + c00 * e1 * e1) / dc
+            if wj > best:
+                best, worst = wj, u
+        if worst < 0:  # NaN statistics: stop as numpy's argmax would pick the first
+            worst = 0
+        c = 0
+        for u in range(kk):
+            if keep[u]:
+                if c == worst:
+                    keep[u] = False
+                    break
+                c += 1
+        nk -= 1
+        have_inv = False
+    n_out = kk - nk
+    if n_out:
+        sel2 = np.empty(nk, np.int64)
+        c = 0
+        for u in range(kk):
+            if keep[u]:
+                sel2[c] = sel[u]
+                c += 1
+            else:
+                use[sel[u]] = False
+        sel = sel2
+        k2 = 2 * nk
+        h = np.empty((k2, 6))
+        rm = np.empty((k2, k2))
+        ph = np.empty((n, k2))
+        sm = np.empty((k2, k2))
+        r_lin = np.empty(k2)
+        _los_linearise(cov, a6, rn, res, sel, h, rm, ph, sm, r_lin)
+    kk = nk
+    sig = np.empty(n)
+    for i in range(n):
+        sig[i] = math.sqrt(max(cov[i, i], 1e-300))
+    have_dx = False
+    nis = np.nan
+    gain = np.empty((n, k2))
+    last_ph = ph
+    last_sm = sm
+    for it in range(iterations):
+        if not have_inv:
+            s_inv = np.empty((k2, k2))
+            if not _inv_into(sm, s_inv):
+                break
+        w = s_inv @ r_lin
+        nis = 0.0
+        for i in range(k2):
+            nis += r_lin[i] * w[i]
+        gain = ph @ s_inv
+        if consider >= 0:
+            gain[consider:] = 0.0
+            dx_new = gain @ r_lin
+        else:
+            dx_new = ph @ w
+        last_ph, last_sm = ph, sm
+        done = False
+        if have_dx:
+            mx = 0.0
+            for i in range(n):
+                v = abs(dx_new[i] - dx[i]) / sig[i]
+                if v > mx or v != v:
+                    mx = v
+            done = mx <= tol
+        dx = dx_new
+        have_dx = True
+        if done or it == iterations - 1:
+            break
+        q_i = _quat_retract(q, dx[0:3])
+        p_i = p + dx[3:6]
+        _los_predict(q_i, p_i, lm_i, uv_meas, c_cb, fx, fy, cx, cy, b_px2, sig_l2, k_obs, repeated, res, a6, rn, z)
+        behind = False
+        for u in range(sel.size):
+            if z[sel[u]] <= 0:
+                behind = True
+        if behind:
+            break
+        h = np.empty((k2, 6))
+        rm = np.empty((k2, k2))
+        ph = np.empty((n, k2))
+        sm = np.empty((k2, k2))
+        r_lin = np.empty(k2)
+        _los_linearise(cov, a6, rn, res, sel, h, rm, ph, sm, r_lin)
+        for i in range(k2):
+            acc = 0.0
+            for c in range(6):
+                acc += h[i, c] * dx[c]
+            r_lin[i] += acc
+        have_inv = False
+    ok = have_dx and 0.0 <= nis <= gates[2 * kk]
+    if not ok:
+        return 2, nis, kk, n_out, use, cov, np.zeros(n) if not have_dx else dx
+    return 1, nis, kk, n_out, use, _joseph_posterior(cov, gain, last_ph, last_sm), dx
