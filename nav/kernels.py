@@ -477,6 +477,82 @@ def _joseph_posterior(p, k, ph, s):  # pragma: no cover - compiled
 
 
 @numba.njit(**_JIT)
+def _lu_solve(a, b):  # pragma: no cover - compiled
+    """``a^-1 b`` (m, k) by Gaussian elimination with partial pivoting (a (m, m) and b (m, k)
+    are left unchanged); ok False for an exactly singular ``a`` (where ``np.linalg.inv`` raises)."""
+    m = a.shape[0]
+    kk = b.shape[1]
+    w = a.copy()
+    x = b.copy()
+    for c in range(m):
+        piv = c
+        best = abs(w[c, c])
+        for r in range(c + 1, m):
+            v = abs(w[r, c])
+            if v > best:
+                best, piv = v, r
+        if best == 0.0 or not math.isfinite(best):
+            return False, x
+        if piv != c:
+            for j in range(c, m):
+                w[c, j], w[piv, j] = w[piv, j], w[c, j]
+            for j in range(kk):
+                x[c, j], x[piv, j] = x[piv, j], x[c, j]
+        d = 1.0 / w[c, c]
+        for r in range(c + 1, m):
+            f = w[r, c] * d
+            if f != 0.0:
+                for j in range(c + 1, m):
+                    w[r, j] -= f * w[c, j]
+                for j in range(kk):
+                    x[r, j] -= f * x[c, j]
+    for c in range(m - 1, -1, -1):
+        d = 1.0 / w[c, c]
+        for j in range(kk):
+            acc = x[c, j]
+            for l in range(c + 1, m):
+                acc -= w[c, l] * x[l, j]
+            x[c, j] = acc * d
+    return True, x
+
+
+@numba.njit(**_JIT)
+def _joseph_lowrank(p, left, right, ma, mb):  # pragma: no cover - compiled
+    """The Joseph posterior ``P - A - A' + K S K'`` (:func:`lunarsim.nav.ekf._posterior`) of a
+    Jacobian H (m, n) that is non-zero only on c columns, with ``P_c = P[:, cols]`` (n, c) and
+    ``G = S^-1 H_c`` (m, c): K = ``left`` G' with ``left`` = P_c (consider rows zeroed), so
+    ``A = left (G' H_c) right'`` (``right`` = P_c, ``ma = G' H_c``) and ``K S K' = left (G' S G)
+    left'`` (``mb``): n^2 c work instead of n^2 m. Symmetrised."""
+    n, c = left.shape
+    ta = left @ ma
+    tb = left @ mb
+    post = np.empty((n, n))
+    for i in range(n):
+        for j in range(n):
+            a_ij = 0.0
+            a_ji = 0.0
+            b = 0.0
+            for u in range(c):
+                a_ij += ta[i, u] * right[j, u]
+                a_ji += ta[j, u] * right[i, u]
+                b += tb[i, u] * left[j, u]
+            post[i, j] = p[i, j] - a_ij - a_ji + b
+    out = np.empty((n, n))
+    for i in range(n):
+        for j in range(n):
+            out[i, j] = 0.5 * (post[i, j] + post[j, i])
+    return out
+
+
+@numba.njit(**_JIT)
+def _lowrank_terms(h, g, sm):  # pragma: no cover - compiled
+    """(G' H, G' S G) (c, c) of H (m, c), G = S^-1 H (m, c) and S (m, m)."""
+    ma = g.T @ h
+    mb = g.T @ (sm @ g)
+    return ma, mb
+
+
+@numba.njit(**_JIT)
 def sparse_update(cov, cols, hc, rm, r, gate, consider):  # pragma: no cover - compiled
     """One Joseph-form Kalman update whose Jacobian is non-zero only on the columns ``cols``
     (:meth:`lunarsim.nav.ekf.NavigationFilter._update`, one compiled call).
@@ -496,35 +572,46 @@ def sparse_update(cov, cols, hc, rm, r, gate, consider):  # pragma: no cover - c
     """
     n = cov.shape[0]
     m, c = hc.shape
-    ph = np.zeros((n, m))
-    for i in range(n):
+    phc = np.empty((c, m))  # the rows cols of P H'
+    for i in range(c):
         for l in range(m):
             a = 0.0
             for j in range(c):
-                a += cov[i, cols[j]] * hc[l, j]
-            ph[i, l] = a
+                a += cov[cols[i], cols[j]] * hc[l, j]
+            phc[i, l] = a
     sm = np.empty((m, m))
     for l1 in range(m):
         for l2 in range(m):
             a = 0.0
             for j in range(c):
-                a += hc[l1, j] * ph[cols[j], l2]
+                a += hc[l1, j] * phc[j, l2]
             sm[l1, l2] = a + rm[l1, l2]
-    s_inv = np.empty((m, m))
     dx = np.zeros(n)
-    if not _inv_into(sm, s_inv):
+    rhs = np.empty((m, c + 1))
+    for l in range(m):
+        rhs[l, 0] = r[l]
+        for j in range(c):
+            rhs[l, 1 + j] = hc[l, j]
+    ok, sol = _lu_solve(sm, rhs)  # [S^-1 r, G = S^-1 H_c]
+    if not ok:
         return 2, np.nan, cov, dx
-    w = s_inv.T @ r  # r' S^-1
     nis = 0.0
     for l in range(m):
-        nis += w[l] * r[l]
+        nis += r[l] * sol[l, 0]
     if not (0.0 <= nis <= gate):
         return 1, nis, cov, dx
-    k = ph @ s_inv
+    right = np.empty((n, c))
+    for i in range(n):
+        for j in range(c):
+            right[i, j] = cov[i, cols[j]]
+    left = right.copy()
     if consider >= 0:
-        k[consider:] = 0.0
-    dx = k @ r
-    return 0, nis, _joseph_posterior(cov, k, ph, sm), dx
+        left[consider:] = 0.0
+    g = np.ascontiguousarray(sol[:, 1:])
+    hw = hc.T @ np.ascontiguousarray(sol[:, 0])  # H_c' S^-1 r
+    dx = left @ hw  # K r
+    ma, mb = _lowrank_terms(hc, g, sm)
+    return 0, nis, _joseph_lowrank(cov, left, right, ma, mb), dx
 
 
 @numba.njit(**_JIT)
@@ -726,8 +813,6 @@ def crater_los_batch(cov, q, p, lm_i, uv_meas, c_cb, fx, fy, cx, cy, b_px2, sig_
     _los_linearise(cov, a6, rn, res, sel, h, rm, ph, sm, r_lin)
     # data snooping (NavigationFilter._snoop) on the block-diagonal R
     keep = np.ones(kk, np.bool_)
-    have_inv = False
-    s_inv = np.empty((k2, k2))
     nk = kk
     while nk > min_snoop:
         rows = np.empty(2 * nk, np.int64)
@@ -737,25 +822,23 @@ def crater_los_batch(cov, q, p, lm_i, uv_meas, c_cb, fx, fy, cx, cy, b_px2, sig_
                 rows[c], rows[c + 1] = 2 * u, 2 * u + 1
                 c += 2
         ssub = np.empty((2 * nk, 2 * nk))
+        rsub = np.empty((2 * nk, 1))
         for i in range(2 * nk):
+            rsub[i, 0] = r_lin[rows[i]]
             for l in range(2 * nk):
                 ssub[i, l] = sm[rows[i], rows[l]]
-        si = np.empty((2 * nk, 2 * nk))
-        if not _inv_into(ssub, si):
-            have_inv = False
+        ok, wr2 = _lu_solve(ssub, rsub)
+        if not ok:
             break
-        wr = np.empty(2 * nk)
         nis_b = 0.0
         for i in range(2 * nk):
-            acc = 0.0
-            for l in range(2 * nk):
-                acc += si[i, l] * r_lin[rows[l]]
-            wr[i] = acc
-            nis_b += r_lin[rows[i]] * acc
+            nis_b += rsub[i, 0] * wr2[i, 0]
         if nis_b <= gates[2 * nk]:
-            have_inv = True
-            s_inv = si
             break
+        si = np.empty((2 * nk, 2 * nk))
+        if not _inv_into(ssub, si):
+            break
+        wr = wr2[:, 0]
         best, worst = -np.inf, -1
         for u in range(nk):  # e_j = R_j w_j, C_jj = R_j (S^-1)_jj R_j
             i0 = rows[2 * u]
@@ -771,7 +854,7 @@ def crater_los_batch(cov, q, p, lm_i, uv_meas, c_cb, fx, fy, cx, cy, b_px2, sig_
             wj = (c11 * e0 * e0 - (c01 + c10) * e0 * e1 + c00 * e1 * e1) / dc
             if wj > best:
                 best, worst = wj, u
-        if worst < 0:  # NaN statistics: stop as numpy's argmax would pick the first
+        if worst < 0:  # NaN statistics: numpy's argmax would pick the first
             worst = 0
         c = 0
         for u in range(kk):
@@ -781,7 +864,6 @@ def crater_los_batch(cov, q, p, lm_i, uv_meas, c_cb, fx, fy, cx, cy, b_px2, sig_
                     break
                 c += 1
         nk -= 1
-        have_inv = False
     n_out = kk - nk
     if n_out:
         sel2 = np.empty(nk, np.int64)
@@ -804,27 +886,30 @@ def crater_los_batch(cov, q, p, lm_i, uv_meas, c_cb, fx, fy, cx, cy, b_px2, sig_
     sig = np.empty(n)
     for i in range(n):
         sig[i] = math.sqrt(max(cov[i, i], 1e-300))
+    right = np.ascontiguousarray(cov[:, :6])  # P H' = P[:, :6] H': K = left G', G = S^-1 H
+    left = right.copy()
+    if consider >= 0:
+        left[consider:] = 0.0
     have_dx = False
     nis = np.nan
-    gain = np.empty((n, k2))
-    last_ph = ph
-    last_sm = sm
+    last_h, last_g, last_sm = h, h, sm
+    rhs = np.empty((k2, 7))
     for it in range(iterations):
-        if not have_inv:
-            s_inv = np.empty((k2, k2))
-            if not _inv_into(sm, s_inv):
-                break
-        w = s_inv @ r_lin
-        nis = 0.0
         for i in range(k2):
-            nis += r_lin[i] * w[i]
-        gain = ph @ s_inv
-        if consider >= 0:
-            gain[consider:] = 0.0
-            dx_new = gain @ r_lin
-        else:
-            dx_new = ph @ w
-        last_ph, last_sm = ph, sm
+            rhs[i, 0] = r_lin[i]
+            for c in range(6):
+                rhs[i, 1 + c] = h[i, c]
+        ok, sol = _lu_solve(sm, rhs)  # [S^-1 r, S^-1 H]
+        if not ok:
+            break
+        nis = 0.0
+        hw = np.zeros(6)
+        for i in range(k2):
+            nis += r_lin[i] * sol[i, 0]
+            for c in range(6):
+                hw[c] += h[i, c] * sol[i, 0]
+        dx_new = left @ hw  # K r = P[:, :6] H' S^-1 r (consider rows zero)
+        last_h, last_g, last_sm = h, np.ascontiguousarray(sol[:, 1:]), sm
         done = False
         if have_dx:
             mx = 0.0
@@ -857,8 +942,8 @@ def crater_los_batch(cov, q, p, lm_i, uv_meas, c_cb, fx, fy, cx, cy, b_px2, sig_
             for c in range(6):
                 acc += h[i, c] * dx[c]
             r_lin[i] += acc
-        have_inv = False
     ok = have_dx and 0.0 <= nis <= gates[2 * kk]
     if not ok:
-        return 2, nis, kk, n_out, use, cov, np.zeros(n) if not have_dx else dx
-    return 1, nis, kk, n_out, use, _joseph_posterior(cov, gain, last_ph, last_sm), dx
+        return 2, nis, kk, n_out, use, cov, dx
+    ma, mb = _lowrank_terms(last_h, last_g, last_sm)
+    return 1, nis, kk, n_out, use, _joseph_lowrank(cov, left, right, ma, mb), dx
