@@ -45,7 +45,7 @@ import multiprocessing
 import os
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Literal
 
@@ -220,6 +220,68 @@ def build_context(scenario, config: MonteCarloConfig, *, trajectory=None, scene:
         j2=any(getattr(s, "j2", False) for s in traj.segments), filter_fn=filter_fn,
         meta={"t_start": t0, "t_end": t1, "strategy": config.strategy, "suite": config.suite},
     )
+
+
+#: study contexts kept in a cache folder (the newest; older ones are deleted)
+_CACHE_KEEP = 8
+
+
+def code_key() -> str:
+    """Hash (16 hex) of the lunarsim source (every ``.py`` file of its packages) and of the
+    numpy / scipy / Python versions: a cached context is only reused by the code that built it."""
+    import importlib.util
+    import sys
+
+    import scipy
+
+    h = hashlib.sha256(f"{sys.version}|{np.__version__}|{scipy.__version__}".encode())
+    for pkg in ("lunarsim", "lunarsim.terrain", "lunarsim.datasets", "lunarsim.nav", "lunarsim.render"):
+        spec = importlib.util.find_spec(pkg)
+        for root in (spec.submodule_search_locations or []) if spec else []:
+            for f in sorted(Path(root).rglob("*.py")):
+                h.update(f"{pkg}/{f.relative_to(root).as_posix()}".encode())
+                h.update(f.read_bytes())
+    return h.hexdigest()[:16]
+
+
+def context_key(scenario, config: MonteCarloConfig) -> str:
+    """Content key of :func:`build_context` (scenario, study settings but the run count, code)."""
+    doc = {"scenario": json.loads(scenario.model_dump_json()),
+           "montecarlo": json.loads(config.model_dump_json(exclude={"runs"})), "code": code_key()}
+    return study_key(doc)
+
+
+def cached_context(scenario, config: MonteCarloConfig, cache_dir: str | Path, *,
+                   filter_fn: Callable | None = None) -> tuple[Context, bool]:
+    """:func:`build_context` through a content-keyed cache folder (``cache_dir/montecarlo/
+    context_<key>.pkl``, key :func:`context_key`: the scenario, the study settings and the
+    code): (context, True) when it was read from the cache. An unreadable entry is rebuilt;
+    an unwritable folder only logs a warning."""
+    import pickle
+
+    folder = Path(cache_dir) / "montecarlo"
+    path = folder / f"context_{context_key(scenario, config)}.pkl"
+    if path.is_file():
+        try:
+            with open(path, "rb") as f:
+                ctx = pickle.load(f)
+            if isinstance(ctx, Context):
+                return replace(ctx, filter_fn=filter_fn), True
+        except Exception as e:  # noqa: BLE001 - a damaged cache entry is rebuilt
+            log.warning("%s: unreadable (%s), rebuilt", path, e)
+    ctx = build_context(scenario, config, filter_fn=filter_fn)
+    try:
+        from lunarsim.datasets.atomic import write_bytes
+
+        folder.mkdir(parents=True, exist_ok=True)
+        write_bytes(path, pickle.dumps(replace(ctx, filter_fn=None), protocol=pickle.HIGHEST_PROTOCOL),
+                    fsync=False, sync_dir=False)
+        old = sorted(folder.glob("context_*.pkl"), key=lambda q: q.stat().st_mtime, reverse=True)[_CACHE_KEEP:]
+        for q in old:
+            q.unlink(missing_ok=True)
+    except OSError as e:
+        log.warning("%s: context not cached: %s", folder, e)
+    return ctx, False
 
 
 def _phase_fn(ctx: Context):
@@ -733,9 +795,11 @@ def _load_run(out: Path, k: int) -> dict | None:
 
 def run_study(scenario, config: MonteCarloConfig, out: str | Path, *, workers: int = 1, fit_report: dict | None = None,
               scene: Scene | None = None, trajectory=None, filter_fn: Callable | None = None,
-              figures: bool = True, scheduler: str | None = None) -> dict:
+              figures: bool = True, scheduler: str | None = None, cache_dir: str | Path | None = None) -> dict:
     """Run (or resume) a Monte Carlo study and write its folder (module docstring);
-    ``scheduler``: Dask (:func:`run_many`), else a process pool of ``workers``.
+    ``scheduler``: Dask (:func:`run_many`), else a process pool of ``workers``; ``cache_dir``:
+    the study context (truth, scene) through :func:`cached_context` (when neither ``scene``
+    nor ``trajectory`` is given).
 
     Returns the summary (also ``summary.json``)."""
     out = Path(out)
@@ -759,16 +823,22 @@ def run_study(scenario, config: MonteCarloConfig, out: str | Path, *, workers: i
     pool = start_pool(workers) if scheduler is None and workers > 1 and len(todo) > 1 else None
     try:
         return _run_study(scenario, config, out, key, results, todo, pool, workers=workers, scene=scene,
-                          trajectory=trajectory, filter_fn=filter_fn, figures=figures, scheduler=scheduler)
+                          trajectory=trajectory, filter_fn=filter_fn, figures=figures, scheduler=scheduler,
+                          cache_dir=cache_dir)
     finally:
         if pool is not None:
             pool.shutdown(wait=True, cancel_futures=True)
 
 
 def _run_study(scenario, config: MonteCarloConfig, out: Path, key: str, results: dict, todo: list, pool, *,
-               workers: int, scene, trajectory, filter_fn, figures: bool, scheduler: str | None) -> dict:
+               workers: int, scene, trajectory, filter_fn, figures: bool, scheduler: str | None,
+               cache_dir: str | Path | None = None) -> dict:
     t_wall = time.perf_counter()
-    ctx = build_context(scenario, config, trajectory=trajectory, scene=scene, filter_fn=filter_fn)
+    from_cache = False
+    if cache_dir is not None and scene is None and trajectory is None:
+        ctx, from_cache = cached_context(scenario, config, cache_dir, filter_fn=filter_fn)
+    else:
+        ctx = build_context(scenario, config, trajectory=trajectory, scene=scene, filter_fn=filter_fn)
     t_ctx = time.perf_counter() - t_wall
     t_runs = time.perf_counter()
     results.update(run_many(ctx, todo, workers=workers, on_result=lambda k, r: _save_run(out, k, r),
@@ -779,7 +849,7 @@ def _run_study(scenario, config: MonteCarloConfig, out: Path, key: str, results:
     summary.update({"strategy": config.strategy, "suite": config.suite, "kinds": list(SUITES[config.suite]),
                     "crater_mode": ctx.filter_config.crater_mode, "relative_mode": ctx.filter_config.relative_mode,
                     "t_start_s": ctx.meta["t_start"], "t_end_s": ctx.meta["t_end"], "study_key": key})
-    summary["time_s"].update({"context": t_ctx, "runs_wall": t_runs, "runs_done_now": len(todo), "workers": workers,
+    summary["time_s"].update({"context": t_ctx, "context_cached": from_cache, "runs_wall": t_runs, "runs_done_now": len(todo), "workers": workers,
                               "scheduler": scheduler or "process_pool"})
     step = max(1, int(round(config.series_step_s / config.record_step_s)))
     fig_title = f"{config.strategy} / {config.suite}, {config.runs} runs"

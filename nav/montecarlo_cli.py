@@ -48,9 +48,21 @@ def _montecarlo(args: argparse.Namespace) -> int:
         print(f"comparison: {args.output}/comparison.csv")
         return 0
     _report(run_study(sc, cfg, args.output, workers=workers, fit_report=fit_report, figures=not args.no_figures,
-                      scheduler=args.scheduler))
+                      scheduler=args.scheduler, cache_dir=None if args.no_cache else _cache_dir(args.cache_dir)))
     print(f"results: {args.output}")
     return 0
+
+
+def _cache_dir(arg: str | None):
+    """--cache-dir, else $LUNARSIM_CACHE_DIR, else $XDG_CACHE_HOME/lunarsim (~/.cache/lunarsim)."""
+    import os
+    from pathlib import Path
+
+    if arg:
+        return Path(arg)
+    if os.environ.get("LUNARSIM_CACHE_DIR"):
+        return Path(os.environ["LUNARSIM_CACHE_DIR"])
+    return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "lunarsim"
 
 
 def _report(s: dict) -> None:
@@ -88,4 +100,8 @@ def add_parsers(sub) -> None:
     p.add_argument("--set", dest="sets", action="append", default=[], metavar="PATH=VALUE",
                    help="override a scenario field, e.g. --set nav.montecarlo.behaviour.false_match.rate=0.1")
     p.add_argument("--no-figures", action="store_true", help="tables only")
+    p.add_argument("--cache-dir", default=None, metavar="DIR",
+                   help="cache of study contexts (truth trajectory, behavioural scene), keyed by the scenario, the "
+                   "study settings and the lunarsim code (default $LUNARSIM_CACHE_DIR or ~/.cache/lunarsim)")
+    p.add_argument("--no-cache", action="store_true", help="build the study context without the cache")
     p.set_defaults(func=_montecarlo)
