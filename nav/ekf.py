@@ -93,7 +93,7 @@ from .imu_propagation import (
     quat_mul,
     quat_retract,
 )
-from .kernels import crater_los_batch, propagate_covariance, sparse_update
+from .kernels import crater_los_batch, epipolar_batch, propagate_covariance, sparse_update
 from .measurements import (
     AltimeterMeasurement,
     CraterLosMeasurement,
@@ -409,6 +409,7 @@ class NavigationFilter:
         self.compiled = True
         self._gate_arr = np.zeros(0)
         self._c_cb = None if camera is None else np.ascontiguousarray(camera.body_from_cam_matrix.T)
+        self._bfc = None if camera is None else np.ascontiguousarray(camera.body_from_cam_matrix)
         self.qc = np.r_[self.densities, q_x]
         self.q_x = q_x
         self.nc = nc = 15 + lay.n
@@ -1028,6 +1029,25 @@ class NavigationFilter:
             # per track at 1 s between images); dtheta is a body-frame perturbation, so only the
             # position columns change (d p_pf = M d p_i).
             m1, m2 = inertial_from_pf(cl["t"]).T, inertial_from_pf(s.t).T
+            if self.compiled:  # kernels.epipolar_batch: model, gating and update in one call
+                cols = np.r_[0:6, self.nc:self.nc + 6].astype(np.int64)
+                cam = self.camera
+                status, nis, k, cov, dx = epipolar_batch(
+                    s.cov, cols, _pf_quat(cl["t"], cl["q"]), m1 @ cl["p"], _pf_quat(s.t, s.q), m2 @ s.p,
+                    np.ascontiguousarray(cl["uv"][i1]), np.ascontiguousarray(uv[i2]), self._bfc, cam.fx, cam.fy,
+                    cam.cx, cam.cy, float(m.sigma_px), np.ascontiguousarray(m1), np.ascontiguousarray(m2),
+                    self._gate_table(len(common)), self.nc if s.feat_ids and s.feat_consider else -1)
+                if status < 0:
+                    self._log(m, "relative", "epipolar", "gated", len(common), n_obs=len(common), n_used=0)
+                else:
+                    ok = status == 0
+                    if ok:
+                        s.cov = cov
+                        s.inject(dx)
+                    self._log(m, "relative", "epipolar", "accepted" if ok else "gated", k,
+                              math.nan if status == 2 else nis, n_obs=len(common), n_used=k if ok else 0)
+                self._clone(ids, uv)
+                return
             y, j, var = epipolar_model(_pf_quat(cl["t"], cl["q"]), m1 @ cl["p"], _pf_quat(s.t, s.q), m2 @ s.p,
                                        cl["uv"][i1], uv[i2], self.camera, m.sigma_px)
             j[:, 3:6] = j[:, 3:6] @ m2

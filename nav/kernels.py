@@ -947,3 +947,119 @@ def crater_los_batch(cov, q, p, lm_i, uv_meas, c_cb, fx, fy, cx, cy, b_px2, sig_
         return 2, nis, kk, n_out, use, cov, dx
     ma, mb = _lowrank_terms(last_h, last_g, last_sm)
     return 1, nis, kk, n_out, use, _joseph_lowrank(cov, left, right, ma, mb), dx
+
+
+@numba.njit(**_JIT)
+def _cross3(a0, a1, a2, b0, b1, b2):  # pragma: no cover - compiled
+    return a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0
+
+
+@numba.njit(**_JIT)
+def _matrix_of_quat(q):  # pragma: no cover - compiled
+    """:func:`lunarsim.nav.imu_propagation.matrix_from_quat` of one xyzw quaternion."""
+    x, y, z, w = q[0], q[1], q[2], q[3]
+    r = np.empty((3, 3))
+    r[0, 0], r[0, 1], r[0, 2] = 1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)
+    r[1, 0], r[1, 1], r[1, 2] = 2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)
+    r[2, 0], r[2, 1], r[2, 2] = 2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)
+    return r
+
+
+@numba.njit(**_JIT)
+def epipolar_batch(cov, cols, q1, p1, q2, p2, uv1, uv2, bfc, fx, fy, cx, cy, sigma_px, m1, m2, gates,
+                   consider):  # pragma: no cover - compiled
+    """The epipolar update of one image pair in one compiled call
+    (:func:`lunarsim.nav.updates.epipolar_model`, the Jacobian's position columns taken to the
+    inertial error state, per-track 1-dof gating and :func:`sparse_update` on ``cols`` =
+    [pose now (6), clone (6)]; :meth:`lunarsim.nav.ekf.NavigationFilter._rel_epipolar`).
+
+    Parameters
+    ----------
+    q1, p1 / q2, p2 : clone / current ``q_pf_from_body`` (4,) and planet-fixed position (3,).
+    uv1, uv2 : (N, 2) pixels of the common tracks in the clone's and the current image.
+    bfc : (3, 3) body_from_cam; m1, m2 : (3, 3) ``pf_from_inertial`` at the two times.
+    gates : chi-square thresholds by dof (index = dof, up to N).
+
+    Returns
+    -------
+    status : -1 no track passed its gate, else that of :func:`sparse_update` (0 accepted).
+    nis, k (tracks in the batch), cov_post, dx.
+    """
+    n_tr = uv1.shape[0]
+    r1, r2 = _matrix_of_quat(q1), _matrix_of_quat(q2)
+    b0, b1, b2 = p1[0] - p2[0], p1[1] - p2[1], p1[2] - p2[2]
+    nb = math.sqrt(b0 * b0 + b1 * b1 + b2 * b2)
+    d0, d1, d2 = b0 / nb, b1 / nb, b2 / nb
+    y = np.empty(n_tr)
+    jac = np.zeros((n_tr, 12))
+    var = np.empty(n_tr)
+    c1 = np.empty(3)
+    c2 = np.empty(3)
+    aa = np.empty(3)
+    bb = np.empty(3)
+    w2 = np.empty(3)
+    w1 = np.empty(3)
+    dd = np.empty(3)
+    for t in range(n_tr):
+        xc1 = ((uv1[t, 0] - cx) / fx, (uv1[t, 1] - cy) / fy, 1.0)
+        xc2 = ((uv2[t, 0] - cx) / fx, (uv2[t, 1] - cy) / fy, 1.0)
+        for i in range(3):
+            c1[i] = xc1[0] * bfc[i, 0] + xc1[1] * bfc[i, 1] + xc1[2] * bfc[i, 2]
+            c2[i] = xc2[0] * bfc[i, 0] + xc2[1] * bfc[i, 1] + xc2[2] * bfc[i, 2]
+        for i in range(3):
+            aa[i] = c1[0] * r1[i, 0] + c1[1] * r1[i, 1] + c1[2] * r1[i, 2]
+            bb[i] = c2[0] * r2[i, 0] + c2[1] * r2[i, 1] + c2[2] * r2[i, 2]
+        x0, x1, x2 = _cross3(d0, d1, d2, aa[0], aa[1], aa[2])  # d x a
+        y[t] = bb[0] * x0 + bb[1] * x1 + bb[2] * x2
+        e0, e1, e2 = _cross3(bb[0], bb[1], bb[2], d0, d1, d2)  # b x d
+        for i in range(3):
+            w2[i] = x0 * r2[0, i] + x1 * r2[1, i] + x2 * r2[2, i]  # (d x a) R2
+            w1[i] = e0 * r1[0, i] + e1 * r1[1, i] + e2 * r1[2, i]  # (b x d) R1
+        jac[t, 0], jac[t, 1], jac[t, 2] = _cross3(c2[0], c2[1], c2[2], w2[0], w2[1], w2[2])
+        jac[t, 6], jac[t, 7], jac[t, 8] = _cross3(c1[0], c1[1], c1[2], w1[0], w1[1], w1[2])
+        f0, f1, f2 = _cross3(aa[0], aa[1], aa[2], bb[0], bb[1], bb[2])  # a x b
+        fd = f0 * d0 + f1 * d1 + f2 * d2
+        dd[0], dd[1], dd[2] = (f0 - fd * d0) / nb, (f1 - fd * d1) / nb, (f2 - fd * d2) / nb
+        for i in range(3):  # position columns to the inertial error: dp_pf = M dp_i
+            jac[t, 9 + i] = dd[0] * m1[0, i] + dd[1] * m1[1, i] + dd[2] * m1[2, i]
+            jac[t, 3 + i] = -dd[0] * m2[0, i] - dd[1] * m2[1, i] - dd[2] * m2[2, i]
+        g = 0.0
+        for k in range(2):
+            s_k = 1.0 / fx if k == 0 else 1.0 / fy
+            g1 = (w1[0] * bfc[0, k] + w1[1] * bfc[1, k] + w1[2] * bfc[2, k]) * s_k
+            g2 = (w2[0] * bfc[0, k] + w2[1] * bfc[1, k] + w2[2] * bfc[2, k]) * s_k
+            g += g1 * g1 + g2 * g2
+        var[t] = sigma_px**2 * g
+    # per-track gate: res^2 / (J P_cc J' + var)
+    c = cols.size
+    pcc = np.empty((c, c))
+    for i in range(c):
+        for j in range(c):
+            pcc[i, j] = cov[cols[i], cols[j]]
+    use = np.zeros(n_tr, np.bool_)
+    k = 0
+    for t in range(n_tr):
+        acc = 0.0
+        for i in range(c):
+            s = 0.0
+            for j in range(c):
+                s += jac[t, j] * pcc[j, i]
+            acc += s * jac[t, i]
+        if y[t] * y[t] / (acc + var[t]) <= gates[1]:
+            use[t] = True
+            k += 1
+    if k == 0:
+        return -1, np.nan, 0, cov, np.zeros(cov.shape[0])
+    hc = np.empty((k, c))
+    rm = np.zeros((k, k))
+    r = np.empty(k)
+    u = 0
+    for t in range(n_tr):
+        if use[t]:
+            for i in range(c):
+                hc[u, i] = jac[t, i]
+            rm[u, u] = var[t]
+            r[u] = -y[t]
+            u += 1
+    status, nis, cov_post, dx = sparse_update(cov, cols, hc, rm, r, gates[k], consider)
+    return status, nis, k, cov_post, dx
