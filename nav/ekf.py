@@ -58,11 +58,20 @@ Split samples
     is expressed in the axes of its start), so that the pieces sum to the sample's increment.
 Speed
     Per covariance step the IMU samples are integrated in one float loop and the covariance
-    takes one compiled step (:func:`lunarsim.nav.kernels.propagate_covariance`; the numpy
-    reference :func:`~lunarsim.nav.imu_propagation.discrete_transition` with ``compiled =
-    False``); updates use only the Jacobian's non-zero columns; line-of-sight batches stop
-    iterating once converged (``los_convergence``). See ``benchmarks/bench_filter.py`` for the
-    timings (step, each update, a full descent).
+    takes one compiled step (:func:`lunarsim.nav.kernels.propagate_covariance`). Updates are
+    compiled too: the generic one (:func:`~lunarsim.nav.kernels.sparse_update`: star tracker,
+    altimeter, position fix), the tight crater batch of an image (prediction, per-point gates,
+    data snooping, Gauss-Newton iterations, batch gate: :func:`~lunarsim.nav.kernels.crater_los_batch`)
+    and the epipolar update (:func:`~lunarsim.nav.kernels.epipolar_batch`). They use only the
+    Jacobian's c non-zero columns: S is solved for ``[r, H_c]`` and the Joseph posterior is
+    formed as ``P - A - A' + B`` with ``A = P_c (G' H_c) P_c'``, ``B = P_c (G' S G) P_c'``
+    (``G = S^-1 H_c``; n^2 c work instead of n^2 m). ``compiled = False`` (``run_filter(...,
+    compiled=False)``) runs the numpy reference of all of them
+    (:func:`~lunarsim.nav.imu_propagation.discrete_transition`, :meth:`NavigationFilter._los_batch`,
+    :func:`lunarsim.nav.updates.epipolar_model`): the same decisions and numbers to rounding
+    (tests/nav/test_ekf_kernels.py). Line-of-sight batches stop iterating once converged
+    (``los_convergence``). See ``benchmarks/bench_filter.py`` for the timings (step, each
+    update, a full descent).
 Entry points
     :func:`run_filter` (batch) and :class:`NavigationFilter` (stepping, closed loop).
 """

@@ -17,6 +17,13 @@ scale-space maxima and the profile sampling of :mod:`lunarsim.nav.detector` in o
 instead of one array pass per term, with the operations of the numpy / scipy code they
 replace in the same order (bit-identical results).
 
+Navigation filter (:mod:`lunarsim.nav.ekf`): :func:`propagate_covariance` (one covariance step),
+:func:`sparse_update` (a Joseph-form update whose Jacobian has few non-zero columns),
+:func:`crater_los_batch` (the tight crater update of an image: prediction, gating, data
+snooping, Gauss-Newton iterations) and :func:`epipolar_batch`; the numpy code of
+:mod:`lunarsim.nav.ekf` / :mod:`lunarsim.nav.updates` is their reference (the same decisions,
+the same numbers to rounding: the linear solves and the order of the sums differ).
+
 Kernels are compiled on first use and cached on disk (``cache=True``). The two matching
 kernels run chunks of first pairs / hypotheses in parallel (numba threads); every output
 element is written by one thread from its own inputs, so results do not depend on the thread
