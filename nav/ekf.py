@@ -95,14 +95,18 @@ from .imu_propagation import (
     _SF_CORRELATION_S,
     ImuErrorLayout,
     discrete_transition,
-    gravity_gradient,
     integrate_group,
     matrix_from_quat,
     noise_densities,
     quat_mul,
     quat_retract,
 )
-from .kernels import crater_los_batch, epipolar_batch, propagate_covariance, sparse_update
+from .kernels import (
+    crater_los_batch,
+    epipolar_batch,
+    propagate_step,
+    sparse_update,
+)
 from .measurements import (
     AltimeterMeasurement,
     CraterLosMeasurement,
@@ -419,6 +423,7 @@ class NavigationFilter:
         self._gate_arr = np.zeros(0)
         self._c_cb = None if camera is None else np.ascontiguousarray(camera.body_from_cam_matrix.T)
         self._bfc = None if camera is None else np.ascontiguousarray(camera.body_from_cam_matrix)
+        self._scatter = tuple(np.array(lay._scatter[k], np.int64).reshape(3, -1) for k in ("gyro", "accel"))
         self.qc = np.r_[self.densities, q_x]
         self.q_x = q_x
         self.nc = nc = 15 + lay.n
@@ -532,39 +537,14 @@ class NavigationFilter:
                 self._corr_key = xm.copy()
             dth = dth @ self._corr[0]
             dv = dv @ self._corr[1]
-        q0 = s.q
-        s.q, p1, s.v = integrate_group(s.q, s.p, s.v, dth, dv, d, body=self.body, j2=self.j2)
-        qm = q0 + s.q if q0 @ s.q >= 0 else q0 - s.q
-        r_mid = matrix_from_quat(qm * (1.0 / math.sqrt(qm @ qm)))
-        inv_t = 1.0 / big_t
-        w_b, f_b = dth.sum(0) * inv_t, dv.sum(0) * inv_t
-        u_g, u_a = self.layout.input_jacobians(w_b, f_b) if nc > 15 else (_NO_U, _NO_U)
-        p_mid = 0.5 * (s.p + p1)
-        s.p = p1
-        if self.compiled:
-            qc = self.qc
-            if self.sf_g or self.sf_a:  # as discrete_transition
-                qc = qc.copy()
-                qc[9:12] += 2.0 * (self.sf_g * math.sqrt(float(w_b @ w_b))) ** 2 / _SF_CORRELATION_S
-                qc[12:15] += 2.0 * (self.sf_a * math.sqrt(float(f_b @ f_b))) ** 2 / _SF_CORRELATION_S
-            s.cov = propagate_covariance(s.cov, nc, r_mid, w_b, f_b, gravity_gradient(p_mid, self.body), big_t, qc,
-                                         0.0 if self.tau_g is None else 1.0 / self.tau_g,
-                                         0.0 if self.tau_a is None else 1.0 / self.tau_a, u_g, u_a, self.decay)
+        if self.compiled:  # kernels.propagate_step: the same operations in one compiled call
+            s.q, s.p, s.v, s.cov = propagate_step(
+                s.cov, nc, s.q, s.p, s.v, np.ascontiguousarray(dth), np.ascontiguousarray(dv), d, self.body.gm_m3_s2,
+                self.body.j2, self.body.radius_m, bool(self.j2), self.qc, self.sf_g, self.sf_a, _SF_CORRELATION_S,
+                0.0 if self.tau_g is None else 1.0 / self.tau_g, 0.0 if self.tau_a is None else 1.0 / self.tau_a,
+                self._scatter[0], self._scatter[1], self.decay, big_t)
         else:
-            phi, qd = discrete_transition(
-                r_mid, w_b, f_b, p_mid, big_t, self.densities, tau_g=self.tau_g, tau_a=self.tau_a,
-                sf_g=self.sf_g, sf_a=self.sf_a, body=self.body, u_g=u_g if nc > 15 else None,
-                u_a=u_a if nc > 15 else None, decay=self.decay, q_extra=self.q_x,
-            )
-            c = s.cov
-            if len(c) == nc:
-                c = phi @ c @ phi.T + qd
-            else:
-                c = c.copy()
-                c[:nc, :nc] = phi @ c[:nc, :nc] @ phi.T + qd
-                c[:nc, nc:] = phi @ c[:nc, nc:]
-                c[nc:, :nc] = c[:nc, nc:].T
-            s.cov = 0.5 * (c + c.T)
+            self._step_numpy(dth, dv, d, big_t)
         if self.tau_g is not None:
             s.bg = s.bg * math.exp(-big_t / self.tau_g)
             s.ba = s.ba * math.exp(-big_t / self.tau_a)
@@ -574,6 +554,34 @@ class NavigationFilter:
                 xi[sl] *= math.exp(-big_t / tau)
             s.xi = xi
         s.t = tb
+
+    def _step_numpy(self, dth, dv, d, big_t) -> None:
+        """The numpy reference of :func:`lunarsim.nav.kernels.propagate_step` (nominal state and
+        covariance over one step of corrected increments)."""
+        s, nc = self.state, self.state.nc
+        q0 = s.q
+        s.q, p1, s.v = integrate_group(s.q, s.p, s.v, dth, dv, d, body=self.body, j2=self.j2)
+        qm = q0 + s.q if q0 @ s.q >= 0 else q0 - s.q
+        r_mid = matrix_from_quat(qm * (1.0 / math.sqrt(qm @ qm)))
+        inv_t = 1.0 / big_t
+        w_b, f_b = dth.sum(0) * inv_t, dv.sum(0) * inv_t
+        u_g, u_a = self.layout.input_jacobians(w_b, f_b) if nc > 15 else (_NO_U, _NO_U)
+        p_mid = 0.5 * (s.p + p1)
+        s.p = p1
+        phi, qd = discrete_transition(
+            r_mid, w_b, f_b, p_mid, big_t, self.densities, tau_g=self.tau_g, tau_a=self.tau_a,
+            sf_g=self.sf_g, sf_a=self.sf_a, body=self.body, u_g=u_g if nc > 15 else None,
+            u_a=u_a if nc > 15 else None, decay=self.decay, q_extra=self.q_x,
+        )
+        c = s.cov
+        if len(c) == nc:
+            c = phi @ c @ phi.T + qd
+        else:
+            c = c.copy()
+            c[:nc, :nc] = phi @ c[:nc, :nc] @ phi.T + qd
+            c[:nc, nc:] = phi @ c[:nc, nc:]
+            c[nc:, :nc] = c[:nc, nc:].T
+        s.cov = 0.5 * (c + c.T)
 
     # -- measurements ----------------------------------------------------------------------
 

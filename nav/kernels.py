@@ -1070,3 +1070,137 @@ def epipolar_batch(cov, cols, q1, p1, q2, p2, uv1, uv2, bfc, fx, fy, cx, cy, sig
             u += 1
     status, nis, cov_post, dx = sparse_update(cov, cols, hc, rm, r, gates[k], consider)
     return status, nis, k, cov_post, dx
+
+
+@numba.njit(**_JIT)
+def _gravity(x, y, z, gm, j2, radius, use_j2):  # pragma: no cover - compiled
+    """:func:`lunarsim.nav.imu_propagation._gravity1` (point mass + optional J2)."""
+    r2 = x * x + y * y + z * z
+    rn = math.sqrt(r2)
+    k0 = -gm / (r2 * rn)
+    gx, gy, gz = k0 * x, k0 * y, k0 * z
+    if use_j2:
+        z2 = z * z / r2
+        k = 1.5 * j2 * gm * radius**2 / (r2 * r2 * rn)
+        c = k * (5.0 * z2 - 1.0)
+        gx, gy, gz = gx + c * x, gy + c * y, gz + c * z - 2.0 * k * z
+    return gx, gy, gz
+
+
+@numba.njit(**_JIT)
+def propagate_step(cov, nc, q, p, v, dtheta, dv, dt, gm, j2, radius, use_j2, qc, sf_g, sf_a, sf_corr_s,
+                   inv_tau_g, inv_tau_a, sc_g, sc_a, decay, big_t):  # pragma: no cover - compiled
+    """One propagation step of the EKF in one call
+    (:meth:`lunarsim.nav.ekf.NavigationFilter._step` after the IMU slice): the nominal state by
+    :func:`lunarsim.nav.imu_propagation.integrate_group` (same operations), the mid-step
+    attitude, mean rate and specific force, the IMU error input Jacobians
+    (:meth:`~lunarsim.nav.imu_propagation.ImuErrorLayout.input_jacobians`: scatter ``sc_g`` /
+    ``sc_a`` (3, k) int64 rows, columns, sources), the gravity gradient, the scale-factor
+    inflation of the bias densities and :func:`propagate_covariance`.
+
+    Parameters
+    ----------
+    dtheta, dv : (K, 3) corrected increments; dt : (K,) durations [s] (K >= 1).
+    gm, j2, radius, use_j2 : the body's gravity; qc : (nc,) densities (copied when inflated).
+    big_t : the step's duration [s] (mean rate, specific force and the covariance step).
+
+    Returns (q, p, v, cov) at the end of the step.
+    """
+    x0, y0, z0, w0 = q[0], q[1], q[2], q[3]
+    n = dt.size
+    sx = sy = sz = 0.0
+    px = py = pz = 0.0
+    wt = wt2 = tau = 0.0
+    wbx = wby = wbz = 0.0
+    fbx = fby = fbz = 0.0
+    for k in range(n):
+        ax, ay, az = dtheta[k, 0], dtheta[k, 1], dtheta[k, 2]
+        ux, uy, uz = dv[k, 0], dv[k, 1], dv[k, 2]
+        wbx += ax
+        wby += ay
+        wbz += az
+        fbx += ux
+        fby += uy
+        fbz += uz
+        tx, ty, tz = 2.0 * (y0 * uz - z0 * uy), 2.0 * (z0 * ux - x0 * uz), 2.0 * (x0 * uy - y0 * ux)
+        sx += ux + w0 * tx + y0 * tz - z0 * ty
+        sy += uy + w0 * ty + z0 * tx - x0 * tz
+        sz += uz + w0 * tz + x0 * ty - y0 * tx
+        d = dt[k]
+        tau += d
+        w = 0.5 * (d + dt[k + 1]) if k + 1 < n else 0.5 * d
+        px, py, pz = px + w * sx, py + w * sy, pz + w * sz
+        wt += w * tau
+        wt2 += w * tau * tau
+        a2 = ax * ax + ay * ay + az * az
+        if a2 < 1e-4:
+            sh = 0.5 - a2 / 48.0 + a2 * a2 / 3840.0
+            ch = 1.0 - a2 / 8.0 + a2 * a2 / 384.0
+        else:
+            ang = math.sqrt(a2)
+            sh, ch = math.sin(0.5 * ang) / ang, math.cos(0.5 * ang)
+        x1, y1, z1, w1 = sh * ax, sh * ay, sh * az, ch
+        x0, y0, z0, w0 = (
+            w0 * x1 + x0 * w1 + y0 * z1 - z0 * y1,
+            w0 * y1 - x0 * z1 + y0 * w1 + z0 * x1,
+            w0 * z1 + x0 * y1 - y0 * x1 + z0 * w1,
+            w0 * w1 - x0 * x1 - y0 * y1 - z0 * z1,
+        )
+    nq = 1.0 / math.sqrt(x0 * x0 + y0 * y0 + z0 * z0 + w0 * w0)
+    q_end = np.empty(4)
+    q_end[0], q_end[1], q_end[2], q_end[3] = x0 * nq, y0 * nq, z0 * nq, w0 * nq
+    wsum = tau - 0.5 * dt[0]
+    c0 = 0.5 * dt[0] + wsum
+    bx, by, bz = p[0] + v[0] * c0 + px, p[1] + v[1] * c0 + py, p[2] + v[2] * c0 + pz
+    g0x, g0y, g0z = _gravity(p[0], p[1], p[2], gm, j2, radius, use_j2)
+    g1x, g1y, g1z = _gravity(bx + g0x * wt, by + g0y * wt, bz + g0z * wt, gm, j2, radius, use_j2)
+    inv2 = 1.0 / (2.0 * tau)
+    dgx, dgy, dgz = (g1x - g0x) * inv2, (g1y - g0y) * inv2, (g1z - g0z) * inv2
+    p_end = np.empty(3)
+    v_end = np.empty(3)
+    p_end[0] = bx + g0x * wt + dgx * wt2
+    p_end[1] = by + g0y * wt + dgy * wt2
+    p_end[2] = bz + g0z * wt + dgz * wt2
+    v_end[0] = v[0] + sx + g0x * tau + dgx * (tau * tau)
+    v_end[1] = v[1] + sy + g0y * tau + dgy * (tau * tau)
+    v_end[2] = v[2] + sz + g0z * tau + dgz * (tau * tau)
+    # mid-step attitude (the shorter arc), mean rate and specific force
+    sgn = 1.0 if q[0] * q_end[0] + q[1] * q_end[1] + q[2] * q_end[2] + q[3] * q_end[3] >= 0 else -1.0
+    qm = np.empty(4)
+    for i in range(4):
+        qm[i] = q[i] + sgn * q_end[i]
+    nm = 1.0 / math.sqrt(qm[0] * qm[0] + qm[1] * qm[1] + qm[2] * qm[2] + qm[3] * qm[3])
+    for i in range(4):
+        qm[i] *= nm
+    r_mid = _matrix_of_quat(qm)
+    inv_t = 1.0 / big_t
+    w_b = np.empty(3)
+    f_b = np.empty(3)
+    w_b[0], w_b[1], w_b[2] = wbx * inv_t, wby * inv_t, wbz * inv_t
+    f_b[0], f_b[1], f_b[2] = fbx * inv_t, fby * inv_t, fbz * inv_t
+    nx = nc - 15
+    u_g = np.zeros((3, nx))
+    u_a = np.zeros((3, nx))
+    for j in range(sc_g.shape[1]):
+        src = sc_g[2, j]
+        u_g[sc_g[0, j], sc_g[1, j]] = 1.0 if src == 3 else w_b[src]
+    for j in range(sc_a.shape[1]):
+        src = sc_a[2, j]
+        u_a[sc_a[0, j], sc_a[1, j]] = 1.0 if src == 3 else f_b[src]
+    pmx, pmy, pmz = 0.5 * (p[0] + p_end[0]), 0.5 * (p[1] + p_end[1]), 0.5 * (p[2] + p_end[2])
+    r2 = pmx * pmx + pmy * pmy + pmz * pmz
+    kg = gm / (r2 * math.sqrt(r2))
+    pm = (pmx, pmy, pmz)
+    grad = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            grad[i, j] = (3.0 * kg / r2) * pm[i] * pm[j] - (kg if i == j else 0.0)
+    if sf_g != 0.0 or sf_a != 0.0:
+        qc = qc.copy()
+        a = sf_g * math.sqrt(w_b[0] * w_b[0] + w_b[1] * w_b[1] + w_b[2] * w_b[2])
+        b = sf_a * math.sqrt(f_b[0] * f_b[0] + f_b[1] * f_b[1] + f_b[2] * f_b[2])
+        for i in range(3):
+            qc[9 + i] += 2.0 * a**2 / sf_corr_s
+            qc[12 + i] += 2.0 * b**2 / sf_corr_s
+    cov_new = propagate_covariance(cov, nc, r_mid, w_b, f_b, grad, big_t, qc, inv_tau_g, inv_tau_a, u_g, u_a, decay)
+    return q_end, p_end, v_end, cov_new

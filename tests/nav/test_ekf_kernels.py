@@ -29,6 +29,9 @@ def _spd(rng, n):
 
 def _close(a, b, rtol=1e-12):
     a, b = np.asarray(a, float), np.asarray(b, float)
+    assert a.shape == b.shape
+    if a.size == 0:
+        return
     assert np.max(np.abs(a - b)) <= rtol * max(np.max(np.abs(b)), 1e-300), np.max(np.abs(a - b)) / np.max(np.abs(b))
 
 
@@ -188,3 +191,24 @@ def test_run_filter_compiled_equals_numpy(setup):
     _close(ra.cov, rb.cov, 1e-10)
     assert [u["status"] for u in ra.updates] == [u["status"] for u in rb.updates]
     assert {(u["kind"], u["status"]) for u in ra.updates} >= {("crater", "accepted"), ("relative", "accepted")}
+
+
+@pytest.mark.parametrize("states, bias_model", [(None, "random_walk"), ([], "gauss_markov"), (["scale_factor"], "random_walk")])
+def test_propagation_step_equals_the_numpy_path(setup, states, bias_model):
+    """kernels.propagate_step (nominal state and covariance of a step) against integrate_group +
+    discrete_transition: all IMU error states, none (Gauss-Markov core biases and the
+    scale-factor inflation of the bias densities), scale factors only (misalignment inflated);
+    with a clone in the covariance (cross terms)."""
+    traj, _, blk, init, cam, _, j2 = setup
+    icfg = ImuConfig(rate_hz=100)  # scale factors and misalignments: the inflation is non-zero
+    kw = {} if states is None else {"imu_error_states": states}
+    cfg = FilterConfig(bias_model=bias_model, **kw)
+    fa, fb = (NavigationFilter(init, blk, cfg, icfg, cam, None, None, j2) for _ in range(2))
+    fb.compiled = False
+    for f in (fa, fb):
+        f.advance(1.0)
+        f._clone([1, 2], np.zeros((2, 2)))
+        f.advance(3.37)
+    assert (fa.sf_g > 0) == (states is not None)  # default: scale factors and misalignments are states
+    _same_state(fa, fb, rtol=1e-12)
+    assert fa.state.t == 3.37 and len(fa.state.cov) == fa.nc + 6
