@@ -415,6 +415,7 @@ class NavigationFilter:
             for r0, sl in ((9, self.gm_sl[0]), (12, self.gm_sl[1])):
                 jm[r0 + np.arange(3), 15 + sl.start + np.arange(3)] = 1.0
             self._total_bias = jm
+            self._gm_cols = 15 + np.r_[np.arange(lay.n)[self.gm_sl[0]], np.arange(lay.n)[self.gm_sl[1]]]
         self.decay, q_x = lay.gauss_markov(imu_config)
         self._corr_key, self._corr = None, None  # (I + E)^-1 of the current xi
         #: compiled kernels for the covariance step, the generic update and the tight crater batch
@@ -500,8 +501,14 @@ class NavigationFilter:
             if self.split_bias:  # the total bias (turn-on + Gauss-Markov) and its covariance
                 gg, ga = self.layout.bias_parts(s.xi)
                 o["bg"][j], o["ba"][j] = s.bg + gg, s.ba + ga
-                c = s.cov[:s.nc, :s.nc]
-                o["cov"][j] = self._total_bias @ c @ self._total_bias.T
+                # J P J' with J = [I | bias rows += Gauss-Markov columns]: as index sums (the same
+                # two-term sums as the product with the 0/1 matrix self._total_bias)
+                g, c = self._gm_cols, s.cov
+                jc = c[:15, :s.nc].copy()
+                jc[9:15] += c[g, :s.nc]
+                tot = jc[:, :15].copy()
+                tot[:, 9:15] += jc[:, g]
+                o["cov"][j] = tot
             if s.nc > 15:
                 o["xi"][j] = s.xi
                 o["cov_xi"][j] = s.cov[15:s.nc, 15:s.nc]
