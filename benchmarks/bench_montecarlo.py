@@ -60,6 +60,34 @@ rounding only: <= 8e-16 in the rotation, 1e-12 px), one FilterConfig for the inp
 The 60 s target is not met: 100 runs x ~1.2 CPU-s / 2 cores = 60 s for the runs alone; the
 per-run filter (Python overhead spread over ~1050 updates and ~1000 covariance steps) is
 what remains to cut.
+
+Compiled filter and cached context (2026-12-22 04:36-04:48 UTC, the same command back to back on
+the 2-core box, load 5-7.5 from other jobs; ``cold``: an empty ``--cache-dir``, ``warm``: the
+same command again):
+
+==================  ===========  ===========  ==========  ===============================  ==============
+version             total wall   context      runs wall   CPU per run (generation+filter)  user CPU total
+==================  ===========  ===========  ==========  ===============================  ==============
+0a62d54 (main)      377.5 s      27.1 s       320.9 s     0.269 + 1.343 s                  192.5 s
+this, cold cache    140.0 s      19.5 s       97.5 s      0.241 + 0.611 s                  114.5 s
+this, warm cache    154.2 s      0.16 s       136.0 s     0.231 + 0.615 s                  102.2 s
+==================  ===========  ===========  ==========  ===============================  ==============
+
+Projected on a free 2-core machine (context CPU + 100 x run CPU / 2): main 9-11 s + 80.6 s
+~ 91 s; now cold 9-11 s + 42.6 s ~ 53 s, warm 0.2 s + 42.3 s ~ 43 s (plus a few seconds
+of start-up and tables). The context build alone: 9.0 CPU-s cold, 0.08 CPU-s from the cache
+(04:48, load 4.4). Results: summary.json within 6.8e-9 relative of main (per-run final
+errors within 1.1e-9 m, 1.6e-10 m/s, 7e-11 deg; mean NEES within 1.4e-9; the same update
+decisions); cold and warm bit-identical. What changed: the tight crater batch (prediction,
+per-point gates, data snooping, Gauss-Newton iterations, batch gate), the epipolar update,
+the generic update and the propagation step are single compiled calls
+(:mod:`lunarsim.nav.kernels`), the updates work on H's non-zero columns only (S solved for
+``[r, H_c]``, Joseph posterior through ``P_c``: n^2 c instead of n^2 m); the study context
+(truth, scene: ~9 CPU-s, mostly the per-image crater lists and the world's tables) is kept
+in a cache keyed by the scenario, the settings and a hash of the lunarsim source
+(``lunarsim montecarlo --cache-dir / --no-cache``, default ~/.cache/lunarsim). What remains
+per run: generation ~0.23 s (behaviour.generate), crater kernel ~0.15 s, propagation ~0.1 s,
+epipolar ~0.06 s, the rest Python glue (~1000 steps, ~1050 updates).
 """
 
 from __future__ import annotations
