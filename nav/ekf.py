@@ -58,11 +58,20 @@ Split samples
     is expressed in the axes of its start), so that the pieces sum to the sample's increment.
 Speed
     Per covariance step the IMU samples are integrated in one float loop and the covariance
-    takes one compiled step (:func:`lunarsim.nav.kernels.propagate_covariance`; the numpy
-    reference :func:`~lunarsim.nav.imu_propagation.discrete_transition` with ``compiled =
-    False``); updates use only the Jacobian's non-zero columns; line-of-sight batches stop
-    iterating once converged (``los_convergence``). See ``benchmarks/bench_filter.py`` for the
-    timings (step, each update, a full descent).
+    takes one compiled step (:func:`lunarsim.nav.kernels.propagate_covariance`). Updates are
+    compiled too: the generic one (:func:`~lunarsim.nav.kernels.sparse_update`: star tracker,
+    altimeter, position fix), the tight crater batch of an image (prediction, per-point gates,
+    data snooping, Gauss-Newton iterations, batch gate: :func:`~lunarsim.nav.kernels.crater_los_batch`)
+    and the epipolar update (:func:`~lunarsim.nav.kernels.epipolar_batch`). They use only the
+    Jacobian's c non-zero columns: S is solved for ``[r, H_c]`` and the Joseph posterior is
+    formed as ``P - A - A' + B`` with ``A = P_c (G' H_c) P_c'``, ``B = P_c (G' S G) P_c'``
+    (``G = S^-1 H_c``; n^2 c work instead of n^2 m). ``compiled = False`` (``run_filter(...,
+    compiled=False)``) runs the numpy reference of all of them
+    (:func:`~lunarsim.nav.imu_propagation.discrete_transition`, :meth:`NavigationFilter._los_batch`,
+    :func:`lunarsim.nav.updates.epipolar_model`): the same decisions and numbers to rounding
+    (tests/nav/test_ekf_kernels.py). Line-of-sight batches stop iterating once converged
+    (``los_convergence``). See ``benchmarks/bench_filter.py`` for the timings (step, each
+    update, a full descent).
 Entry points
     :func:`run_filter` (batch) and :class:`NavigationFilter` (stepping, closed loop).
 """
@@ -86,14 +95,18 @@ from .imu_propagation import (
     _SF_CORRELATION_S,
     ImuErrorLayout,
     discrete_transition,
-    gravity_gradient,
     integrate_group,
     matrix_from_quat,
     noise_densities,
     quat_mul,
     quat_retract,
 )
-from .kernels import propagate_covariance
+from .kernels import (
+    crater_los_batch,
+    epipolar_batch,
+    propagate_step,
+    sparse_update,
+)
 from .measurements import (
     AltimeterMeasurement,
     CraterLosMeasurement,
@@ -402,10 +415,16 @@ class NavigationFilter:
             for r0, sl in ((9, self.gm_sl[0]), (12, self.gm_sl[1])):
                 jm[r0 + np.arange(3), 15 + sl.start + np.arange(3)] = 1.0
             self._total_bias = jm
+            self._gm_cols = 15 + np.r_[np.arange(lay.n)[self.gm_sl[0]], np.arange(lay.n)[self.gm_sl[1]]]
         self.decay, q_x = lay.gauss_markov(imu_config)
         self._corr_key, self._corr = None, None  # (I + E)^-1 of the current xi
-        #: covariance step by the compiled kernel (False: the numpy reference, discrete_transition)
+        #: compiled kernels for the covariance step, the generic update and the tight crater batch
+        #: (:mod:`lunarsim.nav.kernels`); False: the numpy reference (discrete_transition, _los_batch)
         self.compiled = True
+        self._gate_arr = np.zeros(0)
+        self._c_cb = None if camera is None else np.ascontiguousarray(camera.body_from_cam_matrix.T)
+        self._bfc = None if camera is None else np.ascontiguousarray(camera.body_from_cam_matrix)
+        self._scatter = tuple(np.array(lay._scatter[k], np.int64).reshape(3, -1) for k in ("gyro", "accel"))
         self.qc = np.r_[self.densities, q_x]
         self.q_x = q_x
         self.nc = nc = 15 + lay.n
@@ -482,8 +501,14 @@ class NavigationFilter:
             if self.split_bias:  # the total bias (turn-on + Gauss-Markov) and its covariance
                 gg, ga = self.layout.bias_parts(s.xi)
                 o["bg"][j], o["ba"][j] = s.bg + gg, s.ba + ga
-                c = s.cov[:s.nc, :s.nc]
-                o["cov"][j] = self._total_bias @ c @ self._total_bias.T
+                # J P J' with J = [I | bias rows += Gauss-Markov columns]: as index sums (the same
+                # two-term sums as the product with the 0/1 matrix self._total_bias)
+                g, c = self._gm_cols, s.cov
+                jc = c[:15, :s.nc].copy()
+                jc[9:15] += c[g, :s.nc]
+                tot = jc[:, :15].copy()
+                tot[:, 9:15] += jc[:, g]
+                o["cov"][j] = tot
             if s.nc > 15:
                 o["xi"][j] = s.xi
                 o["cov_xi"][j] = s.cov[15:s.nc, 15:s.nc]
@@ -519,39 +544,14 @@ class NavigationFilter:
                 self._corr_key = xm.copy()
             dth = dth @ self._corr[0]
             dv = dv @ self._corr[1]
-        q0 = s.q
-        s.q, p1, s.v = integrate_group(s.q, s.p, s.v, dth, dv, d, body=self.body, j2=self.j2)
-        qm = q0 + s.q if q0 @ s.q >= 0 else q0 - s.q
-        r_mid = matrix_from_quat(qm * (1.0 / math.sqrt(qm @ qm)))
-        inv_t = 1.0 / big_t
-        w_b, f_b = dth.sum(0) * inv_t, dv.sum(0) * inv_t
-        u_g, u_a = self.layout.input_jacobians(w_b, f_b) if nc > 15 else (_NO_U, _NO_U)
-        p_mid = 0.5 * (s.p + p1)
-        s.p = p1
-        if self.compiled:
-            qc = self.qc
-            if self.sf_g or self.sf_a:  # as discrete_transition
-                qc = qc.copy()
-                qc[9:12] += 2.0 * (self.sf_g * math.sqrt(float(w_b @ w_b))) ** 2 / _SF_CORRELATION_S
-                qc[12:15] += 2.0 * (self.sf_a * math.sqrt(float(f_b @ f_b))) ** 2 / _SF_CORRELATION_S
-            s.cov = propagate_covariance(s.cov, nc, r_mid, w_b, f_b, gravity_gradient(p_mid, self.body), big_t, qc,
-                                         0.0 if self.tau_g is None else 1.0 / self.tau_g,
-                                         0.0 if self.tau_a is None else 1.0 / self.tau_a, u_g, u_a, self.decay)
+        if self.compiled:  # kernels.propagate_step: the same operations in one compiled call
+            s.q, s.p, s.v, s.cov = propagate_step(
+                s.cov, nc, s.q, s.p, s.v, np.ascontiguousarray(dth), np.ascontiguousarray(dv), d, self.body.gm_m3_s2,
+                self.body.j2, self.body.radius_m, bool(self.j2), self.qc, self.sf_g, self.sf_a, _SF_CORRELATION_S,
+                0.0 if self.tau_g is None else 1.0 / self.tau_g, 0.0 if self.tau_a is None else 1.0 / self.tau_a,
+                self._scatter[0], self._scatter[1], self.decay, big_t)
         else:
-            phi, qd = discrete_transition(
-                r_mid, w_b, f_b, p_mid, big_t, self.densities, tau_g=self.tau_g, tau_a=self.tau_a,
-                sf_g=self.sf_g, sf_a=self.sf_a, body=self.body, u_g=u_g if nc > 15 else None,
-                u_a=u_a if nc > 15 else None, decay=self.decay, q_extra=self.q_x,
-            )
-            c = s.cov
-            if len(c) == nc:
-                c = phi @ c @ phi.T + qd
-            else:
-                c = c.copy()
-                c[:nc, :nc] = phi @ c[:nc, :nc] @ phi.T + qd
-                c[:nc, nc:] = phi @ c[:nc, nc:]
-                c[nc:, :nc] = c[:nc, nc:].T
-            s.cov = 0.5 * (c + c.T)
+            self._step_numpy(dth, dv, d, big_t)
         if self.tau_g is not None:
             s.bg = s.bg * math.exp(-big_t / self.tau_g)
             s.ba = s.ba * math.exp(-big_t / self.tau_a)
@@ -561,6 +561,34 @@ class NavigationFilter:
                 xi[sl] *= math.exp(-big_t / tau)
             s.xi = xi
         s.t = tb
+
+    def _step_numpy(self, dth, dv, d, big_t) -> None:
+        """The numpy reference of :func:`lunarsim.nav.kernels.propagate_step` (nominal state and
+        covariance over one step of corrected increments)."""
+        s, nc = self.state, self.state.nc
+        q0 = s.q
+        s.q, p1, s.v = integrate_group(s.q, s.p, s.v, dth, dv, d, body=self.body, j2=self.j2)
+        qm = q0 + s.q if q0 @ s.q >= 0 else q0 - s.q
+        r_mid = matrix_from_quat(qm * (1.0 / math.sqrt(qm @ qm)))
+        inv_t = 1.0 / big_t
+        w_b, f_b = dth.sum(0) * inv_t, dv.sum(0) * inv_t
+        u_g, u_a = self.layout.input_jacobians(w_b, f_b) if nc > 15 else (_NO_U, _NO_U)
+        p_mid = 0.5 * (s.p + p1)
+        s.p = p1
+        phi, qd = discrete_transition(
+            r_mid, w_b, f_b, p_mid, big_t, self.densities, tau_g=self.tau_g, tau_a=self.tau_a,
+            sf_g=self.sf_g, sf_a=self.sf_a, body=self.body, u_g=u_g if nc > 15 else None,
+            u_a=u_a if nc > 15 else None, decay=self.decay, q_extra=self.q_x,
+        )
+        c = s.cov
+        if len(c) == nc:
+            c = phi @ c @ phi.T + qd
+        else:
+            c = c.copy()
+            c[:nc, :nc] = phi @ c[:nc, :nc] @ phi.T + qd
+            c[:nc, nc:] = phi @ c[:nc, nc:]
+            c[nc:, :nc] = c[:nc, nc:].T
+        s.cov = 0.5 * (c + c.T)
 
     # -- measurements ----------------------------------------------------------------------
 
@@ -587,6 +615,16 @@ class NavigationFilter:
             hc = h[:, cols]
         else:
             hc = h
+        if self.compiled:  # kernels.sparse_update: the same update in one compiled call
+            status, nis, cov, dx = sparse_update(
+                p, np.asarray(cols, np.int64), np.ascontiguousarray(hc, dtype=float),
+                np.ascontiguousarray(rm, dtype=float), np.ascontiguousarray(r, dtype=float), gate,
+                -1 if consider is None else consider)
+            if status:
+                return False, (math.nan if status == 2 else nis)
+            self.state.cov = cov
+            self.state.inject(dx)
+            return True, nis
         ph = p[:, cols] @ hc.T
         sm = hc @ ph[cols] + rm
         try:
@@ -698,6 +736,23 @@ class NavigationFilter:
                     self._log(m, "crater", model, "saturated", n_obs=int(len(keep)), n_used=0)
                     return
 
+        if self.compiled:  # the same update in one compiled call (kernels.crater_los_batch)
+            used = self._crater_compiled(m, model, lm_i, uv_meas, b_safe if repeated else b_px2, sig_l2,
+                                         k_obs if repeated else np.ones(len(lm_i)), repeated)
+        else:
+            used = self._los_batch(m, "crater", model, self._crater_predict(lm_i, uv_meas, sig_px2, sig_l2, repeated,
+                                                                            b_safe if repeated else None,
+                                                                            k_obs if repeated else None))
+        if used is not None and self.cfg.crater_map_tie == "repeated":
+            cnt = s.tie_count
+            for i in ids[used]:
+                if i >= 0:
+                    cnt[int(i)] = cnt.get(int(i), 0) + 1
+
+    def _crater_predict(self, lm_i, uv_meas, sig_px2, sig_l2, repeated, b_safe, k_obs):
+        """The crater prediction of :meth:`_los_batch` (the numpy reference path)."""
+        cam = self.camera
+
         def predict(q, p, _feat):
             uv_hat, jth, jp, jl, z = los_model(q, p, lm_i, cam)
             a = sig_l2 * (jl @ jl.transpose(0, 2, 1))
@@ -707,12 +762,35 @@ class NavigationFilter:
                 rn = sig_px2 + a
             return uv_meas - uv_hat, jth, jp, rn, z, None, None
 
-        used = self._los_batch(m, "crater", model, predict)
-        if used is not None and self.cfg.crater_map_tie == "repeated":
-            cnt = s.tie_count
-            for i in ids[used]:
-                if i >= 0:
-                    cnt[int(i)] = cnt.get(int(i), 0) + 1
+        return predict
+
+    def _gate_table(self, dof_max: int) -> NDArray:
+        """chi-square gates (dof_max + 1,) by dof (index 0 unused), grown and kept."""
+        g = self._gate_arr
+        if len(g) <= dof_max:
+            g = self._gate_arr = np.array([math.nan] + [self.gates(d) for d in range(1, 2 * dof_max + 1)])
+        return g
+
+    def _crater_compiled(self, m, model, lm_i, uv_meas, b_px2, sig_l2, k_obs, repeated):
+        """:meth:`_los_batch` of the crater prediction as :func:`lunarsim.nav.kernels.crater_los_batch`."""
+        s, cam, c = self.state, self.camera, self.cfg
+        n_obs = len(lm_i)
+        consider = self.nc if s.feat_ids and s.feat_consider else -1
+        status, nis, k, n_out, use, cov, dx = crater_los_batch(
+            s.cov, s.q, s.p, np.ascontiguousarray(lm_i), np.ascontiguousarray(uv_meas), self._c_cb, cam.fx, cam.fy,
+            cam.cx, cam.cy, np.ascontiguousarray(b_px2, dtype=float), np.ascontiguousarray(sig_l2.reshape(-1)),
+            np.ascontiguousarray(k_obs, dtype=float), bool(repeated), self._gate_table(2 * n_obs), c.los_iterations,
+            c.los_convergence, consider, _MIN_SNOOP)
+        if status == 0:
+            self._log(m, "crater", model, "gated", 2 * n_obs, math.nan, n_obs=n_obs, n_used=0)
+            return None
+        ok = status == 1
+        if ok:
+            s.cov = cov
+            s.inject(dx)
+        self._log(m, "crater", model, "accepted" if ok else "gated", 2 * k, nis, n_obs=n_obs, n_used=k if ok else 0,
+                  n_outliers=n_out)
+        return use if ok else None
 
     @staticmethod
     def _stack(a, idx, rn, n):
@@ -975,6 +1053,25 @@ class NavigationFilter:
             # per track at 1 s between images); dtheta is a body-frame perturbation, so only the
             # position columns change (d p_pf = M d p_i).
             m1, m2 = inertial_from_pf(cl["t"]).T, inertial_from_pf(s.t).T
+            if self.compiled:  # kernels.epipolar_batch: model, gating and update in one call
+                cols = np.r_[0:6, self.nc:self.nc + 6].astype(np.int64)
+                cam = self.camera
+                status, nis, k, cov, dx = epipolar_batch(
+                    s.cov, cols, _pf_quat(cl["t"], cl["q"]), m1 @ cl["p"], _pf_quat(s.t, s.q), m2 @ s.p,
+                    np.ascontiguousarray(cl["uv"][i1]), np.ascontiguousarray(uv[i2]), self._bfc, cam.fx, cam.fy,
+                    cam.cx, cam.cy, float(m.sigma_px), np.ascontiguousarray(m1), np.ascontiguousarray(m2),
+                    self._gate_table(len(common)), self.nc if s.feat_ids and s.feat_consider else -1)
+                if status < 0:
+                    self._log(m, "relative", "epipolar", "gated", len(common), n_obs=len(common), n_used=0)
+                else:
+                    ok = status == 0
+                    if ok:
+                        s.cov = cov
+                        s.inject(dx)
+                    self._log(m, "relative", "epipolar", "accepted" if ok else "gated", k,
+                              math.nan if status == 2 else nis, n_obs=len(common), n_used=k if ok else 0)
+                self._clone(ids, uv)
+                return
             y, j, var = epipolar_model(_pf_quat(cl["t"], cl["q"]), m1 @ cl["p"], _pf_quat(s.t, s.q), m2 @ s.p,
                                        cl["uv"][i1], uv[i2], self.camera, m.sigma_px)
             j[:, 3:6] = j[:, 3:6] @ m2
@@ -1176,7 +1273,7 @@ def _check_measurements(measurements, t0: float, t1: float, camera) -> None:
 def run_filter(
     init: InitialState, imu: ImuBlock, measurements: Sequence, *, config: FilterConfig, imu_config,
     camera=None, raycast=None, phase_at: Callable[[float], str] | None = None, j2: bool = False,
-    body: Body = MOON, record_times: NDArray | None = None,
+    body: Body = MOON, record_times: NDArray | None = None, compiled: bool = True,
 ) -> FilterResult:
     """Run the error-state EKF over an IMU block and measurement records.
 
@@ -1204,6 +1301,9 @@ def run_filter(
     body : Body
     record_times : (M,) float, optional
         Output times (default: every ``propagation_dt_s`` from ``init.t``, and the last IMU time).
+    compiled : bool
+        Compiled kernels (default) or the numpy reference path (:attr:`NavigationFilter.compiled`;
+        the same results to rounding).
 
     Returns
     -------
@@ -1222,6 +1322,7 @@ def run_filter(
     t_last = float(np.asarray(imu.t)[-1])
     _check_measurements(measurements, float(init.t), t_last, camera)
     f = NavigationFilter(init, imu, config, imu_config, camera, raycast, phase_at, j2, body, record_times)
+    f.compiled = bool(compiled)
     order = sorted(range(len(measurements)), key=lambda i: (available_at(measurements[i]), i))
     if any(available_at(m) > m.t + _T_EPS for m in measurements):
         f.enable_history()
