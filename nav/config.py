@@ -298,6 +298,24 @@ class MatchConfig(Section):
     centre_bias_px: float = Field(0.0, ge=0.0)
     """1-sigma of a detector centre bias common to all detections of a frame (e.g. towards
     the anti-sun side), per image axis [px]; a fully correlated term of the measurement model."""
+    centre_persistent_fraction: float = Field(0.068, ge=0.0, le=1.0)
+    """1-sigma per image axis of the *persistent* part of a detected centre's error, as a
+    fraction of the crater's rim radius: the crater-specific shape error that a crater keeps
+    from frame to frame (in pixels it grows with the radius: a fixed offset of ``fraction x
+    radius_m`` on the ground). Closed loop (``lunarsim navigate``, tight mode): it enters the
+    filter as landmark error (``landmark_sigma_m``), which the filter's ``crater_map_tie =
+    "repeated"`` counts once per crater, and the white pixel noise is what the matcher's
+    residual noise leaves (:func:`lunarsim.nav.centre_errors.split_centre_noise`). Default:
+    the variance components (:func:`lunarsim.nav.centre_errors.centre_error_components`) of
+    the baseline detector's matched centres against the truth on the 512^2 demo descent (916
+    repeated observations of 325 craters, Sun 35 deg): white 0.50 px, persistent^2 =
+    0.54^2 px^2 + (0.068 r)^2 (0.081 r, no constant part, on its 1024^2 rendering, 153
+    observations). 0 (and ``centre_persistent_px`` 0): every centre error white, at the
+    matcher's residual sigma."""
+    centre_persistent_px: float = Field(0.54, ge=0.0)
+    """The persistent part's constant term (1 sigma per axis) [px], in quadrature with
+    ``centre_persistent_fraction``'s; in metres it is this times range / focal length,
+    re-evaluated in every image."""
     inlier_k_sigma: float = Field(3.5, gt=0.0)
     """Refinement keeps a match while its residual is below max(inlier_px + inlier_rel * r,
     inlier_k_sigma * s), s the predicted residual sigma (estimated pixel noise and catalog

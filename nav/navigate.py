@@ -201,6 +201,7 @@ def navigate_dataset(path: str | Path, *, config=None, crater: bool = True, rela
     from lunarsim.render.camera import Camera
     from lunarsim.rng import rng_for
 
+    from .centre_errors import split_centre_noise
     from .detector import BaselineDetector
     from .ekf import NavigationFilter
     from .evaluate import _CatalogPf, frame_meta, frame_truth
@@ -303,12 +304,19 @@ def navigate_dataset(path: str | Path, *, config=None, crater: bool = True, rela
                     keep = np.sort(order[np.linspace(0, len(di) - 1, max_craters).round().astype(int)])
                     di, ki = di[keep], ki[keep]
                 sub = geom.subset(ki)
-                ell, ctr, _, _, _ = _pinhole_predictions(sub, camera, pose)
+                ell, ctr, r_px, range_m, _ = _pinhole_predictions(sub, camera, pose)
                 det_px = camera.undistort(np.column_stack([dets.u_px[di], dets.v_px[di]]), check=False)
                 uv = det_px - (ell - ctr)
                 pts = site.to_pf(centre_points(sub, cfg.matching.centre_depth_fraction))
-                sig = np.full(len(di), max(float(res.sigma_px), cfg.matching.centre_sigma_px))
-                recs.append(CraterLosMeasurement(t, uv, sig, pts, np.full(len(di), cfg.matching.catalog_sigma_m),
+                # white pixel noise + the crater-specific persistent part as landmark error
+                # (counted once per crater by the filter's repeated map-tie rule)
+                r_px = np.where(np.isfinite(r_px), r_px, np.asarray(dets.radius_px[di], float))
+                sig, lm_sig = split_centre_noise(
+                    max(float(res.sigma_px), cfg.matching.centre_sigma_px), np.sqrt(sub.a_m * sub.b_m), r_px,
+                    persistent_fraction=cfg.matching.centre_persistent_fraction,
+                    floor_px=cfg.matching.centre_sigma_px, catalog_sigma_m=cfg.matching.catalog_sigma_m,
+                    persistent_px=cfg.matching.centre_persistent_px, metres_per_px=range_m / camera.fx)
+                recs.append(CraterLosMeasurement(t, uv, sig, pts, lm_sig,
                                                  np.asarray(geom.ids)[ki].astype(np.int64), t + latency_s))
         if relative:
             pred = None
