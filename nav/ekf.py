@@ -298,8 +298,16 @@ class _State:
 
 
 class _ImuStream:
-    """IMU increments with sample intervals ``(t_start[k], t_end[k]]``; partial samples are
-    taken pro rata (constant rate within a sample)."""
+    """IMU increments with sample intervals ``(t_start[k], t_end[k]]``.
+
+    A partial sample (a measurement time inside a sample: pre-summed increments, e.g. the
+    behavioural Monte Carlo's 1 s steps) is taken with the rate varying linearly within the
+    sample, its slope from the neighbouring samples' mean rates: the part over the fraction
+    ``[0, x]`` of sample k is ``x inc_k + c_k (x^2 - x)``, ``c_k = slope_k dt_k^2 / 2`` (the
+    pieces of a sample still sum to its increment). Pro rata (constant rate) would be off by
+    ``alpha dt^2 x (1 - x) / 2`` under an angular (or thrust) acceleration alpha: ~17 arcsec
+    at x = 0.16 of a 1 s step during the reference landing's pitch-over, a deterministic
+    attitude error at every star-tracker epoch that the filter does not model."""
 
     def __init__(self, imu: ImuBlock):
         t = np.asarray(imu.t, float)
@@ -310,6 +318,7 @@ class _ImuStream:
         if imu.output == "rates":
             g, a = g * dt[:, None], a * dt[:, None]
         self.dtheta, self.dv, self.dt = g, a, dt
+        self.curve_g, self.curve_a = _rate_curvature(g, dt), _rate_curvature(a, dt)
 
     def slice(self, ta: float, tb: float, bg: NDArray, ba: NDArray):
         """Bias-corrected increments covering (ta, tb]: dtheta, dv (K, 3), durations (K,).
@@ -327,16 +336,36 @@ class _ImuStream:
         lo = np.maximum(ts, ta)
         hi = np.minimum(self.t_end[i0:i1], tb)
         d = hi - lo
-        w = (d / dts)[:, None]
-        dv_part = dvv * w
         done = (lo - ts) / dts  # fraction of a sample before ta (already integrated)
+        upto = (hi - ts) / dts
+        w = (upto - done)[:, None]
+        bend = ((upto * upto - upto) - (done * done - done))[:, None]  # the linear-rate term
+        cg, ca = self.curve_g[i0:i1], self.curve_a[i0:i1]
+        dv_part = dvv * w + ca * bend
         for j in np.flatnonzero(done > 1e-12):
             # a sample's delta-v is in the body axes of the sample's start; the rest of a split
-            # sample starts at ta, rotated by the part already integrated (constant rate): so
-            # that the pieces sum to the sample's increment (else a rotating, thrusting body
-            # gains |dtheta| |dv| w (1 - w) per split sample, a velocity bias)
-            dv_part[j] = _rotate_back(dv_part[j], (dth[j] - bg * dts[j]) * done[j])
-        return dth * w - bg * d[:, None], dv_part - ba * d[:, None], d
+            # sample starts at ta, rotated by the part already integrated: so that the pieces
+            # sum to the sample's increment (else a rotating, thrusting body gains
+            # |dtheta| |dv| w (1 - w) per split sample, a velocity bias)
+            x = done[j]
+            dv_part[j] = _rotate_back(dv_part[j], dth[j] * x + cg[j] * (x * x - x) - bg * dts[j] * x)
+        return dth * w + cg * bend - bg * d[:, None], dv_part - ba * d[:, None], d
+
+
+def _rate_curvature(inc: NDArray, dt: NDArray) -> NDArray[np.float64]:
+    """``c_k = slope_k dt_k^2 / 2`` (K, 3) of increments ``inc`` (K, 3) over durations dt (K,):
+    the slope of the rate at sample k from the mean rates of its neighbours (central; one-sided
+    at the ends; 0 with a single sample)."""
+    n = len(dt)
+    if n < 2:
+        return np.zeros_like(inc)
+    rate = inc / dt[:, None]
+    mid = np.cumsum(dt) - 0.5 * dt
+    slope = np.empty_like(inc)
+    slope[1:-1] = (rate[2:] - rate[:-2]) / (mid[2:] - mid[:-2])[:, None]
+    slope[0] = (rate[1] - rate[0]) / (mid[1] - mid[0])
+    slope[-1] = (rate[-1] - rate[-2]) / (mid[-1] - mid[-2])
+    return 0.5 * slope * (dt * dt)[:, None]
 
 
 def _rotate_back(u: NDArray, phi: NDArray) -> NDArray[np.float64]:
