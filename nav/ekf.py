@@ -90,8 +90,10 @@ from .imu_propagation import (
     integrate_group,
     matrix_from_quat,
     noise_densities,
+    quat_from_rotvec,
     quat_mul,
     quat_retract,
+    rotvec_from_quat,
 )
 from .kernels import propagate_covariance
 from .measurements import (
@@ -349,7 +351,17 @@ class _ImuStream:
             # |dtheta| |dv| w (1 - w) per split sample, a velocity bias)
             x = done[j]
             dv_part[j] = _rotate_back(dv_part[j], dth[j] * x + cg[j] * (x * x - x) - bg * dts[j] * x)
-        return dth * w + cg * bend - bg * d[:, None], dv_part - ba * d[:, None], d
+        dth_part = dth * w + cg * bend - bg * d[:, None]
+        for j in np.flatnonzero(w[:, 0] < 1.0 - 1e-12):
+            # the rotation over the piece is exp(F(lo))' exp(F(hi)), F(x) = x G + c (x^2 - x) the
+            # rotation vector up to x (G the bias-corrected increment): the pieces of a sample
+            # compose to exp(G) exactly (F is not along G: their rotation vectors do not add)
+            big_g = dth[j] - bg * dts[j]
+            f_lo = big_g * done[j] + cg[j] * (done[j] * done[j] - done[j])
+            f_hi = big_g * upto[j] + cg[j] * (upto[j] * upto[j] - upto[j])
+            dq = quat_mul(quat_from_rotvec(f_lo) * _CONJ, quat_from_rotvec(f_hi))
+            dth_part[j] = rotvec_from_quat(dq)
+        return dth_part, dv_part - ba * d[:, None], d
 
 
 def _rate_curvature(inc: NDArray, dt: NDArray) -> NDArray[np.float64]:
@@ -380,6 +392,7 @@ def _rotate_back(u: NDArray, phi: NDArray) -> NDArray[np.float64]:
 
 
 _EMPTY3, _EMPTY1, _I3, _NO_U = np.zeros((0, 3)), np.zeros(0), np.eye(3), np.zeros((3, 0))
+_CONJ = np.array([-1.0, -1.0, -1.0, 1.0])
 
 
 # ----------------------------------------------------------------------------- the filter
