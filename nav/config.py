@@ -283,6 +283,21 @@ class DetectorConfig(Section):
     where they disagree, whichever of the two axes pairs the objects better was better on
     the held-out high-Sun frames but worse on the tuning ones, so it is not used.)"""
 
+    # -- oblique views (template method) --------------------------------------------------
+    rectify_min_off_nadir_deg: float | None = Field(20.0, ge=0.0, le=90.0)
+    """Where ``DetectionMeta.up_cam`` (local vertical in the camera frame) is given and the
+    boresight is at least this far from the nadir, the image is warped to a virtual nadir
+    camera at the same centre (pure-rotation homography, :mod:`lunarsim.nav.rectify`), the
+    template detector runs there and its circles are mapped back exactly to image ellipses.
+    Below it (and with None, or without ``up_cam``) the image is used as it is: nadir
+    results are unchanged."""
+    rectify_max_ray_deg: float = Field(75.0, gt=0.0, lt=90.0)
+    """Rays further than this from nadir (towards the horizon) are left out of the rectified
+    image."""
+    rectify_max_area_ratio: float = Field(4.0, ge=1.0, le=16.0)
+    """Largest rectified image / original image pixel count (the virtual focal length is
+    reduced to fit)."""
+
     @model_validator(mode="before")
     @classmethod
     def _seven_feature_weights(cls, data):

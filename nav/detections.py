@@ -468,6 +468,11 @@ class DetectionMeta:
         Exposure time [s].
     sun_elevation_rad : float or None
         Sun elevation above the local horizon at the imaged ground [rad], if known.
+    up_cam : (3,) float or None
+        Unit local vertical (up, away from the Moon's centre) at the imaged ground in the
+        camera frame (OpenCV: x right, y down, z boresight), from the attitude and position
+        knowledge, if known: the detector rectifies oblique views to nadir with it
+        (``DetectorConfig.rectify_min_off_nadir_deg``).
     """
 
     sun_dir_px: tuple[float, float] | None = None
@@ -477,8 +482,16 @@ class DetectionMeta:
     cy: float | None = None
     exposure_s: float | None = None
     sun_elevation_rad: float | None = None
+    up_cam: tuple[float, float, float] | None = None
 
     def __post_init__(self):
+        if self.up_cam is not None:
+            u = np.asarray(self.up_cam, dtype=np.float64).reshape(-1)
+            n = float(np.linalg.norm(u)) if u.size == 3 else 0.0
+            if u.size != 3 or not np.isfinite(n) or n <= 0:
+                raise InputError(f"up_cam = {self.up_cam!r}: expected a non-zero finite 3-vector (x, y, z) "
+                                 "in the camera frame")
+            object.__setattr__(self, "up_cam", tuple(float(x) for x in u / n))
         if self.sun_dir_px is not None:
             d = np.asarray(self.sun_dir_px, dtype=np.float64).reshape(-1)
             n = float(np.hypot(*d)) if d.size == 2 else 0.0

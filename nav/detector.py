@@ -54,6 +54,7 @@ from scipy.spatial import ConvexHull, QhullError
 from .config import N_CONFIDENCE_FEATURES, DetectorConfig
 from .detections import CraterDetections, DetectionMeta
 from .ellipse import ellipse_points, fit_ellipses, moments_to_ellipse
+from .rectify import Rectification, off_nadir_rad, rectification
 
 log = logging.getLogger(__name__)
 
@@ -1228,6 +1229,7 @@ class DetectionDiagnostics:
     time_s: float
     shade: Objects | None = field(default=None, repr=False)
     lit: Objects | None = field(default=None, repr=False)
+    rectification: Rectification | None = field(default=None, repr=False)
 
 
 class BaselineDetector:
@@ -1288,15 +1290,35 @@ class BaselineDetector:
     def _detect_template(self, image, meta, t0) -> CraterDetections:
         cfg = self.config
         given = meta is not None and meta.sun_dir_px is not None
+        h, w = np.shape(image)[:2]
+        rect = self._rectification((h, w), meta)
+        if rect is not None:
+            original, image = image, rect.warp(image)
         if given:
             sun = np.asarray(meta.sun_dir_px, dtype=np.float64)
+            if rect is not None:  # the image of the same direction at the principal point
+                sun = rect.direction(meta.cx, meta.cy, sun)
         else:  # the pairing statistics give the sign (the crater illusion fools the template)
             img = normalise_image(image, cfg)
             shade_m, lit_m = threshold_masks(img, cfg, noise_sigma(image, cfg))
             sun = self._estimate_sun(img, extract_objects(shade_m, cfg), extract_objects(lit_m, cfg))[0]
         ell, conf, sun, info = detect_template(image, sun, cfg, pool=self._pool() if cfg.threads > 1 else None,
                                                sun_elevation_rad=None if meta is None else meta.sun_elevation_rad)
-        d = 2.0 * ell[:, 2]
+        if rect is not None:
+            ell = rect.ellipses_back(ell)
+            with np.errstate(invalid="ignore"):
+                inside = (ell[:, 0] >= -0.5) & (ell[:, 0] <= w - 0.5) & (ell[:, 1] >= -0.5) & (ell[:, 1] <= h - 0.5)
+            inside &= rect.covered(np.nan_to_num(ell[:, 0]), np.nan_to_num(ell[:, 1]))
+            ell[~inside] = np.nan
+            if not given:  # the estimate, back at the principal point of the original
+                back = Rectification(np.linalg.inv(rect.G), (h, w), rect.off_nadir_rad)
+                sun = back.direction(*rect.map_points(meta.cx, meta.cy), sun)
+            else:
+                sun = np.asarray(meta.sun_dir_px, dtype=np.float64)
+            ell, conf = self._beyond_rectification(original, rect, sun, meta, ell, conf)
+            d = 2.0 * np.sqrt(ell[:, 2] * ell[:, 3])
+        else:
+            d = 2.0 * ell[:, 2]
         ok = np.all(np.isfinite(ell), axis=1) & (d >= cfg.min_diameter_px)
         if cfg.max_diameter_px is not None:
             ok &= d <= cfg.max_diameter_px
@@ -1304,10 +1326,44 @@ class BaselineDetector:
         keep = np.flatnonzero(_suppress_duplicates(ell, conf))
         keep = keep[operating_point(conf[keep], cfg)]
         dets = CraterDetections.from_arrays(*ell[keep].T, confidence=conf[keep])
-        self.last = DetectionDiagnostics(sun, not given, 0, 0, info["candidates"], time.perf_counter() - t0)
+        self.last = DetectionDiagnostics(sun, not given, 0, 0, info["candidates"], time.perf_counter() - t0,
+                                         rectification=rect)
         log.debug("detect (template): %d candidates, %d detections, %.1f ms", info["candidates"], len(dets),
                   1e3 * self.last.time_s)
         return dets
+
+    def _beyond_rectification(self, image, rect, sun, meta, ell, conf):
+        """Append to the rectified detections (``ell``, ``conf``) those of the original image
+        whose centres lie beyond the rectified rays (towards the horizon), detected on the
+        crop of the original that holds them (grown by ``max_diameter_px`` or 64 px)."""
+        cfg = self.config
+        margin = int(cfg.max_diameter_px) if cfg.max_diameter_px is not None else 64
+        box = rect.uncovered_box(np.shape(image)[:2], margin)
+        if box is None:
+            return ell, conf
+        r0, r1, c0, c1 = box
+        if min(r1 - r0, c1 - c0) < 16:
+            return ell, conf
+        e2, c2, _, _ = detect_template(np.asarray(image)[r0:r1, c0:c1], sun, cfg,
+                                       pool=self._pool() if cfg.threads > 1 else None,
+                                       sun_elevation_rad=meta.sun_elevation_rad)
+        e2[:, 0] += c0
+        e2[:, 1] += r0
+        keep = ~rect.covered(e2[:, 0], e2[:, 1])
+        return np.concatenate([ell, e2[keep]]), np.concatenate([conf, c2[keep]])
+
+    def _rectification(self, shape, meta):
+        """The nadir rectification of this image (:mod:`lunarsim.nav.rectify`), or None where
+        it does not apply (no ``up_cam`` or intrinsics, or closer to nadir than
+        ``rectify_min_off_nadir_deg``)."""
+        cfg = self.config
+        if (cfg.rectify_min_off_nadir_deg is None or meta is None or meta.up_cam is None
+                or None in (meta.fx, meta.fy, meta.cx, meta.cy)):
+            return None
+        if math.degrees(off_nadir_rad(meta.up_cam)) < cfg.rectify_min_off_nadir_deg:
+            return None
+        return rectification(meta.up_cam, meta.fx, meta.fy, meta.cx, meta.cy, shape,
+                             max_ray_deg=cfg.rectify_max_ray_deg, max_area_ratio=cfg.rectify_max_area_ratio)
 
     def _pool(self):
         if self._executor is None:

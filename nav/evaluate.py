@@ -88,18 +88,19 @@ def frame_meta(record: dict[str, Any], scenario) -> DetectionMeta:
     the mid-exposure attitude (``q_mid_pf_from_cam_*``) and the footprint centre
     (``footprint_center_pf_m_*``, its direction from the Moon's centre: the local vertical)
     the Sun elevation at the footprint is filled in (``sun_elevation_rad``: the detector's
-    centre correction).
+    centre correction), and so is the local vertical in the camera frame (``up_cam``: the
+    detector rectifies oblique views with it).
     """
     cam = scenario.camera
     cx = cam.cx_px if cam.cx_px is not None else (cam.width_px - 1) / 2.0
     cy = cam.cy_px if cam.cy_px is not None else (cam.height_px - 1) / 2.0
     sun = elevation = None
+    up = _local_vertical_cam(record)
     keys = ("sun_dir_cam_x", "sun_dir_cam_y", "sun_dir_cam_z")
     if all(k in record for k in keys):
         s = np.array([float(record[k]) for k in keys])
         if np.all(np.isfinite(s)) and np.linalg.norm(s) > 0:
             s = s / np.linalg.norm(s)
-            up = _local_vertical_cam(record)
             if up is not None:
                 elevation = float(np.arcsin(np.clip(s @ up, -1.0, 1.0)))
             try:
@@ -109,7 +110,7 @@ def frame_meta(record: dict[str, Any], scenario) -> DetectionMeta:
     exposure = record.get("exposure_s")
     return DetectionMeta(sun_dir_px=sun, fx=cam.fx, fy=cam.fy, cx=cx, cy=cy,
                          exposure_s=float(exposure) if exposure is not None else None,
-                         sun_elevation_rad=elevation)
+                         sun_elevation_rad=elevation, up_cam=None if up is None else tuple(up))
 
 
 def _local_vertical_cam(record: dict[str, Any]) -> np.ndarray | None:
