@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import dataclasses
 import hashlib
 import json
 import logging
@@ -47,7 +48,7 @@ import numpy as np  # noqa: E402
 
 import lunarsim.datasets as lds  # noqa: E402
 from lunarsim.nav.config import NavConfig  # noqa: E402
-from lunarsim.nav.detections import CraterDetections, DetectionMeta  # noqa: E402
+from lunarsim.nav.detections import CraterDetections  # noqa: E402
 from lunarsim.nav.detector import BaselineDetector, operating_point  # noqa: E402
 from lunarsim.nav.evaluate import frame_meta  # noqa: E402
 from lunarsim.nav.scoring import CraterLabels, rates, score_frame  # noqa: E402
@@ -100,7 +101,7 @@ def detector_key(det: BaselineDetector) -> str:
     cfg = det.config.model_dump(exclude=set(CANDIDATES))
     h = hashlib.sha256(json.dumps(cfg, sort_keys=True, default=str).encode())
     here = Path(__file__).resolve().parents[1] / "nav"
-    for name in ("detector.py", "kernels.py", "ellipse.py", "detections.py", "evaluate.py"):
+    for name in ("detector.py", "kernels.py", "ellipse.py", "detections.py", "evaluate.py", "rectify.py"):
         h.update((here / name).read_bytes())
     return h.hexdigest()[:16]
 
@@ -116,7 +117,9 @@ def all_candidates(det: BaselineDetector, path: str, mode: str, cache: Path, key
         z = np.load(f)
         return CraterDetections.from_arrays(*z["ell"].T, confidence=z["conf"]), labels, meta, float(z["time_s"])
     img = frame.image
-    d = det.detect(img, meta if mode == "given" else DetectionMeta(sun_dir_px=None))
+    # estimated: the Sun direction is not given, the rest of what the flight system knows is
+    # (the intrinsics and the local vertical in the camera frame: the oblique rectification)
+    d = det.detect(img, meta if mode == "given" else dataclasses.replace(meta, sun_dir_px=None))
     ell = np.stack([d.u_px, d.v_px, d.a_px, d.b_px, d.angle_rad], 1)
     f.parent.mkdir(parents=True, exist_ok=True)
     np.savez(f, ell=ell, conf=d.confidence, time_s=det.last.time_s)
