@@ -284,19 +284,33 @@ class DetectorConfig(Section):
     the held-out high-Sun frames but worse on the tuning ones, so it is not used.)"""
 
     # -- oblique views (template method) --------------------------------------------------
-    rectify_min_off_nadir_deg: float | None = Field(20.0, ge=0.0, le=90.0)
+    rectify_min_off_nadir_deg: float | None = Field(40.0, ge=0.0, le=90.0)
     """Where ``DetectionMeta.up_cam`` (local vertical in the camera frame) is given and the
     boresight is at least this far from the nadir, the image is warped to a virtual nadir
     camera at the same centre (pure-rotation homography, :mod:`lunarsim.nav.rectify`), the
-    template detector runs there and its circles are mapped back exactly to image ellipses.
-    Below it (and with None, or without ``up_cam``) the image is used as it is: nadir
-    results are unchanged."""
+    template detector runs there and its circles are mapped back exactly to image ellipses
+    (rays beyond ``rectify_max_ray_deg`` from nadir: detected on a crop of the original).
+    Below it (and with None, or without ``up_cam``) the image is used as it is: results are
+    bit-identical to the unrectified detector.
+
+    40: on the tuning frames 0-1 of sw_viewing_angle5 (benchmarks/detect_sweep_frames.py,
+    Sun given, strict quality unrectified -> rectified) 0 deg 0.46 -> 0.44, 10 deg 0.45 ->
+    0.45, 20 deg 0.48 -> 0.47, 30 deg 0.41 -> 0.41, 45 deg 0.30 -> 0.33, 60 deg 0.22 ->
+    0.26: it pays from 45 deg. Held-out frames 2-4 (strict DR / FDR, unrectified ->
+    rectified, Sun given): 45 deg 0.40 / 0.45 -> 0.48 / 0.46 (quality 0.30 -> 0.34, AP 0.28
+    -> 0.34), 60 deg 0.32 / 0.56 -> 0.36 / 0.55 (0.23 -> 0.25, AP 0.18 -> 0.24); Sun
+    estimated: 45 deg 0.41 / 0.44 -> 0.48 / 0.43, 60 deg 0.34 / 0.58 -> 0.37 / 0.53; 0-30
+    deg unchanged. Cost at 512 x 512 (45 / 60 deg, load ~3.5 on 2 cores): CPU 120 /
+    132 ms, wall 182 / 199 ms against 38 / 44 ms and 57 / 67 ms unrectified, ~3x (the
+    rectified raster is 3.0 / 2.7x the pixels, plus the crop of the rays beyond 75 deg)."""
     rectify_max_ray_deg: float = Field(75.0, gt=0.0, lt=90.0)
     """Rays further than this from nadir (towards the horizon) are left out of the rectified
-    image."""
-    rectify_max_area_ratio: float = Field(4.0, ge=1.0, le=16.0)
+    image; the detections there come from the original image (a crop holding those rays).
+    75: on the tuning frames at 60 deg (70 / 75 / 80: strict quality 0.25 / 0.26 / 0.25)."""
+    rectify_max_area_ratio: float = Field(3.0, ge=1.0, le=16.0)
     """Largest rectified image / original image pixel count (the virtual focal length is
-    reduced to fit)."""
+    reduced to fit). 3: on the tuning frames a ratio of 2 / 3 / 4 gave strict quality 0.33 /
+    0.34 / 0.33 at 45 deg and 0.25 / 0.26 / 0.26 at 60 deg (Sun given)."""
 
     @model_validator(mode="before")
     @classmethod
