@@ -1290,9 +1290,9 @@ class BaselineDetector:
     def _detect_template(self, image, meta, t0) -> CraterDetections:
         cfg = self.config
         given = meta is not None and meta.sun_dir_px is not None
-        h, w = np.shape(image)[:2]
-        rect = self._rectification((h, w), meta)
+        rect = self._rectification(np.shape(image), meta)
         if rect is not None:
+            h, w = np.shape(image)[:2]
             original, image = image, rect.warp(image)
         if given:
             sun = np.asarray(meta.sun_dir_px, dtype=np.float64)
@@ -1358,11 +1358,11 @@ class BaselineDetector:
         ``rectify_min_off_nadir_deg``)."""
         cfg = self.config
         if (cfg.rectify_min_off_nadir_deg is None or meta is None or meta.up_cam is None
-                or None in (meta.fx, meta.fy, meta.cx, meta.cy)):
-            return None
+                or None in (meta.fx, meta.fy, meta.cx, meta.cy) or len(shape) not in (2, 3) or min(shape[:2]) < 8):
+            return None  # (a bad image shape is reported by the detector itself)
         if math.degrees(off_nadir_rad(meta.up_cam)) < cfg.rectify_min_off_nadir_deg:
             return None
-        return rectification(meta.up_cam, meta.fx, meta.fy, meta.cx, meta.cy, shape,
+        return rectification(meta.up_cam, meta.fx, meta.fy, meta.cx, meta.cy, shape[:2],
                              max_ray_deg=cfg.rectify_max_ray_deg, max_area_ratio=cfg.rectify_max_area_ratio)
 
     def _pool(self):

@@ -157,7 +157,9 @@ def test_oblique_labels_are_two_to_one(scene):
 def test_rectified_detections_match_the_projected_rims(scene):
     img, lab, meta = scene
     nav = NavConfig()
-    dets, det = _run(img, meta)
+    # the raster at the virtual focal length f cos(tilt) (4.0 x the pixels here; the default
+    # cap of 3 shrinks it, 12 rather than 14 strict matches)
+    dets, det = _run(img, meta, rectify_max_area_ratio=4.0)
     assert det.last.rectification is not None
     s = score_frame(dets, lab, setting="strict", config=nav)
     flat, _ = _run(img, DetectionMeta(**{**meta.__dict__, "up_cam": None}))
