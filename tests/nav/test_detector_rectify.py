@@ -192,3 +192,23 @@ def test_below_the_threshold_results_are_identical(scene):
     for x in (b, c):
         for k in ("u_px", "v_px", "a_px", "b_px", "angle_rad", "confidence"):
             np.testing.assert_array_equal(getattr(a, k), getattr(x, k))
+
+
+def test_frame_meta_fills_the_local_vertical_from_the_attitude():
+    from types import SimpleNamespace
+
+    from scipy.spatial.transform import Rotation
+
+    from lunarsim.nav.evaluate import frame_meta
+
+    # a nadir camera (boresight along -Z_pf at a footprint on +Z_pf), then tilted 50 deg about x
+    pf_from_cam = Rotation.from_euler("x", 180.0, degrees=True) * Rotation.from_euler("x", 50.0, degrees=True)
+    q = pf_from_cam.as_quat()
+    rec = {f"q_mid_pf_from_cam_{a}": float(x) for a, x in zip("xyzw", q, strict=True)}
+    rec.update(footprint_center_pf_m_x=0.0, footprint_center_pf_m_y=0.0, footprint_center_pf_m_z=1737.4e3)
+    cam = SimpleNamespace(fx=500.0, fy=500.0, cx_px=None, cy_px=None, width_px=256, height_px=256)
+    meta = frame_meta(rec, SimpleNamespace(camera=cam))
+    assert math.degrees(off_nadir_rad(meta.up_cam)) == pytest.approx(50.0)
+    np.testing.assert_allclose(pf_from_cam.apply(meta.up_cam), [0.0, 0.0, 1.0], atol=1e-12)
+    rec.pop("footprint_center_pf_m_z")
+    assert frame_meta(rec, SimpleNamespace(camera=cam)).up_cam is None
