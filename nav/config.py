@@ -297,12 +297,13 @@ class DetectorConfig(Section):
     Sun given, strict quality unrectified -> rectified) 0 deg 0.46 -> 0.44, 10 deg 0.45 ->
     0.45, 20 deg 0.48 -> 0.47, 30 deg 0.41 -> 0.41, 45 deg 0.30 -> 0.33, 60 deg 0.22 ->
     0.26: it pays from 45 deg. Held-out frames 2-4 (strict DR / FDR, unrectified ->
-    rectified, Sun given): 45 deg 0.40 / 0.45 -> 0.48 / 0.46 (quality 0.30 -> 0.34, AP 0.28
-    -> 0.34), 60 deg 0.32 / 0.56 -> 0.36 / 0.55 (0.23 -> 0.25, AP 0.18 -> 0.24); Sun
-    estimated: 45 deg 0.41 / 0.44 -> 0.48 / 0.43, 60 deg 0.34 / 0.58 -> 0.37 / 0.53; 0-30
-    deg unchanged. Cost at 512 x 512 (45 / 60 deg, load ~3.5 on 2 cores): CPU 120 /
-    132 ms, wall 182 / 199 ms against 38 / 44 ms and 57 / 67 ms unrectified, ~3x (the
-    rectified raster is 3.0 / 2.7x the pixels, plus the crop of the rays beyond 75 deg)."""
+    rectified, Sun given): 45 deg 0.40 / 0.45 -> 0.48 / 0.45 (quality 0.30 -> 0.34, AP 0.28
+    -> 0.34), 60 deg 0.32 / 0.56 -> 0.38 / 0.55 (0.23 -> 0.26, AP 0.18 -> 0.25); Sun
+    estimated: 45 deg 0.41 / 0.44 -> 0.48 / 0.42, 60 deg 0.34 / 0.58 -> 0.36 / 0.53; 0-30
+    deg unchanged. The lenient FDR at 60 deg rises 0.05 -> 0.08. Cost at 512 x 512 (45 / 60 deg; two runs, load 3.5-4.8 on 2 cores):
+    CPU 104-120 / 125-132 ms, wall 105-182 / 128-199 ms, against CPU 36-38 / 37-44 ms
+    unrectified: ~3x (the rectified raster is 3.0 / 2.7x the pixels, plus the crop of the
+    rays beyond 75 deg)."""
     rectify_max_ray_deg: float = Field(75.0, gt=0.0, lt=90.0)
     """Rays further than this from nadir (towards the horizon) are left out of the rectified
     image; the detections there come from the original image (a crop holding those rays).

@@ -1147,17 +1147,20 @@ def log_noise_sigma(img: np.ndarray) -> float:
 
 
 def detect_template(image: np.ndarray, sun: np.ndarray | None, cfg: DetectorConfig, *, pool=None,
-                    sun_elevation_rad: float | None = None):
+                    sun_elevation_rad: float | None = None, noise: float | None = None):
     """The shading-template detector. Returns (ellipses (M, 5), confidence (M,), sun, info).
 
     ``sun``: (2,) unit vector towards the Sun in the image, or None (estimated here: gradient
     axis, sign from the template responses; :class:`BaselineDetector` uses the pairing
     statistics instead). ``pool``: optional executor for a second thread.
     ``sun_elevation_rad``: Sun elevation at the ground, if known (the centre correction
-    :func:`centre_bias_per_radius`).
+    :func:`centre_bias_per_radius`). ``noise``: the pixel noise of the log image, default
+    :func:`log_noise_sigma` of it (a resampled image passes that of its original: the
+    interpolation correlates the noise and lowers its per-pixel sigma).
     """
     img = log_shading(image, cfg)
-    noise = log_noise_sigma(img)
+    if noise is None:
+        noise = log_noise_sigma(img)
     estimated = sun is None
     if estimated:
         th = gradient_sun_axis(gaussian_blur(img, 1.0))
@@ -1302,8 +1305,10 @@ class BaselineDetector:
             img = normalise_image(image, cfg)
             shade_m, lit_m = threshold_masks(img, cfg, noise_sigma(image, cfg))
             sun = self._estimate_sun(img, extract_objects(shade_m, cfg), extract_objects(lit_m, cfg))[0]
+        noise = None if rect is None else log_noise_sigma(log_shading(original, cfg))
         ell, conf, sun, info = detect_template(image, sun, cfg, pool=self._pool() if cfg.threads > 1 else None,
-                                               sun_elevation_rad=None if meta is None else meta.sun_elevation_rad)
+                                               sun_elevation_rad=None if meta is None else meta.sun_elevation_rad,
+                                               noise=noise)
         if rect is not None:
             ell = rect.ellipses_back(ell)
             with np.errstate(invalid="ignore"):
