@@ -129,6 +129,19 @@ def _local_vertical_cam(record: dict[str, Any]) -> np.ndarray | None:
     return Rotation.from_quat(q / nq).inv().apply(c / nc)
 
 
+def local_vertical_from_pose(pf_from_cam, position_pf, radius_m: float) -> np.ndarray:
+    """Unit local vertical in the camera frame where the boresight meets the sphere of
+    ``radius_m`` (the footprint centre), from an attitude (``pf_from_cam``: scipy Rotation)
+    and a camera centre [m, planet-fixed]; below the camera where the boresight misses it."""
+    p = np.asarray(position_pf, dtype=np.float64).reshape(3)
+    d = pf_from_cam.apply([0.0, 0.0, 1.0])
+    b = float(p @ d)
+    disc = b * b - (float(p @ p) - radius_m * radius_m)
+    t = -b - math.sqrt(disc) if disc >= 0.0 else -1.0
+    g = p + t * d if t > 0.0 else p
+    return pf_from_cam.inv().apply(g / np.linalg.norm(g))
+
+
 def frame_truth(record: dict[str, Any]):
     """The patch site frame and the true mid-exposure camera pose of a frame record.
 

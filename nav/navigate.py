@@ -28,6 +28,7 @@ frame of the first frame, attitude as the 3-dof body rotation error, NEES per bl
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import math
@@ -203,7 +204,7 @@ def navigate_dataset(path: str | Path, *, config=None, crater: bool = True, rela
 
     from .detector import BaselineDetector
     from .ekf import NavigationFilter
-    from .evaluate import _CatalogPf, frame_meta, frame_truth
+    from .evaluate import _CatalogPf, frame_meta, frame_truth, local_vertical_from_pose
     from .matching import _pinhole_predictions, centre_points, match_craters
     from .measurements import CraterLosMeasurement, FeatureMeasurement, PositionFixMeasurement
     from .tracking import KltTracker, MotionPrediction
@@ -282,7 +283,10 @@ def navigate_dataset(path: str | Path, *, config=None, crater: bool = True, rela
         recs = []
         if crater:
             t1 = time.perf_counter()
-            dets = detector.detect(img, frame_meta(frame.record, sc))
+            # the local vertical (oblique rectification) from the estimated attitude and position
+            meta = dataclasses.replace(frame_meta(frame.record, sc), up_cam=tuple(local_vertical_from_pose(
+                pose.pf_from_cam(site), pose.position_pf(site), float(np.linalg.norm(site.origin_pf)))))
+            dets = detector.detect(img, meta)
             t2 = time.perf_counter()
             p_sig = float(math.sqrt(max(np.linalg.eigvalsh(cov[3:6, 3:6]).max(), 0.0)))
             a_sig = float(math.sqrt(max(np.linalg.eigvalsh(cov[0:3, 0:3]).max(), 0.0)))

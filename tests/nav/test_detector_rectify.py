@@ -212,3 +212,22 @@ def test_frame_meta_fills_the_local_vertical_from_the_attitude():
     np.testing.assert_allclose(pf_from_cam.apply(meta.up_cam), [0.0, 0.0, 1.0], atol=1e-12)
     rec.pop("footprint_center_pf_m_z")
     assert frame_meta(rec, SimpleNamespace(camera=cam)).up_cam is None
+
+
+def test_local_vertical_from_pose_at_the_footprint():
+    from scipy.spatial.transform import Rotation
+
+    from lunarsim.nav.evaluate import local_vertical_from_pose
+
+    R_m, h_m = 1737.4e3, 50e3
+    p = [0.0, 0.0, R_m + h_m]
+    nadir = Rotation.from_euler("x", 180.0, degrees=True)
+    np.testing.assert_allclose(local_vertical_from_pose(nadir, p, R_m), [0.0, 0.0, -1.0], atol=1e-12)
+    tilted = nadir * Rotation.from_euler("x", 50.0, degrees=True)
+    up = local_vertical_from_pose(tilted, p, R_m)
+    # law of sines in the triangle (Moon centre, camera, footprint): sin e = (R + h) / R sin(tilt)
+    e = math.asin((R_m + h_m) / R_m * math.sin(math.radians(50.0)))
+    assert off_nadir_rad(up) == pytest.approx(e, abs=1e-9)
+    # a boresight missing the Moon: the vertical below the camera
+    sky = nadir * Rotation.from_euler("x", 120.0, degrees=True)
+    np.testing.assert_allclose(sky.apply(local_vertical_from_pose(sky, p, R_m)), [0.0, 0.0, 1.0], atol=1e-12)
