@@ -308,6 +308,15 @@ class DetectorConfig(Section):
     """Rays further than this from nadir (towards the horizon) are left out of the rectified
     image; the detections there come from the original image (a crop holding those rays).
     75: on the tuning frames at 60 deg (70 / 75 / 80: strict quality 0.25 / 0.26 / 0.25)."""
+    rectify_parallax_per_tan: float = Field(0.07, ge=-0.5, le=0.5)
+    """Centre correction of a rectified detection, away from the nadir point along the
+    rectified image's radial (the view direction), in radii per tan(angle of its ray from
+    nadir): the rim crest the labels trace stands above the bowl whose shading the template
+    responds to, and that relief is seen with a parallax ~ tan(angle). 0.07: on the tuning
+    frames 0-1 at 45 and 60 deg the lenient matches' radial offset / r was -0.057 / -0.085 /
+    -0.104 / -0.165 at tan 0-0.8 / 0.8-1.2 / 1.2-1.8 / 1.8-4 (median of offset / (r tan)
+    -0.076, least squares -0.062); held-out frames 2-4: -0.043 / -0.090 / -0.120 / -0.155
+    -> +0.004 / -0.023 / -0.013 / +0.005 (strict DR / FDR unchanged within 0.01). 0: off."""
     rectify_max_area_ratio: float = Field(3.0, ge=1.0, le=16.0)
     """Largest rectified image / original image pixel count (the virtual focal length is
     reduced to fit). 3: on the tuning frames a ratio of 2 / 3 / 4 gave strict quality 0.33 /

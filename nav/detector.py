@@ -1310,6 +1310,11 @@ class BaselineDetector:
                                                sun_elevation_rad=None if meta is None else meta.sun_elevation_rad,
                                                noise=noise)
         if rect is not None:
+            if cfg.rectify_parallax_per_tan:
+                t, ru, rv = rect.tan_from_nadir(ell[:, 0], ell[:, 1])
+                shift = cfg.rectify_parallax_per_tan * ell[:, 2] * t
+                ell[:, 0] += shift * ru
+                ell[:, 1] += shift * rv
             ell = rect.ellipses_back(ell)
             with np.errstate(invalid="ignore"):
                 inside = (ell[:, 0] >= -0.5) & (ell[:, 0] <= w - 0.5) & (ell[:, 1] >= -0.5) & (ell[:, 1] <= h - 0.5)

@@ -56,6 +56,16 @@ class Rectification:
     off_nadir_rad: float
     rays: np.ndarray | None = None
     cos_max_ray: float = -1.0
+    nadir_px: tuple[float, float] = (0.0, 0.0)
+    f_px: float = 1.0
+
+    def tan_from_nadir(self, u, v) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(tan of the angle from nadir, unit radial direction du, dv) of rectified raster
+        pixels: the radial is the horizontal direction of the view there (away from nadir)."""
+        du, dv = np.asarray(u, dtype=np.float64) - self.nadir_px[0], np.asarray(v, dtype=np.float64) - self.nadir_px[1]
+        rho = np.hypot(du, dv)
+        safe = np.where(rho > 0, rho, 1.0)
+        return rho / self.f_px, np.where(rho > 0, du / safe, 0.0), np.where(rho > 0, dv / safe, 0.0)
 
     def covered(self, u, v) -> np.ndarray:
         """Bool: original pixels whose rays lie within the raster's angle from nadir."""
@@ -215,4 +225,5 @@ def rectification(up_cam, fx: float, fy: float, cx: float, cy: float, shape: tup
     wv = int(math.ceil(fxv * float(x.max()) + 2.0 - u0)) + 1
     hv = int(math.ceil(fyv * float(y.max()) + 2.0 - v0)) + 1
     Kv = np.array([[fxv, 0.0, -u0], [0.0, fyv, -v0], [0.0, 0.0, 1.0]])
-    return Rectification(G=Kv @ R @ Ki, shape=(hv, wv), off_nadir_rad=theta, rays=R @ Ki, cos_max_ray=cos_max)
+    return Rectification(G=Kv @ R @ Ki, shape=(hv, wv), off_nadir_rad=theta, rays=R @ Ki, cos_max_ray=cos_max,
+                         nadir_px=(-u0, -v0), f_px=math.sqrt(fxv * fyv))

@@ -159,7 +159,8 @@ def test_rectified_detections_match_the_projected_rims(scene):
     nav = NavConfig()
     # the raster at the virtual focal length f cos(tilt) (4.0 x the pixels here; the default
     # cap of 3 shrinks it, 12 rather than 14 strict matches)
-    dets, det = _run(img, meta, rectify_max_area_ratio=4.0)
+    # (a shading painted on a plane: no relief parallax to correct)
+    dets, det = _run(img, meta, rectify_max_area_ratio=4.0, rectify_parallax_per_tan=0.0)
     assert det.last.rectification is not None
     s = score_frame(dets, lab, setting="strict", config=nav)
     flat, _ = _run(img, DetectionMeta(**{**meta.__dict__, "up_cam": None}))
@@ -231,3 +232,15 @@ def test_local_vertical_from_pose_at_the_footprint():
     # a boresight missing the Moon: the vertical below the camera
     sky = nadir * Rotation.from_euler("x", 120.0, degrees=True)
     np.testing.assert_allclose(sky.apply(local_vertical_from_pose(sky, p, R_m)), [0.0, 0.0, 1.0], atol=1e-12)
+
+
+def test_rectified_boresight_is_at_the_off_nadir_angle():
+    up = _rot_x(60.0) @ np.array([0.0, 0.0, -1.0])
+    rect = rectification(up, 400.0, 400.0, 127.5, 127.5, (256, 256))
+    u, v = rect.map_points(127.5, 127.5)
+    t, ru, rv = rect.tan_from_nadir(u, v)
+    assert float(t) == pytest.approx(math.tan(math.radians(60.0)), rel=1e-9)
+    # the radial runs from the nadir point through the boresight's ground point (along v here)
+    assert abs(float(ru)) < 1e-9 and abs(abs(float(rv)) - 1.0) < 1e-9
+    # up_cam has +y: the horizon lies towards +v; the bottom row is 77.7 deg from nadir
+    assert rect.covered(127.5, 127.5) and rect.covered(127.5, -0.5) and not rect.covered(127.5, 255.5)
