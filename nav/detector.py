@@ -11,6 +11,14 @@ lit wall); a logistic confidence (P(crater), fitted on realistic renders by
 at or above ``min_confidence``. Without a given Sun direction the axis and sign come from the
 pairing statistics below.
 
+Oblique views (template method): where :class:`~lunarsim.nav.detections.DetectionMeta` gives
+the local vertical in the camera frame (``up_cam``) and the boresight is at least
+``rectify_min_off_nadir_deg`` from nadir, the image is first warped to a virtual nadir camera
+at the same centre (:mod:`lunarsim.nav.rectify`: a planar ground then images fronto-parallel,
+its craters as circles), the template runs there, each circle's centre is corrected for the
+relief parallax and the circles are mapped back exactly as conics to image ellipses; rays
+towards the horizon beyond ``rectify_max_ray_deg`` are detected on a crop of the original.
+
 ``method = "pairs"``: the original baseline, kept selectable. The algorithm of Simard
 Bilodeau's thesis (ch. 5; Simard Bilodeau, Clerc, Drai & de Lafontaine, IFAC 2014), itself
 after Cheng et al. (2003) and Maass (2011):
