@@ -11,6 +11,14 @@ lit wall); a logistic confidence (P(crater), fitted on realistic renders by
 at or above ``min_confidence``. Without a given Sun direction the axis and sign come from the
 pairing statistics below.
 
+Oblique views (template method): where :class:`~lunarsim.nav.detections.DetectionMeta` gives
+the local vertical in the camera frame (``up_cam``) and the boresight is at least
+``rectify_min_off_nadir_deg`` from nadir, the image is first warped to a virtual nadir camera
+at the same centre (:mod:`lunarsim.nav.rectify`: a planar ground then images fronto-parallel,
+its craters as circles), the template runs there, each circle's centre is corrected for the
+relief parallax and the circles are mapped back exactly as conics to image ellipses; rays
+towards the horizon beyond ``rectify_max_ray_deg`` are detected on a crop of the original.
+
 ``method = "pairs"``: the original baseline, kept selectable. The algorithm of Simard
 Bilodeau's thesis (ch. 5; Simard Bilodeau, Clerc, Drai & de Lafontaine, IFAC 2014), itself
 after Cheng et al. (2003) and Maass (2011):
@@ -54,6 +62,7 @@ from scipy.spatial import ConvexHull, QhullError
 from .config import N_CONFIDENCE_FEATURES, DetectorConfig
 from .detections import CraterDetections, DetectionMeta
 from .ellipse import ellipse_points, fit_ellipses, moments_to_ellipse
+from .rectify import Rectification, off_nadir_rad, rectification
 
 log = logging.getLogger(__name__)
 
@@ -1146,17 +1155,20 @@ def log_noise_sigma(img: np.ndarray) -> float:
 
 
 def detect_template(image: np.ndarray, sun: np.ndarray | None, cfg: DetectorConfig, *, pool=None,
-                    sun_elevation_rad: float | None = None):
+                    sun_elevation_rad: float | None = None, noise: float | None = None):
     """The shading-template detector. Returns (ellipses (M, 5), confidence (M,), sun, info).
 
     ``sun``: (2,) unit vector towards the Sun in the image, or None (estimated here: gradient
     axis, sign from the template responses; :class:`BaselineDetector` uses the pairing
     statistics instead). ``pool``: optional executor for a second thread.
     ``sun_elevation_rad``: Sun elevation at the ground, if known (the centre correction
-    :func:`centre_bias_per_radius`).
+    :func:`centre_bias_per_radius`). ``noise``: the pixel noise of the log image, default
+    :func:`log_noise_sigma` of it (a resampled image passes that of its original: the
+    interpolation correlates the noise and lowers its per-pixel sigma).
     """
     img = log_shading(image, cfg)
-    noise = log_noise_sigma(img)
+    if noise is None:
+        noise = log_noise_sigma(img)
     estimated = sun is None
     if estimated:
         th = gradient_sun_axis(gaussian_blur(img, 1.0))
@@ -1228,6 +1240,7 @@ class DetectionDiagnostics:
     time_s: float
     shade: Objects | None = field(default=None, repr=False)
     lit: Objects | None = field(default=None, repr=False)
+    rectification: Rectification | None = field(default=None, repr=False)
 
 
 class BaselineDetector:
@@ -1288,15 +1301,42 @@ class BaselineDetector:
     def _detect_template(self, image, meta, t0) -> CraterDetections:
         cfg = self.config
         given = meta is not None and meta.sun_dir_px is not None
+        rect = self._rectification(np.shape(image), meta)
+        if rect is not None:
+            h, w = np.shape(image)[:2]
+            original, image = image, rect.warp(image)
         if given:
             sun = np.asarray(meta.sun_dir_px, dtype=np.float64)
+            if rect is not None:  # the image of the same direction at the principal point
+                sun = rect.direction(meta.cx, meta.cy, sun)
         else:  # the pairing statistics give the sign (the crater illusion fools the template)
             img = normalise_image(image, cfg)
             shade_m, lit_m = threshold_masks(img, cfg, noise_sigma(image, cfg))
             sun = self._estimate_sun(img, extract_objects(shade_m, cfg), extract_objects(lit_m, cfg))[0]
+        noise = None if rect is None else log_noise_sigma(log_shading(original, cfg))
         ell, conf, sun, info = detect_template(image, sun, cfg, pool=self._pool() if cfg.threads > 1 else None,
-                                               sun_elevation_rad=None if meta is None else meta.sun_elevation_rad)
-        d = 2.0 * ell[:, 2]
+                                               sun_elevation_rad=None if meta is None else meta.sun_elevation_rad,
+                                               noise=noise)
+        if rect is not None:
+            if cfg.rectify_parallax_per_tan:
+                t, ru, rv = rect.tan_from_nadir(ell[:, 0], ell[:, 1])
+                shift = cfg.rectify_parallax_per_tan * ell[:, 2] * t
+                ell[:, 0] += shift * ru
+                ell[:, 1] += shift * rv
+            ell = rect.ellipses_back(ell)
+            with np.errstate(invalid="ignore"):
+                inside = (ell[:, 0] >= -0.5) & (ell[:, 0] <= w - 0.5) & (ell[:, 1] >= -0.5) & (ell[:, 1] <= h - 0.5)
+            inside &= rect.covered(np.nan_to_num(ell[:, 0]), np.nan_to_num(ell[:, 1]))
+            ell[~inside] = np.nan
+            if not given:  # the estimate, back at the principal point of the original
+                back = Rectification(np.linalg.inv(rect.G), (h, w), rect.off_nadir_rad)
+                sun = back.direction(*rect.map_points(meta.cx, meta.cy), sun)
+            else:
+                sun = np.asarray(meta.sun_dir_px, dtype=np.float64)
+            ell, conf = self._beyond_rectification(original, rect, sun, meta, ell, conf)
+            d = 2.0 * np.sqrt(ell[:, 2] * ell[:, 3])
+        else:
+            d = 2.0 * ell[:, 2]
         ok = np.all(np.isfinite(ell), axis=1) & (d >= cfg.min_diameter_px)
         if cfg.max_diameter_px is not None:
             ok &= d <= cfg.max_diameter_px
@@ -1304,10 +1344,44 @@ class BaselineDetector:
         keep = np.flatnonzero(_suppress_duplicates(ell, conf))
         keep = keep[operating_point(conf[keep], cfg)]
         dets = CraterDetections.from_arrays(*ell[keep].T, confidence=conf[keep])
-        self.last = DetectionDiagnostics(sun, not given, 0, 0, info["candidates"], time.perf_counter() - t0)
+        self.last = DetectionDiagnostics(sun, not given, 0, 0, info["candidates"], time.perf_counter() - t0,
+                                         rectification=rect)
         log.debug("detect (template): %d candidates, %d detections, %.1f ms", info["candidates"], len(dets),
                   1e3 * self.last.time_s)
         return dets
+
+    def _beyond_rectification(self, image, rect, sun, meta, ell, conf):
+        """Append to the rectified detections (``ell``, ``conf``) those of the original image
+        whose centres lie beyond the rectified rays (towards the horizon), detected on the
+        crop of the original that holds them (grown by ``max_diameter_px`` or 64 px)."""
+        cfg = self.config
+        margin = int(cfg.max_diameter_px) if cfg.max_diameter_px is not None else 64
+        box = rect.uncovered_box(np.shape(image)[:2], margin)
+        if box is None:
+            return ell, conf
+        r0, r1, c0, c1 = box
+        if min(r1 - r0, c1 - c0) < 16:
+            return ell, conf
+        e2, c2, _, _ = detect_template(np.asarray(image)[r0:r1, c0:c1], sun, cfg,
+                                       pool=self._pool() if cfg.threads > 1 else None,
+                                       sun_elevation_rad=meta.sun_elevation_rad)
+        e2[:, 0] += c0
+        e2[:, 1] += r0
+        keep = ~rect.covered(e2[:, 0], e2[:, 1])
+        return np.concatenate([ell, e2[keep]]), np.concatenate([conf, c2[keep]])
+
+    def _rectification(self, shape, meta):
+        """The nadir rectification of this image (:mod:`lunarsim.nav.rectify`), or None where
+        it does not apply (no ``up_cam`` or intrinsics, or closer to nadir than
+        ``rectify_min_off_nadir_deg``)."""
+        cfg = self.config
+        if (cfg.rectify_min_off_nadir_deg is None or meta is None or meta.up_cam is None
+                or None in (meta.fx, meta.fy, meta.cx, meta.cy) or len(shape) not in (2, 3) or min(shape[:2]) < 8):
+            return None  # (a bad image shape is reported by the detector itself)
+        if math.degrees(off_nadir_rad(meta.up_cam)) < cfg.rectify_min_off_nadir_deg:
+            return None
+        return rectification(meta.up_cam, meta.fx, meta.fy, meta.cx, meta.cy, shape[:2],
+                             max_ray_deg=cfg.rectify_max_ray_deg, max_area_ratio=cfg.rectify_max_area_ratio)
 
     def _pool(self):
         if self._executor is None:
