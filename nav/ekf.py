@@ -145,7 +145,11 @@ class InitialState:
     """Initial estimate at time ``t`` [s]; ``cov`` (15, 15) in the order [dtheta, dp, dv, dbg, dba]
     (the optional IMU error states, ``FilterConfig.imu_error_states``, then start at
     ``imu_errors`` (default 0) with the diagonal prior of the IMU spec), or (15 + n, 15 + n)
-    including them (order: :class:`lunarsim.nav.imu_propagation.ImuErrorLayout`)."""
+    including them (order: :class:`lunarsim.nav.imu_propagation.ImuErrorLayout`). With
+    ``bias_gauss_markov`` and a (15, 15) ``cov``, ``gyro_bias`` / ``accel_bias`` and their
+    covariance are the estimate of the *total* bias, its error independent of the Gauss-Markov
+    values (which start at 0 +- the bias instability): the turn-on states get that error minus
+    the Gauss-Markov one (covariance P + sigma^2, cross-covariance -sigma^2)."""
 
     t: float
     q_inertial_from_body: NDArray[np.float64]
@@ -483,10 +487,17 @@ class NavigationFilter:
             cov0 = np.zeros((nc, nc))
             cov0[:15, :15] = init.cov
             cov0[15:, 15:] = np.diag(lay.prior_sigma(imu_config) ** 2)
-            if self.split_bias:  # the given bias variance is the total: the turn-on part is the rest
+            if self.split_bias:
+                # The given bias and its covariance are the total's (turn-on + Gauss-Markov), an
+                # estimate whose error e is independent of the Gauss-Markov value g0 ~ N(0, sigma^2)
+                # (the Gauss-Markov estimates start at 0): the Gauss-Markov error is g0 and the
+                # turn-on error e - g0, so cov(turn-on) = P + sigma^2 I, cov(turn-on, GM) = -sigma^2 I,
+                # cov(GM) = sigma^2 I and the total keeps P, for any P (also P < sigma^2).
                 for i, sig in enumerate((imu_config.gyro_bias_instability, imu_config.accel_bias_instability)):
                     j = np.arange(9 + 3 * i, 12 + 3 * i)
-                    cov0[j, j] = np.maximum(cov0[j, j] - sig**2, 0.0)
+                    g = self._gm_cols[3 * i:3 * i + 3]
+                    cov0[j, j] += sig**2
+                    cov0[j, g] = cov0[g, j] = -sig**2
         xi0 = np.zeros(lay.n) if init.imu_errors is None else np.asarray(init.imu_errors, float).copy()
         self.state = _State(
             float(init.t), np.asarray(init.q_inertial_from_body, float) / np.linalg.norm(init.q_inertial_from_body),

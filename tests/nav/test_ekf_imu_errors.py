@@ -179,25 +179,32 @@ def test_split_sample_sums_to_the_whole_increment():
     assert math.isfinite(float(split.position_i[-1, 0]))
 
 
-def test_gauss_markov_bias_states_keep_the_stationary_total_variance():
-    """With ``bias_gauss_markov`` the output bias is turn-on + Gauss-Markov: with no
-    measurements its variance stays turn-on^2 + instability^2 (a stationary Gauss-Markov
-    process) at every time, where a random walk of density 2 sigma^2 / tau grows linearly."""
+def test_gauss_markov_bias_states_total_variance_of_an_estimated_total():
+    """With ``bias_gauss_markov`` the output bias is turn-on + Gauss-Markov and the given bias
+    covariance P is the total's, with an error independent of the Gauss-Markov value g0
+    (stationary, sigma^2): with no measurements the total error e - g0 + g(t) has the
+    analytic variance P + 2 sigma^2 (1 - exp(-t / tau)) (exactly P at t = 0, also for
+    P < sigma^2), where a random walk of density 2 sigma^2 / tau grows linearly."""
     icfg = ImuConfig(rate_hz=200, gyro_bias_correlation_s=100.0, accel_bias_correlation_s=50.0)
     n = 400
     t = np.arange(1.0, n + 1.0)
     blk = ImuBlock(t, np.zeros((n, 3)), np.zeros((n, 3)), "increments")
-    var_g = icfg.gyro_bias**2 + icfg.gyro_bias_instability**2
-    var_a = icfg.accel_bias**2 + icfg.accel_bias_instability**2
+    sg, sa = icfg.gyro_bias_instability, icfg.accel_bias_instability
+    var_g = icfg.gyro_bias**2 + sg**2
+    var_a = (0.5 * sa) ** 2  # an estimate better than the instability: the turn-on part is not P - sigma^2
     cov = np.diag(np.r_[[1e-8] * 9, [var_g] * 3, [var_a] * 3])
     init = InitialState(0.0, np.array([0.0, 0.0, 0.0, 1.0]), np.array([1e9, 0.0, 0.0]), np.zeros(3), np.zeros(3),
                         np.zeros(3), cov)
-    run = dict(imu_config=icfg, record_times=[0.0, 100.0, 400.0])
+    rec = np.array([0.0, 100.0, 400.0])
+    run = dict(imu_config=icfg, record_times=rec)
     res = run_filter(init, blk, [], config=FilterConfig(imu_error_states=["bias_gauss_markov"], propagation_dt_s=1.0), **run)
     assert res.imu_error_labels[0] == "gyro_bias_gauss_markov_x" and res.imu_errors.shape == (3, 6)
-    for k in range(3):
-        assert np.allclose(np.diag(res.cov[k])[9:12], var_g, rtol=1e-9), k
-        assert np.allclose(np.diag(res.cov[k])[12:15], var_a, rtol=1e-9), k
+    for k, tk in enumerate(rec):
+        want_g = var_g + 2 * sg**2 * (1 - math.exp(-tk / icfg.gyro_bias_correlation_s))
+        want_a = var_a + 2 * sa**2 * (1 - math.exp(-tk / icfg.accel_bias_correlation_s))
+        assert np.allclose(np.diag(res.cov[k])[9:12], want_g, rtol=1e-3), k
+        assert np.allclose(np.diag(res.cov[k])[12:15], want_a, rtol=1e-3), k
+        assert np.all(np.linalg.eigvalsh(res.cov[k][9:15, 9:15]) > 0), k
     rw = run_filter(init, blk, [], config=FilterConfig(imu_error_states=[], propagation_dt_s=1.0), **run)
     q_g = 2 * icfg.gyro_bias_instability**2 / icfg.gyro_bias_correlation_s
     assert np.allclose(np.diag(rw.cov[2])[9:12], var_g + q_g * 400.0, rtol=1e-9)
