@@ -294,8 +294,14 @@ def _rays_pf(uv, pf_from_cam, cam: CameraModel):
     return d / np.linalg.norm(d, axis=1, keepdims=True)
 
 
-def _image_craters(world, pos_pf, pf_from_cam: Rotation, cam: CameraModel, min_px: float, cast):
-    """Catalog craters resolved (>= min_px) inside the image, band by band (module docstring)."""
+def _image_craters(world, pos_pf, pf_from_cam: Rotation, cam: CameraModel, min_px: float, cast,
+                   cache: dict | None = None):
+    """Catalog craters resolved (>= min_px) inside the image, band by band (module docstring).
+
+    ``cache`` (a dict kept by the caller across the images of one world): each band's last
+    cell span with its craters (id, diameter, unit vector, landmark); consecutive images that
+    visit the same cells of a band reuse them instead of gathering and mapping them again.
+    The craters of a span do not depend on the box that led to it, so the result is the same."""
     uu, vv = np.meshgrid(np.linspace(0, cam.width_px - 1, 9), np.linspace(0, cam.height_px - 1, 9))
     d = _rays_pf(np.stack([uu.ravel(), vv.ravel()], 1), pf_from_cam, cam)
     s = cast(np.repeat(pos_pf[None], len(d), 0), d)
@@ -315,16 +321,13 @@ def _image_craters(world, pos_pf, pf_from_cam: Rotation, cam: CameraModel, min_p
         if near.any():
             pad = 2.0 ** (b + 1)
             box = (X[near].min() - pad, X[near].max() + pad, Y[near].min() - pad, Y[near].max() + pad)
-            parts.append(world.population(box, 2.0**b, 2.0 ** (b + 1), margin=0.0))
+            parts.append(_band_craters(world, box, b, cache))
         if near.all() and 2.0**b * f / s_ok.max() > max(cam.width_px, cam.height_px):
             break
         b += 1
     if not parts:
         return empty
-    ids = np.concatenate([p.id for p in parts])
-    dm = np.concatenate([p.d for p in parts])
-    unit = world.map.unit_from_xy(np.concatenate([p.X for p in parts]), np.concatenate([p.Y for p in parts]))
-    lm = unit * world.radius_m
+    ids, dm, unit, lm = (np.concatenate([p[k] for p in parts]) for k in range(4))
     uv, z = _project(lm, pos_pf, pf_from_cam, cam)
     with np.errstate(divide="ignore", invalid="ignore"):
         dpx = dm * f / z
@@ -334,6 +337,23 @@ def _image_craters(world, pos_pf, pf_from_cam: Rotation, cam: CameraModel, min_p
     keep &= np.sum((pos_pf - lm) * unit, axis=1) > 0
     o = np.argsort(ids[keep], kind="stable")
     return ids[keep][o], lm[keep][o], uv[keep][o], dpx[keep][o], dm[keep][o]
+
+
+def _band_craters(world, box, b: int, cache: dict | None):
+    """(id, diameter [m], unit vector, landmark pf [m]) of the band-b craters [2^b, 2^(b+1)) m
+    in the cells reaching ``box``, sorted by id; through ``cache`` (:func:`_image_craters`)."""
+    ci, cj = world.cell_span(box, b)
+    span = (ci.start, ci.stop, cj.start, cj.stop)
+    if cache is not None:
+        got = cache.get(b)
+        if got is not None and got[0] == span:
+            return got[1]
+    p = world.population(box, 2.0**b, 2.0 ** (b + 1), margin=0.0)
+    unit = world.map.unit_from_xy(p.X, p.Y)
+    cols = (p.id, p.d, unit, unit * world.radius_m)
+    if cache is not None:
+        cache[b] = (span, cols)
+    return cols
 
 
 def _imu_truth(traj, t_end_steps: NDArray, step: float):
@@ -422,8 +442,9 @@ def build_scene(scenario, trajectory, *, t_start: float, t_end: float, config: B
         if config.exposure_s > 0:
             p_cls, r_cls = trajectory.camera_pose(np.minimum(t_img + config.exposure_s, trajectory.t_end))
             m_cls = r_cls.as_matrix()
+    bands: dict = {}  # each band's last cells, reused by the next images (_image_craters)
     for i, t in enumerate(t_img):
-        cols = _image_craters(world, p_img[i], m_img[i], cam, config.detection.min_diameter_px, cast)
+        cols = _image_craters(world, p_img[i], m_img[i], cam, config.detection.min_diameter_px, cast, bands)
         if len(cols[0]) > config.scene_craters_per_image:
             sel = np.sort(pick.choice(len(cols[0]), config.scene_craters_per_image, replace=False))
             cols = tuple(c[sel] for c in cols)

@@ -218,6 +218,15 @@ class World:
             self._cells[key] = pop
         return pop
 
+    @staticmethod
+    def cell_span(box: tuple[float, float, float, float], b: int, margin_m: float = 0.0) -> tuple[range, range]:
+        """The cells (i range, j range) of band b that :meth:`population` visits for the
+        world-map box (xmin, xmax, ymin, ymax) [m] widened by ``margin_m`` [m]."""
+        x0, x1, y0, y1 = box
+        L = CELL_DIAMETERS * 2.0**b
+        return (range(int(math.floor((x0 - margin_m) / L)), int(math.floor((x1 + margin_m) / L)) + 1),
+                range(int(math.floor((y0 - margin_m) / L)), int(math.floor((y1 + margin_m) / L)) + 1))
+
     def population(self, box: tuple[float, float, float, float], d_min: float, d_max: float | None = None,
                    *, margin: float = HOST_MARGIN) -> Population:
         """Craters with d_min <= D (< d_max) centred within ``margin`` x 2^b (band b) of the
@@ -232,11 +241,9 @@ class World:
         for b in self._bands(d_min):
             if d_max is not None and 2.0**b >= d_max:
                 break
-            L = CELL_DIAMETERS * 2.0**b
             # no crater is twice the size of the top bands': they need no room for hosts
             m = (margin if 2.0 ** (b + 1) < top else min(margin, popm.WINDOW_REACH)) * 2.0**b * qmax
-            ci = range(int(math.floor((x0 - m) / L)), int(math.floor((x1 + m) / L)) + 1)
-            cj = range(int(math.floor((y0 - m) / L)), int(math.floor((y1 + m) / L)) + 1)
+            ci, cj = self.cell_span(box, b, m)
             if len(ci) * len(cj) > 4_000_000:
                 raise InputError(
                     f"region of {x1 - x0:.4g} x {y1 - y0:.4g} m needs {len(ci) * len(cj)} cells of "

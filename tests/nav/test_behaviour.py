@@ -181,3 +181,37 @@ def test_hash_normals_fixed_per_crater():
     assert np.array_equal(a[100:200], B._hash_normals(5, ids[100:200], 3))
     assert abs(a.mean()) < 0.03 and abs(a.std() - 1) < 0.03
     assert not np.allclose(a, B._hash_normals(6, ids, 3))
+
+
+def test_image_craters_band_reuse_equals_per_image(scene):
+    """The scene's band cache (cells reused by consecutive images) gives each image exactly
+    the craters of a fresh per-image gather, and it does skip gathers."""
+    from lunarsim.datasets.navsensors import sphere_raycaster
+    from lunarsim.terrain.world import World
+
+    sc = load_scenario(REPO / "configs" / "powered_descent.yaml", ["camera.width_px=256", "camera.height_px=256"])
+    s, traj = scene
+    world = World(sc.terrain, sc.seed)
+    cast = sphere_raycaster(world.radius_m)
+    calls = {"n": 0}
+    population = world.population
+
+    def counted(*a, **k):
+        calls["n"] += 1
+        return population(*a, **k)
+
+    world.population = counted
+    ims = list(s.images[:12]) + [s.images[-1], s.images[0]]  # a jump away and back
+    cache: dict = {}
+    n_fresh = n_cached = 0
+    for im in ims:
+        calls["n"] = 0
+        fresh = B._image_craters(world, im.position_pf, im.pf_from_cam, s.camera, 3.0, cast)
+        n_fresh += calls["n"]
+        calls["n"] = 0
+        cached = B._image_craters(world, im.position_pf, im.pf_from_cam, s.camera, 3.0, cast, cache)
+        n_cached += calls["n"]
+        assert len(fresh[0]) > 0
+        for a, c in zip(fresh, cached, strict=True):
+            assert a.dtype == c.dtype and np.array_equal(a, c)
+    assert n_cached < n_fresh
