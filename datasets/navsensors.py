@@ -40,7 +40,6 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.signal import lfilter
 from scipy.spatial.transform import Rotation
 
 from lunarsim.errors import InputError
@@ -152,6 +151,8 @@ class Imu:
         phi = math.exp(-self.dt / tau)
         drive = w * (sigma * math.sqrt(1.0 - phi * phi))
         drive[0] = w[0] * sigma  # stationary start
+        from scipy.signal import lfilter  # here: scipy.signal takes ~1 s to import
+
         b = lfilter([1.0], [1.0, -phi], drive, axis=0)
         return b[k]
 
