@@ -85,6 +85,14 @@ def _solve_profile(v0: float, a0: float, vt: float, at: float, t: float) -> tupl
     return float(j), float(q)
 
 
+def _omega_cross(x: NDArray) -> NDArray:
+    """OMEGA_VEC x x for (..., 3) x: the floating-point operations of np.cross (the same bits),
+    without its overhead (the descent's right-hand side calls it ~5000 times)."""
+    w0, w1, w2 = OMEGA_VEC
+    x0, x1, x2 = x[..., 0], x[..., 1], x[..., 2]
+    return np.stack([w1 * x2 - w2 * x1, w2 * x0 - w0 * x2, w0 * x1 - w1 * x0], axis=-1)
+
+
 # ----------------------------------------------------------------------------- design
 
 
@@ -258,8 +266,8 @@ class PoweredDescentSegment(Segment):
     def _force(self, phase, frozen, t, r, v, m):
         """Specific force in pf (N, 3), clipped to max thrust; r, v (N, 3), m (N,)."""
         a = self._command(phase, frozen, t, r, v)
-        f = a - gravity(r, body=self.body, j2=self.j2) + 2.0 * np.cross(OMEGA_VEC, v) + np.cross(
-            OMEGA_VEC, np.cross(OMEGA_VEC, r)
+        f = a - gravity(r, body=self.body, j2=self.j2) + 2.0 * _omega_cross(v) + _omega_cross(
+            _omega_cross(r)
         )
         fmax = self.vehicle.max_thrust_n / np.asarray(m).reshape(-1, 1)
         fn = np.linalg.norm(f, axis=1, keepdims=True)
@@ -272,8 +280,8 @@ class PoweredDescentSegment(Segment):
         def rhs(t, y):
             r, v, m = y[None, :3], y[None, 3:6], y[6:7]
             f = self._force(phase, frozen, t, r, v, m)
-            acc = gravity(r, body=body, j2=j2) + f - 2.0 * np.cross(OMEGA_VEC, v) - np.cross(
-                OMEGA_VEC, np.cross(OMEGA_VEC, r)
+            acc = gravity(r, body=body, j2=j2) + f - 2.0 * _omega_cross(v) - _omega_cross(
+                _omega_cross(r)
             )
             return np.r_[v[0], acc[0], -m[0] * np.linalg.norm(f) / isp_g0]
 
@@ -306,8 +314,8 @@ class PoweredDescentSegment(Segment):
         if rest.any():
             r[rest] = self.touchdown_pf
             m[rest] = self.final_mass_kg
-            f[rest] = -gravity(self.touchdown_pf, body=self.body, j2=self.j2)[0] + np.cross(
-                OMEGA_VEC, np.cross(OMEGA_VEC, self.touchdown_pf)
+            f[rest] = -gravity(self.touchdown_pf, body=self.body, j2=self.j2)[0] + _omega_cross(
+                _omega_cross(self.touchdown_pf)
             )
         return r, v, f, m
 

@@ -183,3 +183,16 @@ def test_out_of_range_time_is_rejected(descent):
 
     with pytest.raises(InputError, match="within the trajectory"):
         descent.state([-5.0])
+
+
+def test_omega_cross_is_np_cross_bit_for_bit():
+    """The descent's rotation term (guidance._omega_cross) is np.cross(OMEGA_VEC, x) exactly."""
+    from lunarsim.datasets.guidance import _omega_cross
+
+    rng = np.random.default_rng(7)
+    for shape in [(3,), (1, 3), (40, 3)]:
+        x = rng.normal(size=shape) * 1.7e6
+        got, want = _omega_cross(x), np.cross(OMEGA_VEC, x)
+        assert got.shape == want.shape and got.tobytes() == want.tobytes()
+    # and it is a cross product: omega x e_x = w e_y
+    assert np.array_equal(_omega_cross(np.array([1.0, 0.0, 0.0])), [0.0, OMEGA_VEC[2], 0.0])
