@@ -147,28 +147,15 @@ def transform_ellipses(H: np.ndarray, ell: np.ndarray) -> np.ndarray:
 
 def conics_to_ellipses(C: np.ndarray) -> np.ndarray:
     """(M, 3, 3) symmetric conic matrices -> (M, 5) ellipses (u, v, a >= b, angle in [0, pi));
-    NaN rows where the conic is not a real ellipse."""
-    C = np.asarray(C, dtype=np.float64)
-    C = C / np.linalg.norm(C, axis=(1, 2), keepdims=True)
-    M = C[:, :2, :2]
-    d = C[:, :2, 2]
-    det = M[:, 0, 0] * M[:, 1, 1] - M[:, 0, 1] ** 2
-    out = np.full((C.shape[0], 5), np.nan)
-    ok = det > 0
-    if not ok.any():
-        return out
-    M, d, F = M[ok], d[ok], C[ok, 2, 2]
-    centre = -np.linalg.solve(M, d[..., None])[..., 0]
-    f0 = F + np.einsum("mi,mi->m", d, centre)  # conic value at the centre
-    lam, vec = np.linalg.eigh(M)  # ascending: the smaller eigenvalue is the major axis
-    with np.errstate(invalid="ignore", divide="ignore"):
-        ax = np.sqrt(-f0[:, None] / lam)
-    good = np.all(np.isfinite(ax), axis=1)
-    ang = np.mod(np.arctan2(vec[:, 1, 0], vec[:, 0, 0]), np.pi)
-    res = np.column_stack([centre, ax[:, 0], ax[:, 1], ang])
-    res[~good] = np.nan
-    out[ok] = res
-    return out
+    NaN rows where the conic is not a real ellipse (:func:`lunarsim.render.labels.ellipse_from_conic`,
+    the labels' own conversion, as columns)."""
+    from lunarsim.render.labels import ellipse_from_conic
+
+    C = np.asarray(C, dtype=np.float64).reshape(-1, 3, 3)
+    if C.shape[0] == 0:
+        return np.zeros((0, 5))
+    e = ellipse_from_conic(C)
+    return np.column_stack([e["u"], e["v"], e["a"], e["b"], e["angle"]])
 
 
 def nadir_rotation(up_cam) -> np.ndarray:
