@@ -17,17 +17,12 @@ from nav_filter_synthetic import (
     initial_cov,
     measurements,
 )
-from scipy.stats import chi2
 
 from lunarsim.datasets.config import ImuConfig
 from lunarsim.nav.ekf import FilterConfig, run_filter
 from lunarsim.nav.measurements import CraterLosMeasurement, StarTrackerMeasurement
+from lunarsim.nav.montecarlo import nees_bounds
 from lunarsim.nav.updates import repeated_tie_noise
-
-
-def _bounds(m_runs: int, n: int, p: float = 0.95) -> tuple[float, float]:
-    a = (1 - p) / 2
-    return chi2.ppf(a, m_runs * n) / m_runs, chi2.ppf(1 - a, m_runs * n) / m_runs
 
 
 def _spd(rng, d):
@@ -77,7 +72,7 @@ def test_linear_gaussian_monte_carlo_nees_with_a_repeated_landmark():
             p = (np.eye(d) - gain) @ p
         err = x - xh
         nees[rule] = float(np.mean(np.einsum("ni,ij,nj->n", err, np.linalg.inv(p), err)))
-    lo, hi = _bounds(m_runs, d)
+    lo, hi = nees_bounds(m_runs, d)
     # the claimed covariance is the exact batch optimum (test above), but the sequential
     # estimate weights the early observations more than the optimal mean does, so its actual
     # error is a little larger: expected NEES tr(P^-1 C) 5 % above d here
@@ -136,6 +131,6 @@ def test_filter_position_nees_with_craters_seen_in_every_image(traj):
             assert all(u["accepted"] for u in res.updates if u["kind"] == "crater")
             e = errors(traj, res)[-1, 3:6]
             nees[rule].append(e @ np.linalg.solve(res.cov[-1][3:6, 3:6], e))
-    lo, hi = _bounds(m_runs, 3)
+    lo, hi = nees_bounds(m_runs, 3)
     assert lo < np.mean(nees["repeated"]) < hi, {k: np.mean(v) for k, v in nees.items()}
     assert np.mean(nees["white"]) > 2 * hi, {k: np.mean(v) for k, v in nees.items()}
