@@ -31,17 +31,20 @@ __all__ = ["CentreErrorComponents", "centre_error_components", "split_centre_noi
 
 @dataclass(frozen=True)
 class CentreErrorComponents:
-    """Variance components of centre errors: ``white_sigma_px`` (1 sigma per image axis) and
-    ``persistent_fraction`` (persistent 1 sigma per axis / rim radius), from ``n_obs``
-    observations of ``n_craters`` craters seen at least twice."""
+    """Variance components of centre errors: ``white_sigma_px`` (1 sigma per image axis),
+    ``persistent_fraction`` (persistent 1 sigma per axis / rim radius) and, when fitted,
+    ``persistent_px``, from ``n_obs`` observations of ``n_craters`` craters seen at least twice."""
 
     white_sigma_px: float
     persistent_fraction: float
     n_craters: int
     n_obs: int
+    persistent_px: float = 0.0
+    """Constant term of the persistent part (1 sigma per axis) [px], in quadrature with
+    ``persistent_fraction x r``: fitted only with ``constant_term=True``, else 0."""
 
 
-def centre_error_components(crater_id, residual_px, radius_px) -> CentreErrorComponents:
+def centre_error_components(crater_id, residual_px, radius_px, *, constant_term: bool = False) -> CentreErrorComponents:
     """Method-of-moments (one-way random effects) split of centre errors.
 
     Model: observation j of crater i has the error ``e_ij = p_i + w_ij`` (2-D, per image
@@ -52,6 +55,10 @@ def centre_error_components(crater_id, residual_px, radius_px) -> CentreErrorCom
 
         s^2 = sum_ij |e_ij - m_i|^2 / (2 sum_i (n_i - 1)),
         kappa^2 = sum_i (|m_i|^2 / 2 - s^2 / n_i) / sum_i r_i^2   (clipped at 0).
+
+    ``constant_term``: the persistent variance is ``p0^2 + kappa^2 r_i^2`` instead, both fitted
+    by least squares of the per-crater estimates ``q_i = |m_i|^2 / 2 - s^2 / n_i`` on
+    ``(1, r_i^2)`` (each clipped at 0; ``persistent_px`` = p0).
 
     Parameters
     ----------
@@ -89,8 +96,14 @@ def centre_error_components(crater_id, residual_px, radius_px) -> CentreErrorCom
     within = e[rep] - mean[inv[rep]]
     sel = cnt >= 2
     s2 = float(np.sum(within * within) / (2.0 * np.sum(cnt[sel] - 1)))
-    k2 = float(np.sum(0.5 * np.sum(mean[sel] ** 2, axis=1) - s2 / cnt[sel]) / np.sum(r2[sel]))
-    return CentreErrorComponents(float(np.sqrt(s2)), float(np.sqrt(max(k2, 0.0))), int(sel.sum()), int(rep.sum()))
+    q = 0.5 * np.sum(mean[sel] ** 2, axis=1) - s2 / cnt[sel]  # persistent variance of each crater
+    p02 = 0.0
+    if constant_term:
+        p02, k2 = (float(x) for x in np.linalg.lstsq(np.c_[np.ones(len(q)), r2[sel]], q, rcond=None)[0])
+    else:
+        k2 = float(np.sum(q) / np.sum(r2[sel]))
+    return CentreErrorComponents(float(np.sqrt(s2)), float(np.sqrt(max(k2, 0.0))), int(sel.sum()), int(rep.sum()),
+                                 float(np.sqrt(max(p02, 0.0))))
 
 
 def split_centre_noise(

@@ -406,8 +406,10 @@ class MatchConfig(Section):
     the baseline detector's matched centres against the truth on the 512^2 demo descent (916
     repeated observations of 325 craters, Sun 35 deg): white 0.50 px, persistent^2 =
     0.54^2 px^2 + (0.068 r)^2 (0.081 r, no constant part, on its 1024^2 rendering, 153
-    observations). 0 (and ``centre_persistent_px`` 0): every centre error white, at the
-    matcher's residual sigma."""
+    observations). Cross-check, ``benchmarks/centre_error_components.py`` (the detections
+    matched to the labels instead of the matcher's identified craters, constant term fitted):
+    strict matches on the same demo 0.64 px (+) 0.0685 r, white 0.34 px. 0 (and
+    ``centre_persistent_px`` 0): every centre error white, at the matcher's residual sigma."""
     centre_persistent_px: float = Field(0.54, ge=0.0)
     """The persistent part's constant term (1 sigma per axis) [px], in quadrature with
     ``centre_persistent_fraction``'s; in metres it is this times range / focal length,

@@ -7,11 +7,11 @@ from lunarsim.errors import InputError
 from lunarsim.nav.centre_errors import centre_error_components, split_centre_noise
 
 
-def _synthetic(kappa, white, n_craters=600, n_obs=6, seed=3):
-    """Observations e_ij = p_i + w_ij with p_i ~ N(0, (kappa r_i)^2), w ~ N(0, white^2)."""
+def _synthetic(kappa, white, n_craters=600, n_obs=6, seed=3, p0=0.0):
+    """Observations e_ij = p_i + w_ij with p_i ~ N(0, p0^2 + (kappa r_i)^2), w ~ N(0, white^2)."""
     rng = np.random.default_rng(seed)
     r_c = rng.uniform(3.0, 20.0, n_craters)  # radius [px] of each crater
-    p = rng.standard_normal((n_craters, 2)) * (kappa * r_c)[:, None]
+    p = rng.standard_normal((n_craters, 2)) * np.sqrt(p0**2 + (kappa * r_c) ** 2)[:, None]
     ids = np.repeat(np.arange(n_craters) + 10_000, n_obs)
     e = p[ids - 10_000] + rng.standard_normal((len(ids), 2)) * white
     return ids, e, r_c[ids - 10_000]
@@ -24,6 +24,17 @@ def test_components_recover_known_white_and_persistent_parts():
     # 3600 x 2 within-crater terms: white sigma to ~1.5 %; persistent from 600 craters: ~5 %
     assert c.white_sigma_px == pytest.approx(0.5, rel=0.04)
     assert c.persistent_fraction == pytest.approx(0.1, rel=0.1)
+
+
+def test_components_with_a_constant_term_recover_both_persistent_parts():
+    ids, e, r = _synthetic(kappa=0.07, white=0.5, p0=0.6, n_craters=3000, n_obs=4, seed=5)
+    c = centre_error_components(ids, e, r, constant_term=True)
+    assert c.white_sigma_px == pytest.approx(0.5, rel=0.03)
+    assert c.persistent_px == pytest.approx(0.6, rel=0.15)
+    assert c.persistent_fraction == pytest.approx(0.07, rel=0.1)
+    # the one-parameter model folds the constant into the fraction: too large
+    assert centre_error_components(ids, e, r).persistent_fraction > 0.075
+    assert centre_error_components(ids, e, r).persistent_px == 0.0
 
 
 def test_components_white_only_gives_no_persistent_part():
