@@ -460,30 +460,6 @@ def _inv_into(a, out):  # pragma: no cover - compiled
 
 
 @numba.njit(**_JIT)
-def _joseph_posterior(p, k, ph, s):  # pragma: no cover - compiled
-    """:func:`lunarsim.nav.ekf._posterior`: ``P - A - A' + K S K'`` (A = K (P H')'),
-    symmetrised; p (n, n), k and ph (n, m), s (m, m)."""
-    n, m = k.shape
-    ks = k @ s
-    post = np.empty((n, n))
-    for i in range(n):
-        for j in range(n):
-            a_ij = 0.0
-            a_ji = 0.0
-            b = 0.0
-            for l in range(m):
-                a_ij += k[i, l] * ph[j, l]
-                a_ji += k[j, l] * ph[i, l]
-                b += ks[i, l] * k[j, l]
-            post[i, j] = p[i, j] - a_ij - a_ji + b
-    out = np.empty((n, n))
-    for i in range(n):
-        for j in range(n):
-            out[i, j] = 0.5 * (post[i, j] + post[j, i])
-    return out
-
-
-@numba.njit(**_JIT)
 def _lu_solve(a, b):  # pragma: no cover - compiled
     """``a^-1 b`` (m, k) by Gaussian elimination with partial pivoting (a (m, m) and b (m, k)
     are left unchanged); ok False for an exactly singular ``a`` (where ``np.linalg.inv`` raises)."""

@@ -107,10 +107,6 @@ class Rectification:
         """Original pixels -> rectified raster pixels."""
         return apply_homography(self.G, u, v)
 
-    def unmap_points(self, u, v) -> tuple[np.ndarray, np.ndarray]:
-        """Rectified raster pixels -> original pixels."""
-        return apply_homography(np.linalg.inv(self.G), u, v)
-
     def direction(self, at_u: float, at_v: float, d) -> np.ndarray:
         """Unit image direction in the rectified raster of the original direction ``d`` at pixel
         (at_u, at_v) (the Jacobian of the map there)."""
